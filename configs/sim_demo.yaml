@@ -9,16 +9,28 @@ model:
 data:
   camera_size: [128, 128]
   focus_crop: 1.0
+  waypoint_stride: 2     # frames are saved at 5 Hz; waypoints every 2nd frame: 0.4 s apart, 1.6 s ahead
+  stationary_keep: 0.25  # a quarter of the frames standing at a junction: else "at rest, stay at rest"
 agent:
   focus_camera: true
 control:
   max_throttle: 0.75
-  waypoint_dt: 0.2       # the collector saves every 5 Hz step: waypoints are 0.2 s apart
+  waypoint_dt: 0.4       # data.waypoint_stride x the 0.2 s step
+  # TCP's turn PID is tuned for CARLA's 20 Hz ticks: its 40-step window is 2 s there, 8 s at
+  # our 5 Hz. The same 2 s is 10 steps, the derivative per step is 4x larger (kd / 4), and the
+  # sim's car wants more P, less I. TCP's fallback to the target point is off: a plan point 50 m
+  # away across a roundabout pulls the car off the road. With the expert's own plan as
+  # "waypoints" these settings drive sim-short at DS 100 (TCP's: 66; docs/sim_demo.md).
+  turn_kp: 1.5
+  turn_ki: 0.2
+  turn_kd: 0.075
+  turn_window: 10
+  target_fallback: false
 train:
-  epochs: 4
+  epochs: 3              # then `efficientfuser demo` fine-tunes on the expert's takeovers
   lr: 5.0e-4
   lr_second_phase: 1.0e-4
-  second_phase_epoch: 3
+  second_phase_epoch: 2
   halve_every: 2
   batch_size: 32
   num_workers: 1

@@ -65,6 +65,9 @@ def _add_parameter(parser: argparse.ArgumentParser, param: inspect.Parameter, hi
         parser.add_argument(flag, type=kind, nargs=nargs, required=True, dest=param.name)
     elif required:
         parser.add_argument(param.name, type=kind, nargs=nargs)
+    elif nargs is not None and param.default is None:
+        # a repeatable list flag: `--set a=1 --set b=2` and `--set a=1 b=2` both give [a=1, b=2]
+        parser.add_argument(flag, type=kind, nargs="+", action="extend", default=None, dest=param.name)
     else:
         parser.add_argument(flag, type=kind, nargs=nargs, default=param.default,
                             dest=param.name)

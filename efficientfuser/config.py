@@ -10,6 +10,7 @@ dotted path (``model.decoder_depth``), which is also the spelling ``--set`` take
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -95,6 +96,11 @@ class DataConfig:
                                                  # the main crop, resized to model.focus_size
     speed_scale: float = 12.0                    # speed input = speed / speed_scale (TCP)
     augment: bool = True                         # photometric jitter on training samples only
+    waypoint_stride: int = 1                     # recorded frames from one waypoint (and future
+                                                 # control step) to the next: 1 for TCP's 2 Hz
+                                                 # data; control.waypoint_dt = stride x frame step
+    stationary_keep: float = 1.0                 # training keeps this fraction of the frames where
+                                                 # the ego stands and the expert keeps braking
     gps_scale: tuple[float, float] = (111324.60662786, 111319.490945)  # deg -> m (lat, lon)
 
     def __post_init__(self) -> None:
@@ -105,6 +111,9 @@ class DataConfig:
                f"must be [height, width] >= 32, got {list(self.camera_size)}")
         _check(0.1 <= self.focus_crop <= 1.0, s, "focus_crop", f"must be in [0.1, 1], got {self.focus_crop}")
         _check(self.speed_scale > 0, s, "speed_scale", "must be > 0")
+        _check(self.waypoint_stride >= 1, s, "waypoint_stride", f"must be >= 1, got {self.waypoint_stride}")
+        _check(0.0 < self.stationary_keep <= 1.0, s, "stationary_keep",
+               f"must be in (0, 1], got {self.stationary_keep}")
 
 
 @dataclass
@@ -177,6 +186,7 @@ class ControlConfig:
     speed_kd: float = 1.0
     speed_window: int = 40
     aim_dist: float = 4.0
+    target_fallback: bool = True      # TCP: steer at the target point in the two cases below
     angle_thresh: float = 0.3         # steer at the target point when it is within dist_thresh
     dist_thresh: float = 10.0         # and its angle differs this much from the waypoints' (TCP)
     brake_speed: float = 0.4          # brake if desired speed is below this (m/s)
@@ -335,6 +345,15 @@ def recipe_names() -> list[str]:
     return sorted(p.stem for p in RECIPES_DIR.glob("*.yaml"))
 
 
+_FLOAT = re.compile(r"^\s*[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+\s*$")
+
+
+def _override_value(raw: str):
+    """A ``--set`` value as YAML reads it, except that ``1e-4`` is a number (YAML 1.1, which
+    PyYAML follows, wants ``1.0e-4``)."""
+    return float(raw) if _FLOAT.match(raw) else yaml.safe_load(raw)
+
+
 def load_config(name_or_path: str | Path, overrides: list[str] | None = None) -> Config:
     """Load a recipe or a saved ``config.yaml``; ``overrides`` are ``dotted.key=yaml_value``."""
     path = resolve_recipe(name_or_path)
@@ -349,7 +368,7 @@ def load_config(name_or_path: str | Path, overrides: list[str] | None = None) ->
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected dotted.key=value")
         key, raw = item.split("=", 1)
-        _set_dotted(data, key.strip(), yaml.safe_load(raw))
+        _set_dotted(data, key.strip(), _override_value(raw))
     try:
         return config_from_dict(data)
     except ConfigError as exc:

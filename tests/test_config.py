@@ -46,6 +46,18 @@ def test_bad_values_name_the_field(data, message):
 def test_overrides_and_unknown_recipe():
     cfg = load_config("paper", ["model.decoder_depth=4", "train.lr=0.001"])
     assert cfg.model.decoder_depth == 4 and cfg.train.lr == 0.001
+    # 1e-4 is a number on the command line too (PyYAML alone reads it as a string)
+    cfg = load_config("paper", ["train.lr=1e-4", "train.lr_second_phase=2.5E+1", "name=1e5x"])
+    assert cfg.train.lr == 1e-4 and cfg.train.lr_second_phase == 25.0 and cfg.name == "1e5x"
     with pytest.raises(ConfigError, match="no recipe of that name"):
         load_config("nonexistent")
     assert Config().model.decoder_depth == 8
+
+
+def test_set_flag_can_be_repeated():
+    from efficientfuser.cli import build_parser
+
+    argv = ["train", "--data", "d", "--set", "train.lr=1e-4", "--set", "train.epochs=2", "model.k_c=2"]
+    parser, _ = build_parser(argv)
+    assert parser.parse_args(argv).set == ["train.lr=1e-4", "train.epochs=2", "model.k_c=2"]
+    assert parser.parse_args(["train", "--data", "d"]).set is None

@@ -98,6 +98,12 @@ def test_target_point_takes_over_when_it_disagrees_and_is_near():
     curve = np.array([[2.0, -1.0], [4.0, -2.0], [6.0, -3.0], [8.0, -4.0]])
     _, steer_t, _, meta_t = WaypointTracker(ControlConfig()).step(curve, 3.0, (30.0, 0.0))
     assert meta_t["use_target"] and steer_t == 0.0
+    # control.target_fallback: false keeps the wheel with the waypoints in both cases
+    own = ControlConfig(target_fallback=False)
+    _, steer_n, _, meta_n = WaypointTracker(own).step(STRAIGHT, 3.0, (5.0, 5.0))
+    assert not meta_n["use_target"] and steer_n == 0.0
+    _, steer_c, _, meta_c = WaypointTracker(own).step(curve, 3.0, (30.0, 0.0))
+    assert not meta_c["use_target"] and steer_c > 0.0           # the waypoints curve right
 
 
 @pytest.mark.parametrize("waypoints, speed, brake", [

@@ -166,6 +166,48 @@ def test_packed_index_gives_the_same_samples_as_the_folders(tmp_path, relative_t
     np.testing.assert_allclose(from_packed[2]["waypoints"].numpy(), [[2, 1], [4, 2], [6, 3], [8, 4]], atol=1e-5)
 
 
+def test_waypoint_stride_takes_every_kth_future_frame_in_folders_and_packed(tmp_path):
+    route = tmp_path / "town01" / "r"
+    write_tcp_route(route, tcp_frames(100.0, 50.0, 2.0, 1.0, 0.0, (110.0, 45.0), -1, n=10))
+    cfg = copy.deepcopy(CFG)
+    cfg.data.waypoint_stride = 2
+    folders = DrivingDataset(tmp_path, cfg, train=False)
+    assert len(folders) == 10 - 8                     # 4 waypoints x stride 2 future frames
+    s = folders[1]                                    # frame 1: waypoints at frames 3, 5, 7, 9
+    np.testing.assert_allclose(s["waypoints"].numpy(), [[4, -2], [8, -4], [12, -6], [16, -8]], atol=1e-5)
+    np.testing.assert_allclose(s["future_action"][:, 0].numpy(), [0.3, 0.5, 0.7, 0.9], rtol=1e-6)
+    packed = DrivingDataset(pack_tcp_town(tmp_path / "town01", [route], tmp_path / "town01", n_future=8),
+                            cfg, train=False)
+    assert len(packed) == 2
+    for key in SAMPLE_KEYS:
+        np.testing.assert_allclose(packed[1][key].numpy(), s[key].numpy(), atol=1e-5, err_msg=key)
+    short = DrivingDataset(pack_tcp_town(tmp_path / "town01", [route], tmp_path / "town01", n_future=4),
+                           cfg, train=False)
+    with pytest.raises(DataError, match=r"future_x\[0\]: has 4 steps, need 8 \(data.waypoint_stride 2\)"):
+        short[0]
+
+
+def test_standing_frames_are_thinned_for_training_only(tmp_path):
+    frames = tcp_frames(0.0, 0.0, 0.0, 0.0, 0.0, (10.0, 0.0), 4, n=14)
+    for k, f in enumerate(frames):
+        f["speed"] = 0.0 if k < 8 else 3.0
+    route = tmp_path / "r"
+    write_tcp_route(route, frames)
+    for k in range(8):                                 # standing, braking; frame 5 moves off
+        sup = tcp_supervision(k) | {"action": np.array([0.5 if k == 5 else 0.0, 0.0, 0.0 if k == 5 else 1.0],
+                                                       np.float32)}
+        np.save(route / "supervision" / f"{k:04d}.npy", sup, allow_pickle=True)
+    cfg = copy.deepcopy(CFG)
+    cfg.data.stationary_keep = 0.25
+    train, full = DrivingDataset(tmp_path, cfg, train=True), DrivingDataset(tmp_path, cfg, train=False)
+    assert len(full) == 10                             # 14 frames, 4 futures
+    # standing + braking: frames 0 1 2 3 4 6 7 -> every 4th kept (0 and 4); 5, 8, 9 always
+    assert [train.describe(i)[-4:] for i in range(len(train))] == ["0000", "0004", "0005", "0008", "0009"]
+    assert train.raw(2).supervision.action[0] == pytest.approx(0.5)
+    with pytest.raises(Exception, match="stationary_keep"):
+        config_from_dict({"data": {"stationary_keep": 0.0}})
+
+
 def test_packed_index_reports_a_missing_key(tmp_path):
     a, b = make_tcp_town(tmp_path)
     packed = pack_tcp_town(tmp_path / "town01", [a], tmp_path / "town01")

@@ -118,9 +118,10 @@ def test_sim_config_of_refuses_mismatched_camera():
 
 
 def test_sim_config_of_refuses_a_waypoint_interval_other_than_the_sim_step():
-    # TCP's 0.5 s would make the tracker read 0.2 s waypoints as a 2.5x slower plan and brake
-    with pytest.raises(ConfigError, match=r"control.waypoint_dt 0.5 must equal .* 0.2"):
+    # TCP's 0.5 s would make the tracker read 0.4 s waypoints as a slower plan and brake
+    with pytest.raises(ConfigError, match=r"control.waypoint_dt 0.5 must equal data.waypoint_stride 2 .* 0.4 s"):
         sim_config_of(load_config("sim_demo", ["control.waypoint_dt=0.5"]))
+    assert sim_config_of(load_config("sim_demo", ["data.waypoint_stride=1", "control.waypoint_dt=0.2"]))
 
 
 def test_evaluate_rejects_bad_arguments(tmp_path):
@@ -130,3 +131,14 @@ def test_evaluate_rejects_bad_arguments(tmp_path):
         evaluate("model", "sim-short", tmp_path / "r.json")
     with pytest.raises(ConfigError, match="--limit"):
         evaluate("blind", "sim-short", tmp_path / "r.json", limit=-1)
+
+
+def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
+    from efficientfuser.sim.demo import finetune_config
+    from efficientfuser.train.module import learning_rate
+
+    cfg = load_config("sim_demo")
+    tuned = finetune_config(cfg, 2)
+    assert tuned.train.epochs == 2 and tuned.model == cfg.model and tuned.control == cfg.control
+    assert [learning_rate(e, tuned.train) for e in (0, 1)] == [cfg.train.lr / 2, cfg.train.lr_second_phase]
+    assert learning_rate(0, finetune_config(cfg, 1).train) == cfg.train.lr / 2

@@ -68,6 +68,19 @@ def test_losses_are_zero_at_the_targets_and_use_l1_without_distributions(tiny_da
     assert compute_losses(guess, nodist, LossConfig())["control"].item() == pytest.approx(expected.item(), rel=1e-5)
 
 
+def test_every_parameter_gets_a_gradient_without_expert_features(tiny_data):
+    # DDP needs every parameter in the loss: the feature heads too when the data has no latent
+    cfg = load_config("cpu_tiny", TINY)
+    model = build_model(cfg.model, load_pretrained=False)
+    batch = _batch(cfg, tiny_data, 4)
+    batch["has_feature"] = torch.zeros_like(batch["has_feature"])
+    batch["future_has_feature"] = torch.zeros_like(batch["future_has_feature"])
+    losses = compute_losses(model(**{k: batch[k] for k in INPUT_NAMES}), batch, cfg.train.loss)
+    assert losses["feature"].item() == 0.0 and losses["future_feature"].item() == 0.0
+    losses["total"].backward()
+    assert [n for n, p in model.named_parameters() if p.grad is None] == []
+
+
 def test_tcp_metric_weights_steer_five_times():
     out = {"alpha": torch.tensor([[3.0, 2.0]]), "beta": torch.tensor([[2.0, 2.0]]),
            "waypoints": torch.zeros(1, 4, 2)}
@@ -125,6 +138,29 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_data, tmp_pa
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
+
+
+def test_init_starts_from_the_checkpoint_and_refuses_another_shape(tiny_data, tmp_path):
+    from efficientfuser.checkpoint import CheckpointError, save_checkpoint
+
+    cfg = load_config("cpu_tiny", TINY + ["train.epochs=1", "train.batch_size=8", "train.lr=1e-9",
+                                          "train.lr_second_phase=1e-9"])
+    torch.manual_seed(5)
+    start = save_checkpoint(tmp_path / "start", build_model(cfg.model, load_pretrained=False), cfg)
+    fresh = fit(cfg, str(tiny_data), None, tmp_path / "fresh", accelerator="cpu", progress=False,
+                load_pretrained=False)
+    tuned = fit(cfg, str(tiny_data), None, tmp_path / "tuned", accelerator="cpu", progress=False,
+                load_pretrained=False, init=start)
+    a, b, c = _weights(start), _weights(tuned / "last"), _weights(fresh / "last")
+    # one step at lr 1e-9 leaves the initial weights: the tuned run started from the checkpoint
+    key = "pos_embed"
+    torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6)
+    assert not torch.allclose(a[key], c[key])
+    other = load_config("cpu_tiny", TINY + ["model.decoder_depth=2"])
+    wrong = save_checkpoint(tmp_path / "wrong", build_model(other.model, load_pretrained=False), other)
+    with pytest.raises(CheckpointError, match="unexpected keys"):
+        fit(cfg, str(tiny_data), None, tmp_path / "bad", accelerator="cpu", progress=False,
+            load_pretrained=False, init=wrong)
 
 
 @pytest.mark.slow

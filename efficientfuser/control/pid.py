@@ -112,8 +112,8 @@ class WaypointTracker:
         angle = heading_angle(aim)
         angle_last = heading_angle(wp[-1] - wp[-2])
         angle_target = heading_angle(target)
-        use_target = abs(angle_target) < abs(angle) or (
-            abs(angle_target - angle_last) > cfg.angle_thresh and target[0] < cfg.dist_thresh)
+        use_target = cfg.target_fallback and (abs(angle_target) < abs(angle) or (
+            abs(angle_target - angle_last) > cfg.angle_thresh and target[0] < cfg.dist_thresh))
         angle_final = angle_target if use_target else angle
 
         steer = float(np.clip(self.turn.step(angle_final), -1.0, 1.0))

@@ -10,7 +10,7 @@ from efficientfuser.config import Config
 
 from .augment import draw_jitter
 from .sample import SAMPLE_KEYS, sample_arrays, to_tensors
-from .sources import RawSample, open_source
+from .sources import RawSample, open_source, stationary_subsample
 
 __all__ = ["DrivingDataset", "SAMPLE_KEYS"]
 
@@ -21,6 +21,8 @@ class DrivingDataset(Dataset):
     ``__getitem__`` returns a dict of float32 tensors with exactly the keys of
     :data:`SAMPLE_KEYS`. With ``train`` and ``data.augment`` the views get photometric jitter
     drawn from (``train.seed``, epoch, index); call :meth:`set_epoch` before each epoch.
+    With ``train`` and ``data.stationary_keep`` < 1, only that fraction of the standing-still
+    frames is used (:func:`.sources.stationary_subsample`); evaluation sees every sample.
     """
 
     def __init__(self, path: str | Path, cfg: Config, train: bool) -> None:
@@ -31,18 +33,21 @@ class DrivingDataset(Dataset):
         self.seed = cfg.train.seed
         self.epoch = 0
         self.source = open_source(self.path, cfg)
+        keep = cfg.data.stationary_keep
+        self.indices = (stationary_subsample(self.source, keep) if self.train and keep < 1.0
+                        else range(len(self.source)))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
-        return len(self.source)
+        return len(self.indices)
 
     def raw(self, index: int) -> RawSample:
-        return self.source.raw(self._check_index(index))
+        return self.source.raw(self.indices[self._check_index(index)])
 
     def describe(self, index: int) -> str:
-        return self.source.describe(self._check_index(index))
+        return self.source.describe(self.indices[self._check_index(index)])
 
     def _check_index(self, index: int) -> int:
         n = len(self)
@@ -53,4 +58,4 @@ class DrivingDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         index = self._check_index(int(index))
         jitter = draw_jitter(self.seed, self.epoch, index) if self.augment else None
-        return to_tensors(sample_arrays(self.source.raw(index), self.cfg, jitter))
+        return to_tensors(sample_arrays(self.source.raw(self.indices[index]), self.cfg, jitter))

@@ -35,7 +35,9 @@ class RawSample:
 
 
 def needed_future(cfg: Config) -> int:
-    return max(cfg.model.num_waypoints, cfg.model.future_steps)
+    """Recorded frames needed after a sample: its waypoints and future control steps are every
+    ``data.waypoint_stride``-th of them."""
+    return cfg.data.waypoint_stride * max(cfg.model.num_waypoints, cfg.model.future_steps)
 
 
 class FolderSource:
@@ -59,18 +61,26 @@ class FolderSource:
         route, pos = self.index[i]
         return f"{route} frame {self.frames[route][pos]:04d}"
 
+    def state(self, i: int) -> tuple[float, np.ndarray]:
+        """(speed, expert action) of sample ``i``, read without its images and futures."""
+        route, pos = self.index[i]
+        frame = self.frames[route][pos]
+        speed = read_measurement(route / "measurements" / f"{frame:04d}.json").speed
+        return speed, read_supervision(supervision_path(route, frame), self.cfg.model.feature_dim).action
+
     def raw(self, i: int) -> RawSample:
         route, pos = self.index[i]
         frames = self.frames[route]
         frame = frames[pos]
         n_wp, n_fut = self.cfg.model.num_waypoints, self.cfg.model.future_steps
+        k = self.cfg.data.waypoint_stride
         meas_dir = route / "measurements"
         ego = read_measurement(meas_dir / f"{frame:04d}.json")
-        future = [read_measurement(meas_dir / f"{f:04d}.json") for f in frames[pos + 1:pos + 1 + n_wp]]
+        future = [read_measurement(meas_dir / f"{f:04d}.json") for f in frames[pos + k:pos + k * n_wp + 1:k]]
         dim = self.cfg.model.feature_dim
         sup = read_supervision(supervision_path(route, frame), dim)
         fut_sup = [read_supervision(supervision_path(route, f), dim)
-                   for f in frames[pos + 1:pos + 1 + n_fut]]
+                   for f in frames[pos + k:pos + k * n_fut + 1:k]]
         return RawSample(
             where=f"{route} frame {frame:04d}", image=image_path(route, frame),
             focus_image=focus_image_path(route, frame), ego=ego,
@@ -146,6 +156,11 @@ class PackedSource:
     def describe(self, i: int) -> str:
         return f"{self.path} sample {i}"
 
+    def state(self, i: int) -> tuple[float, np.ndarray]:
+        """(speed, expert action) of sample ``i``, read without its images and futures."""
+        raw = self.raw(i)
+        return raw.ego.speed, raw.supervision.action
+
     def _image(self, i: int) -> Path:
         try:
             rel = Path(_first_path(self.data["front_img"][i]))
@@ -154,11 +169,13 @@ class PackedSource:
         return rel if rel.is_absolute() else self.base / rel
 
     def _future(self, key: str, i: int, count: int) -> Sequence[Any]:
+        """The first ``count`` entries of a future list, every ``data.waypoint_stride``-th."""
         values = self.data[key][i]
-        if len(values) < count:
-            raise DataError(self.path, f"{key}[{i}]", f"has {len(values)} steps, need {count}",
-                            kind=BAD_VALUE)
-        return values
+        k = self.cfg.data.waypoint_stride
+        if len(values) < k * count:
+            raise DataError(self.path, f"{key}[{i}]", f"has {len(values)} steps, need {k * count}"
+                            + (f" (data.waypoint_stride {k})" if k > 1 else ""), kind=BAD_VALUE)
+        return values[k - 1:k * count:k]
 
     def _supervision(self, i: int, step: Optional[int]) -> Supervision:
         d: dict[str, Any] = {}
@@ -189,6 +206,29 @@ class PackedSource:
         return RawSample(where=where, image=image, focus_image=focus, ego=ego, future_xy=future_xy,
                          supervision=self._supervision(i, None),
                          future_supervision=[self._supervision(i, k) for k in range(n_fut)])
+
+
+STATIONARY_SPEED = 0.5    # m/s: below this the ego stands
+STATIONARY_THROTTLE = 0.1  # ... and with less throttle than this the expert keeps it standing
+
+
+def stationary_subsample(source: FolderSource | PackedSource, keep: float) -> list[int]:
+    """Sample indices with every ``round(1 / keep)``-th of the frames where the ego stands and
+    the expert keeps it standing (in order, so a long wait stays evenly covered) and all others.
+
+    A standing car is the commonest frame of a junction wait; with all of them the network
+    learns that a car at rest stays at rest, and the frames where the expert moves off are
+    outvoted."""
+    every = max(1, round(1.0 / keep))
+    indices, seen = [], 0
+    for i in range(len(source)):
+        speed, action = source.state(i)
+        if speed < STATIONARY_SPEED and action[0] < STATIONARY_THROTTLE:
+            seen += 1
+            if (seen - 1) % every:
+                continue
+        indices.append(i)
+    return indices
 
 
 def open_source(path: str | Path, cfg: Config) -> FolderSource | PackedSource:

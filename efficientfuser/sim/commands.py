@@ -20,6 +20,7 @@ from efficientfuser.sim.config import SimConfig
 from efficientfuser.sim.suites import Route, get_suite, training_routes
 
 DRIVERS = ("model", "expert", "blind")
+INTERVENTION_SEED0 = 60_000    # training-route seeds of the interventions (expert data: 50k, 90k)
 
 
 def sim_config_of(cfg: Config) -> SimConfig:
@@ -30,11 +31,14 @@ def sim_config_of(cfg: Config) -> SimConfig:
     if tuple(sim.main_size) != tuple(cfg.data.camera_size):
         raise ConfigError(f"extra.sim.main_size {list(sim.main_size)} must equal data.camera_size "
                           f"{list(cfg.data.camera_size)}: the sim's main view is the camera")
-    # The collector saves every control step, so the waypoints (the next saved frames) are one
-    # step apart; the tracker turns their spacing into a desired speed with this interval.
-    if abs(cfg.control.waypoint_dt - sim.dt) > 1e-9:
-        raise ConfigError(f"control.waypoint_dt {cfg.control.waypoint_dt} must equal the sim's step "
-                          f"1 / extra.sim.policy_frequency = {sim.dt}: the collected waypoints are one step apart")
+    # The collector saves every control step, so the waypoints (every data.waypoint_stride-th
+    # saved frame) are stride steps apart; the tracker turns their spacing into a desired speed
+    # with this interval.
+    stride = cfg.data.waypoint_stride
+    if abs(cfg.control.waypoint_dt - stride * sim.dt) > 1e-9:
+        raise ConfigError(f"control.waypoint_dt {cfg.control.waypoint_dt} must equal data.waypoint_stride "
+                          f"{stride} x the sim's step 1 / extra.sim.policy_frequency = {stride * sim.dt:g} s: "
+                          "the collected waypoints are that far apart")
     return sim
 
 
@@ -96,23 +100,31 @@ def _run_route(route: Route) -> dict:
     return result.to_record()
 
 
+def _map_routes(fn, routes: list[Route], init, job, workers: int, desc: str, progress: bool,
+                ordered: bool = True):
+    """``fn(route)`` for each route, on ``workers`` spawned processes (each set up by
+    ``init(job)``) or here; yields the results, in route order when ``ordered``."""
+    bar = tqdm(total=len(routes), desc=desc, disable=not progress)
+    try:
+        if workers <= 1 or len(routes) <= 1:
+            init(job)
+            for route in routes:
+                yield fn(route)
+                bar.update()
+            return
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(routes)), initializer=init, initargs=(job,)) as pool:
+            for result in (pool.imap if ordered else pool.imap_unordered)(fn, routes):
+                yield result
+                bar.update()
+    finally:
+        bar.close()
+
+
 def evaluate_routes(job: _Job, routes: list[Route], workers: int = 1, progress: bool = True) -> list[dict]:
     """Leaderboard records of ``routes`` in route order, driven on ``workers`` processes."""
-    bar = tqdm(total=len(routes), desc=f"evaluate {job.driver}", disable=not progress)
-    records: list[dict] = []
-    if workers <= 1:
-        _init_worker(job)
-        for route in routes:
-            records.append(_run_route(route))
-            bar.update()
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(routes)), initializer=_init_worker, initargs=(job,)) as pool:
-            for record in pool.imap(_run_route, routes):
-                records.append(record)
-                bar.update()
-    bar.close()
-    return records
+    return list(_map_routes(_run_route, routes, _init_worker, job, workers, f"evaluate {job.driver}",
+                            progress))
 
 
 def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = None, workers: int = 1,
@@ -186,6 +198,7 @@ class _CollectJob:
     sim: dict
     noise_fraction: float
     seed: int
+    checkpoint: Optional[str] = None     # set: the model drives, the expert takes over
 
 
 _collect_job: dict = {}
@@ -196,10 +209,14 @@ def _init_collector(job: _CollectJob) -> None:
 
     torch.set_num_threads(1)
     _collect_job["job"] = job
+    if job.checkpoint is not None:
+        from efficientfuser.agents.sim_agent import SimAgent
+
+        _collect_job["agent"] = SimAgent.from_checkpoint(job.checkpoint)
 
 
 def _collect_route(route: Route) -> dict:
-    """One route's episode (on a worker): its CollectStats as a dict."""
+    """One route's expert episode (on a worker): its CollectStats as a dict."""
     from dataclasses import asdict
 
     from efficientfuser.sim.expert import collect
@@ -208,6 +225,17 @@ def _collect_route(route: Route) -> dict:
     stats = collect([route], Path(job.out), SimConfig.from_dict(job.sim), noise_fraction=job.noise_fraction,
                     seed=episode_seed(job.seed, route))
     return asdict(stats)
+
+
+def _intervene_route(route: Route):
+    """One route driven by the model with the expert's takeovers (on a worker)."""
+    from efficientfuser.data.sources import needed_future
+    from efficientfuser.sim.interventions import collect_interventions
+
+    job: _CollectJob = _collect_job["job"]
+    agent = _collect_job["agent"]
+    return collect_interventions([route], Path(job.out), agent, SimConfig.from_dict(job.sim),
+                                 min_frames=needed_future(agent.policy.cfg) + 1)
 
 
 def collect_routes(routes: list[Route], out: Path, sim: SimConfig, noise_fraction: float = 0.5,
@@ -219,39 +247,54 @@ def collect_routes(routes: list[Route], out: Path, sim: SimConfig, noise_fractio
 
     job = _CollectJob(str(out), sim.to_dict(), float(noise_fraction), int(seed))
     total = CollectStats()
-    bar = tqdm(total=len(routes), desc="collect", disable=not progress)
-
-    def add(d: dict) -> None:
+    Path(out).mkdir(parents=True, exist_ok=True)
+    for d in _map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress,
+                         ordered=False):
         for k, v in d.items():
             setattr(total, k, getattr(total, k) + v)
-        bar.update()
+    return total
 
+
+def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, workers: int = 2,
+                        progress: bool = True):
+    """The model of ``checkpoint`` drives ``routes`` and the expert's takeovers are written under
+    ``out`` (:mod:`efficientfuser.sim.interventions`); the summed InterventionStats. Every
+    route is seeded on its own, so the data does not depend on ``workers``."""
+    from efficientfuser.sim.interventions import InterventionStats
+
+    job = _CollectJob(str(out), checkpoint_sim_config(checkpoint).to_dict(), 0.0, 0, str(checkpoint))
+    total = InterventionStats()
     Path(out).mkdir(parents=True, exist_ok=True)
-    if workers <= 1 or len(routes) <= 1:
-        _init_collector(job)
-        for route in routes:
-            add(_collect_route(route))
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(routes)), initializer=_init_collector, initargs=(job,)) as pool:
-            for d in pool.imap_unordered(_collect_route, routes):
-                add(d)
-    bar.close()
+    for stats in _map_routes(_intervene_route, routes, _init_collector, job, workers, "interventions",
+                             progress, ordered=False):
+        total.add(stats)
     return total
 
 
 def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waiting_episodes: int = 32,
                     config: str = "sim_demo", noise_fraction: float = 0.5, seed: int = 0,
-                    workers: int = 2) -> int:
+                    workers: int = 2, checkpoint: Optional[Path] = None) -> int:
     """Collect expert demonstrations in TCP layout (training seeds, disjoint from the suites).
 
     --waiting-episodes adds drives in dense traffic with a timed challenger at the junction,
     where the expert has to yield. --workers spreads the routes over processes; the data does
-    not depend on it (each episode's noise is seeded by --seed and its route)."""
+    not depend on it (each episode's noise is seeded by --seed and its route).
+
+    --checkpoint CKPT collects interventions instead (HG-DAgger): the model drives other
+    training routes, and each stretch where the expert had to take over becomes an episode
+    labelled with the expert's actions (the sim settings come from the checkpoint's config)."""
+    t0 = time.time()
+    if checkpoint is not None:
+        from efficientfuser.sim.interventions import describe
+
+        routes = training_routes(episodes, seed0=INTERVENTION_SEED0) + training_routes(
+            waiting_episodes, seed0=INTERVENTION_SEED0 + 40_000, waiting=True)
+        stats = intervention_routes(routes, out, checkpoint, workers)
+        print(f"{describe(stats)}; in {out} ({time.time() - t0:.1f} s)")
+        return 0
     cfg = load_config(config)
     sim = sim_config_of(cfg)
     routes = training_routes(episodes) + training_routes(waiting_episodes, seed0=90_000, waiting=True)
-    t0 = time.time()
     stats = collect_routes(routes, out, sim, noise_fraction, seed, workers)
     print(f"{stats.kept}/{stats.episodes} episodes kept ({stats.crashed} crashed, dropped), "
           f"{stats.frames} frames, {stats.waiting_frames} of them yielding; in {out} "

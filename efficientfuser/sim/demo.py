@@ -1,23 +1,31 @@
-"""``make demo``: collect expert drives, train a small EfficientFuser, drive it closed loop on
-``sim-short`` beside the expert and the blind baseline, and print and save the scores.
+"""``make demo``: collect expert drives, train a small EfficientFuser, let it drive under the
+expert's watch and fine-tune it on the expert's takeovers, drive it closed loop on ``sim-short``
+beside the expert and the blind baseline, and print and save the scores.
 
-Everything lands under ``--out`` (default ``outputs/demo``): ``data/`` (TCP layout),
-``model/`` (training run; ``model/best`` is the checkpoint), ``<policy>/results.json``
+Everything lands under ``--out`` (default ``outputs/demo``): ``data/expert`` and
+``data/interventions`` (TCP layout), ``model/`` (first training run) and ``model_tuned/``
+(the fine-tuned run; ``model_tuned/best`` is the checkpoint driven), ``<policy>/results.json``
 (leaderboard format), ``report.md`` and ``summary.json``.
 """
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
-from efficientfuser.config import load_config
+from efficientfuser.config import Config, load_config
 
 
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", episodes: int = 32,
                  waiting_episodes: int = 16, workers: int = 2, repetitions: int = 1,
-                 epochs: int = 0) -> int:
-    """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's."""
+                 epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
+                 finetune_epochs: int = 1) -> int:
+    """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
+
+    After the first training the model drives other training routes while the expert watches;
+    the stretches where the expert had to take over (interventions, HG-DAgger) join the data and
+    the model is fine-tuned on both for --finetune-epochs (0: no intervention round)."""
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
     from efficientfuser.train.run import fit
@@ -26,15 +34,25 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     out = Path(out)
     cfg = load_config(config, [f"train.epochs={epochs}"] if epochs else [])
     data = out / "data"
-    print(f"[1/3] collecting expert drives into {data}")
-    collect_command(out=data, episodes=episodes, waiting_episodes=waiting_episodes, config=config,
+    print(f"[1/4] collecting expert drives into {data / 'expert'}")
+    collect_command(out=data / "expert", episodes=episodes, waiting_episodes=waiting_episodes, config=config,
                     workers=workers)
-    print(f"[2/3] training {cfg.name} ({cfg.train.epochs} epochs)")
+    print(f"[2/4] training {cfg.name} ({cfg.train.epochs} epochs)")
     run = out / "model"
     if not (run / "best" / "model.safetensors").exists():
-        fit(cfg, str(data), None, run, accelerator="cpu", progress=True)
+        fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True)
     checkpoint = run / "best"
-    print("[3/3] driving sim-short: model, expert, blind baseline")
+    if finetune_epochs > 0:
+        print(f"[3/4] the model drives, the expert takes over where needed; fine-tuning on both "
+              f"({finetune_epochs} epochs)")
+        collect_command(out=data / "interventions", episodes=intervention_episodes,
+                        waiting_episodes=intervention_waiting, workers=workers, checkpoint=checkpoint)
+        tuned = out / "model_tuned"
+        if not (tuned / "best" / "model.safetensors").exists():
+            fit(finetune_config(cfg, finetune_epochs), str(data), None, tuned, accelerator="cpu",
+                progress=True, init=checkpoint)
+        checkpoint = tuned / "best"
+    print("[4/4] driving sim-short: model, expert, blind baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
         summaries[driver] = evaluate("blind" if driver == "baseline" else driver, "sim-short",
@@ -45,6 +63,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
                for name, s in summaries.items()}
     summary["model"]["ds_fraction_of_expert"] = round(
         summaries["model"]["driving_score"] / max(summaries["expert"]["driving_score"], 1e-6), 3)
+    summary["model"]["checkpoint"] = str(checkpoint)
     summary["wall_s"] = round(time.time() - t0, 1)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out, summaries, "sim-short", gif_driver=("model", str(checkpoint)))
@@ -52,3 +71,11 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     print(f"model DS = {summary['model']['ds_fraction_of_expert']:.0%} of the expert's; "
           f"{out / 'summary.json'} and {out / 'report.md'} written in {summary['wall_s']:.0f} s")
     return 0
+
+
+def finetune_config(cfg: Config, epochs: int) -> Config:
+    """The recipe for the intervention round: ``epochs`` epochs from the trained weights, the
+    first at half the recipe's learning rate, the rest at its second-phase rate."""
+    t = cfg.train
+    return replace(cfg, train=replace(t, epochs=epochs, lr=t.lr / 2, second_phase_epoch=1,
+                                      halve_every=max(epochs, 1)))

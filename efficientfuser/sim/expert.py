@@ -56,11 +56,13 @@ class Expert:
         self.p = params or ExpertParams()
         self.hint: Optional[int] = None
         self.waiting = False        # True when the last step yielded to a predicted conflict
+        self.conflict = None        # the vehicle of the first predicted conflict, if any
         self._shift = max(0, int(round(self.p.time_buffer / self.p.pred_dt)))
 
     def reset(self) -> None:
         self.hint = None
         self.waiting = False
+        self.conflict = None
 
     def set_route(self, route_points) -> None:
         """The global plan is not needed: the expert follows the planned lanes themselves."""
@@ -226,6 +228,7 @@ class Expert:
             idm = 3.0 * (1 - (v / max(v_target, 0.5)) ** 4 - (s_star / max(lead_gap, 0.1)) ** 2)
             accel = min(accel, idm)
         self.waiting = False
+        self.conflict = None if first_conflict is None else first_conflict[1]
         if first_conflict is not None:
             k, other, po, ho = first_conflict
             s_c = float(s_go[k])

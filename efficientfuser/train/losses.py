@@ -70,16 +70,15 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
         "speed": (out["pred_speed"] - batch["speed_target"]).abs().mean(),
     }
     has_feature = batch["has_feature"]
-    if has_feature.sum() > 0:
-        losses["feature"] = _masked_mean(((out["feature"] - batch["feature"]) ** 2).mean(-1), has_feature)
-        f_mask = batch["future_has_feature"][:, :steps]
-        losses["future_feature"] = _masked_mean(
-            ((out["future_feature"] - batch["future_feature"][:, :steps]) ** 2).mean(-1), f_mask)
-    else:
-        if not _warned_no_feature:
-            log.info("the data has no expert features: the feature losses are skipped")
-            _warned_no_feature = True
-        losses["feature"] = losses["future_feature"] = wp_per.new_zeros(())
+    if has_feature.sum() == 0 and not _warned_no_feature:
+        log.info("the data has no expert features: the feature losses are zero")
+        _warned_no_feature = True
+    # masked, not skipped: without features the terms are 0 but the feature heads stay in the
+    # graph (DDP wants every parameter to take part in the loss)
+    losses["feature"] = _masked_mean(((out["feature"] - batch["feature"]) ** 2).mean(-1), has_feature)
+    f_mask = batch["future_has_feature"][:, :steps]
+    losses["future_feature"] = _masked_mean(
+        ((out["future_feature"] - batch["future_feature"][:, :steps]) ** 2).mean(-1), f_mask)
     est = ((out["pred_loss_waypoint"][:, 0] - wp_per.detach()).abs()
            + (out["pred_loss_control"][:, 0] - ctrl_per.detach()).abs())
     losses["loss_estimator"] = est.mean()

@@ -63,8 +63,9 @@ def batch_plan(cfg: Config, world: int) -> tuple[int, int]:
 
 def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] = None,
         devices: int = 1, num_nodes: int = 1, accelerator: str = "auto", resume: Optional[Path] = None,
-        progress: bool = True, load_pretrained: bool = True) -> Path:
-    """Train ``cfg`` on ``data``; returns the output folder."""
+        progress: bool = True, load_pretrained: bool = True, init: Optional[Path] = None) -> Path:
+    """Train ``cfg`` on ``data``; returns the output folder. ``init``: start from the weights
+    of this checkpoint (loaded strictly; a fresh optimizer and schedule, unlike ``resume``)."""
     out = Path(out or Path("runs") / cfg.name)
     L.seed_everything(cfg.train.seed, workers=True, verbose=False)
     if accelerator == "cpu" or not torch.cuda.is_available():
@@ -75,7 +76,13 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
     world = devices * num_nodes
     per_device, accumulate = batch_plan(cfg, world)
     cfg.save(out / "config.yaml")
-    module = EfficientFuserModule(cfg, load_pretrained=load_pretrained)
+    module = EfficientFuserModule(cfg, load_pretrained=load_pretrained and init is None)
+    if init is not None:
+        from efficientfuser.checkpoint import CheckpointError, resolve_checkpoint
+        from efficientfuser.weights import load_strict, read_state_dict
+
+        weights, _ = resolve_checkpoint(init)
+        load_strict(module.model, read_state_dict(weights, CheckpointError), weights, CheckpointError)
     datamodule = DrivingDataModule(cfg, data, val, per_device)
     trainer = L.Trainer(
         default_root_dir=str(out),
@@ -106,17 +113,22 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
 
 def train_command(*, data: str, config: str = "paper", val: Optional[str] = None, out: Optional[Path] = None,
                   devices: int = 1, num_nodes: int = 1, accelerator: str = "auto",
-                  resume: Optional[Path] = None, set: Optional[list[str]] = None) -> int:
+                  resume: Optional[Path] = None, init: Optional[Path] = None,
+                  set: Optional[list[str]] = None) -> int:
     """Train on TCP-format data (a packed_data.npy or a folder of route folders).
 
     --set dotted.key=value overrides the recipe, e.g. --set train.micro_batch_size=32
     (gradient accumulation up to train.batch_size) or --set train.precision=bf16-mixed.
+    --init CKPT starts from a trained checkpoint's weights (fine-tuning; --resume continues a
+    run with its optimizer state).
     """
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = load_config(config, set or [])
     if resume is not None and not Path(resume).exists():
         raise FileNotFoundError(f"--resume {resume}: no such checkpoint")
     torch.set_float32_matmul_precision("high")
-    folder = fit(cfg, data, val, out, devices, num_nodes, accelerator, resume)
+    if init is not None and resume is not None:
+        raise ConfigError("--init and --resume: give one (--resume already restores the weights)")
+    folder = fit(cfg, data, val, out, devices, num_nodes, accelerator, resume, init=init)
     print(f"trained weights: {folder / 'best'} and {folder / 'last'}")
     return 0
