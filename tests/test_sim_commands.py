@@ -142,3 +142,9 @@ def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
     assert tuned.train.epochs == 2 and tuned.model == cfg.model and tuned.control == cfg.control
     assert [learning_rate(e, tuned.train) for e in (0, 1)] == [cfg.train.lr / 2, cfg.train.lr_second_phase]
     assert learning_rate(0, finetune_config(cfg, 1).train) == cfg.train.lr / 2
+
+
+def test_tracker_driver_follows_the_experts_plan_with_the_recipes_tracker(tmp_path):
+    # the sim recipe's tracker on perfect waypoints drives the first routes without a fault
+    summary = evaluate("tracker", "sim-short", tmp_path / "r.json", limit=2, progress=False, config="sim_demo")
+    assert summary["routes"] == 2 and summary["driving_score"] == pytest.approx(100.0)

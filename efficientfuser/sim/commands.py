@@ -19,7 +19,7 @@ from efficientfuser.config import Config, ConfigError, load_config
 from efficientfuser.sim.config import SimConfig
 from efficientfuser.sim.suites import Route, get_suite, training_routes
 
-DRIVERS = ("model", "expert", "blind")
+DRIVERS = ("model", "expert", "blind", "tracker")
 INTERVENTION_SEED0 = 60_000    # training-route seeds of the interventions (expert data: 50k, 90k)
 
 
@@ -66,6 +66,7 @@ class _Job:
     checkpoint: Optional[str]
     sim: dict
     backend: Optional[str]
+    config: Optional[str] = None      # the recipe whose control settings the "tracker" driver uses
 
 
 _worker_state: dict = {}
@@ -80,6 +81,11 @@ def _make_driver(job: _Job):
         return SimAgent.from_checkpoint(job.checkpoint, backend=job.backend)
     if job.driver == "expert":
         return Expert(SimConfig.from_dict(job.sim))
+    if job.driver == "tracker":
+        from efficientfuser.sim.expert import PlanTracker
+
+        cfg = load_config(job.config)
+        return PlanTracker(SimConfig.from_dict(job.sim), cfg.control, cfg.model.num_waypoints)
     return BlindDriver()
 
 
@@ -129,7 +135,7 @@ def evaluate_routes(job: _Job, routes: list[Route], workers: int = 1, progress: 
 
 def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = None, workers: int = 1,
              repetitions: int = 1, backend: Optional[str] = None, sim: Optional[SimConfig] = None,
-             progress: bool = True, limit: int = 0) -> dict:
+             progress: bool = True, limit: int = 0, config: str = "sim_demo") -> dict:
     """Drive ``suite`` (its first ``limit`` routes when > 0) with ``driver``; writes ``out``
     (leaderboard results) and returns the summary of :func:`efficientfuser.eval.scoring.summarize`."""
     from efficientfuser.eval.records import write_results
@@ -141,11 +147,13 @@ def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = No
         if checkpoint is None:
             raise ConfigError("--checkpoint: needed to evaluate the model")
         sim = checkpoint_sim_config(checkpoint)
+    if driver == "tracker":
+        sim = sim_config_of(load_config(config))
     sim = sim or SimConfig()
     if limit < 0:
         raise ConfigError(f"--limit: must be >= 0 (0 = the whole suite), got {limit}")
     routes = repeated(get_suite(suite)[:limit or None], repetitions)
-    job = _Job(driver, str(checkpoint) if checkpoint else None, sim.to_dict(), backend)
+    job = _Job(driver, str(checkpoint) if checkpoint else None, sim.to_dict(), backend, config)
     t0 = time.time()
     records = evaluate_routes(job, routes, workers, progress)
     write_results(out, records, total_routes=len(routes))
@@ -157,15 +165,18 @@ def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = No
 def evaluate_command(suite: str = "sim-short", out: Path = Path("outputs/eval/results.json"),
                      checkpoint: Optional[Path] = None, driver: str = "model", workers: int = 1,
                      repetitions: int = 1, backend: Optional[str] = None, report: bool = True,
-                     json: bool = False, limit: int = 0) -> int:
+                     json: bool = False, limit: int = 0, config: str = "sim_demo") -> int:
     """Drive a route suite (sim-short, sim-long) closed loop and score it like the leaderboard.
 
-    --driver model (needs --checkpoint), expert or blind (constant throttle, zero steer).
+    --driver model (needs --checkpoint), expert, blind (constant throttle, zero steer) or
+    tracker (the expert's plan as waypoints through the waypoint tracker of --config's
+    control settings: how well the tracker alone drives).
     Writes the results file (leaderboard format) and, with --report, a Markdown report beside
     it with the score table, the infraction chart and a GIF of one route. --limit N drives only
     the suite's first N routes (a quick check; the score is not the suite's).
     """
-    summary = evaluate(driver, suite, out, checkpoint, workers, repetitions, backend, limit=limit)
+    summary = evaluate(driver, suite, out, checkpoint, workers, repetitions, backend, limit=limit,
+                       config=config)
     if report:
         from efficientfuser.sim.report import write_report
 

@@ -278,6 +278,48 @@ class BlindDriver:
         return self.throttle, 0.0, 0.0
 
 
+class PlanTracker:
+    """The expert's plan driven through the policy's waypoint tracker: the expert's acceleration
+    of this step, laid along the planned lanes as ``num_waypoints`` waypoints ``waypoint_dt``
+    apart (what a perfect network would predict), steered and throttled by
+    :class:`~efficientfuser.control.pid.WaypointTracker` with ``control``. It measures the
+    tracker alone (docs/sim_demo.md: TCP's gains scored DS 66, the sim recipe's 100)."""
+
+    def __init__(self, cfg: SimConfig, control, num_waypoints: int = 4) -> None:
+        from efficientfuser.control.pid import WaypointTracker
+
+        self.cfg, self.control, self.n = cfg, control, int(num_waypoints)
+        self.expert = Expert(cfg)
+        self.tracker = WaypointTracker(control)
+
+    def reset(self) -> None:
+        self.expert.reset()
+        self.tracker.reset()
+
+    def set_route(self, route_points) -> None:
+        pass
+
+    def step(self, obs):
+        from efficientfuser.data.features import global_to_ego
+        from efficientfuser.sim.routes import world_to_ne
+
+        throttle, _, brake = self.expert.step(obs)
+        pv = obs.privileged
+        s = pv.path.project(pv.ego.position, self.expert.hint).s
+        accel = throttle * self.cfg.max_accel - brake * self.cfg.max_brake
+        v, dt, along = float(obs.speed), self.control.waypoint_dt, []
+        for _ in range(self.n):
+            v_next = max(0.0, v + accel * dt)
+            s += 0.5 * (v + v_next) * dt
+            v = v_next
+            along.append(pv.path.point_at(s))
+        ego = np.asarray(obs.position, dtype=float)
+        waypoints = global_to_ego(world_to_ne(np.array(along)), ego, obs.compass)
+        target = global_to_ego(np.asarray(obs.target_point, dtype=float), ego, obs.compass)
+        throttle, steer, brake, _ = self.tracker.step(waypoints, obs.speed, target)
+        return throttle, steer, brake
+
+
 class ScriptedDriver:
     """Replays a fixed list of controls (then holds the last one); for tests and probes."""
 
