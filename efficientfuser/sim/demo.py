@@ -4,7 +4,8 @@ beside the expert and the blind baseline, and print and save the scores.
 
 Everything lands under ``--out`` (default ``outputs/demo``): ``data/expert`` and
 ``data/interventions`` (TCP layout), ``model/`` (first training run) and ``model_tuned/``
-(the fine-tuned run; ``model_tuned/best`` is the checkpoint driven), ``<policy>/results.json``
+(the fine-tuned run; its ``best/`` is the checkpoint driven; round r > 1 of interventions
+adds ``data/interventions_r`` and ``model_tuned_r``), ``<policy>/results.json``
 (leaderboard format), ``report.md`` and ``summary.json``.
 """
 from __future__ import annotations
@@ -20,12 +21,14 @@ from efficientfuser.config import Config, load_config
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", episodes: int = 32,
                  waiting_episodes: int = 16, workers: int = 2, repetitions: int = 1,
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
-                 finetune_epochs: int = 1) -> int:
+                 finetune_epochs: int = 1, intervention_rounds: int = 1) -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
 
     After the first training the model drives other training routes while the expert watches;
     the stretches where the expert had to take over (interventions, HG-DAgger) join the data and
-    the model is fine-tuned on both for --finetune-epochs (0: no intervention round)."""
+    the model is fine-tuned on all of it for --finetune-epochs (0: no intervention round).
+    --intervention-rounds 2 repeats that with the fine-tuned model (DS 62.8 -> 70.6 on
+    sim-short, ~5 min more: docs/sim_demo.md)."""
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
     from efficientfuser.train.run import fit
@@ -42,12 +45,13 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     if not (run / "best" / "model.safetensors").exists():
         fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True)
     checkpoint = run / "best"
-    if finetune_epochs > 0:
-        print(f"[3/4] the model drives, the expert takes over where needed; fine-tuning on both "
-              f"({finetune_epochs} epochs)")
-        collect_command(out=data / "interventions", episodes=intervention_episodes,
+    for r in range(1, intervention_rounds + 1 if finetune_epochs > 0 else 1):
+        suffix = "" if r == 1 else f"_{r}"
+        print(f"[3/4] intervention round {r}/{intervention_rounds}: the model drives, the expert takes "
+              f"over where needed; fine-tuning on all the data ({finetune_epochs} epochs)")
+        collect_command(out=data / f"interventions{suffix}", episodes=intervention_episodes,
                         waiting_episodes=intervention_waiting, workers=workers, checkpoint=checkpoint)
-        tuned = out / "model_tuned"
+        tuned = out / f"model_tuned{suffix}"
         if not (tuned / "best" / "model.safetensors").exists():
             fit(finetune_config(cfg, finetune_epochs), str(data), None, tuned, accelerator="cpu",
                 progress=True, init=checkpoint)
