@@ -44,10 +44,17 @@ def resolve_checkpoint(path: str | Path) -> tuple[Path, Path]:
     return weights, config
 
 
+def load_weights(model: EfficientFuser, path: str | Path) -> Path:
+    """Load a checkpoint's weights into ``model`` strictly (every missing, unexpected or
+    mismatched key named); returns the weights file."""
+    weights, _ = resolve_checkpoint(path)
+    load_strict(model, read_state_dict(weights, CheckpointError), weights, CheckpointError)
+    return weights
+
+
 def load_checkpoint(path: str | Path) -> tuple[EfficientFuser, Config]:
     """The network and the configuration it was trained with, in eval mode."""
-    weights, config_file = resolve_checkpoint(path)
-    cfg = load_config(config_file)
+    cfg = load_config(resolve_checkpoint(path)[1])
     model = build_model(cfg.model, load_pretrained=False)
-    load_strict(model, read_state_dict(weights, CheckpointError), weights, CheckpointError)
+    load_weights(model, path)
     return model.eval(), cfg

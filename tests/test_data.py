@@ -163,6 +163,10 @@ def test_packed_index_gives_the_same_samples_as_the_folders(tmp_path, relative_t
         f, p = from_folders[i], from_packed[i]
         for key in SAMPLE_KEYS:
             np.testing.assert_allclose(p[key].numpy(), f[key].numpy(), atol=1e-5, err_msg=key)
+        for source in (from_packed.source, from_folders.source):    # what stationary_subsample reads
+            speed, action = source.state(i)
+            assert speed == pytest.approx(from_folders.raw(i).ego.speed)
+            np.testing.assert_allclose(action, from_folders.raw(i).supervision.action, atol=1e-6)
     np.testing.assert_allclose(from_packed[2]["waypoints"].numpy(), [[2, 1], [4, 2], [6, 3], [8, 4]], atol=1e-5)
 
 

@@ -158,8 +158,11 @@ class PackedSource:
 
     def state(self, i: int) -> tuple[float, np.ndarray]:
         """(speed, expert action) of sample ``i``, read without its images and futures."""
-        raw = self.raw(i)
-        return raw.ego.speed, raw.supervision.action
+        return self._ego(i).speed, self._supervision(i, None).action
+
+    def _ego(self, i: int) -> Measurement:
+        meas = {k: self.data[packed][i] for k, packed in _PACKED_MEAS_NAMES.items()}
+        return parse_measurement(meas, f"{self.path} sample {i}", _PACKED_MEAS_NAMES)
 
     def _image(self, i: int) -> Path:
         try:
@@ -189,8 +192,7 @@ class PackedSource:
 
     def raw(self, i: int) -> RawSample:
         where = f"{self.path} sample {i}"
-        meas = {k: self.data[packed][i] for k, packed in _PACKED_MEAS_NAMES.items()}
-        ego = parse_measurement(meas, where, _PACKED_MEAS_NAMES)
+        ego = self._ego(i)
         n_wp, n_fut = self.cfg.model.num_waypoints, self.cfg.model.future_steps
         fx = self._future("future_x", i, n_wp)
         fy = self._future("future_y", i, n_wp)

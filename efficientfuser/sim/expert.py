@@ -25,8 +25,10 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
+from efficientfuser.control.pid import WaypointTracker
+from efficientfuser.data.features import global_to_ego
 from efficientfuser.sim.config import SimConfig
-from efficientfuser.sim.routes import wrap
+from efficientfuser.sim.routes import world_to_ne, wrap
 from efficientfuser.sim.world import COLLISIONS_VEHICLE, Observation, SimWorld
 
 
@@ -56,13 +58,11 @@ class Expert:
         self.p = params or ExpertParams()
         self.hint: Optional[int] = None
         self.waiting = False        # True when the last step yielded to a predicted conflict
-        self.conflict = None        # the vehicle of the first predicted conflict, if any
         self._shift = max(0, int(round(self.p.time_buffer / self.p.pred_dt)))
 
     def reset(self) -> None:
         self.hint = None
         self.waiting = False
-        self.conflict = None
 
     def set_route(self, route_points) -> None:
         """The global plan is not needed: the expert follows the planned lanes themselves."""
@@ -228,7 +228,6 @@ class Expert:
             idm = 3.0 * (1 - (v / max(v_target, 0.5)) ** 4 - (s_star / max(lead_gap, 0.1)) ** 2)
             accel = min(accel, idm)
         self.waiting = False
-        self.conflict = None if first_conflict is None else first_conflict[1]
         if first_conflict is not None:
             k, other, po, ho = first_conflict
             s_c = float(s_go[k])
@@ -286,8 +285,6 @@ class PlanTracker:
     tracker alone (docs/sim_demo.md: TCP's gains scored DS 66, the sim recipe's 100)."""
 
     def __init__(self, cfg: SimConfig, control, num_waypoints: int = 4) -> None:
-        from efficientfuser.control.pid import WaypointTracker
-
         self.cfg, self.control, self.n = cfg, control, int(num_waypoints)
         self.expert = Expert(cfg)
         self.tracker = WaypointTracker(control)
@@ -300,9 +297,6 @@ class PlanTracker:
         pass
 
     def step(self, obs):
-        from efficientfuser.data.features import global_to_ego
-        from efficientfuser.sim.routes import world_to_ne
-
         throttle, _, brake = self.expert.step(obs)
         pv = obs.privileged
         s = pv.path.project(pv.ego.position, self.expert.hint).s

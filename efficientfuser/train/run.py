@@ -18,7 +18,7 @@ from typing import Optional
 import lightning as L
 import torch
 
-from efficientfuser.checkpoint import save_checkpoint
+from efficientfuser.checkpoint import load_weights, save_checkpoint
 from efficientfuser.config import Config, ConfigError, load_config
 from efficientfuser.train.module import DrivingDataModule, EfficientFuserModule
 
@@ -78,11 +78,7 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
     cfg.save(out / "config.yaml")
     module = EfficientFuserModule(cfg, load_pretrained=load_pretrained and init is None)
     if init is not None:
-        from efficientfuser.checkpoint import CheckpointError, resolve_checkpoint
-        from efficientfuser.weights import load_strict, read_state_dict
-
-        weights, _ = resolve_checkpoint(init)
-        load_strict(module.model, read_state_dict(weights, CheckpointError), weights, CheckpointError)
+        load_weights(module.model, init)
     datamodule = DrivingDataModule(cfg, data, val, per_device)
     trainer = L.Trainer(
         default_root_dir=str(out),
