@@ -162,3 +162,25 @@ def test_checkpoint_without_config_and_pickles_are_refused(tmp_path):
     torch.save({"state_dict": {"x": Evil()}}, tmp_path / "b" / "evil.ckpt")
     with pytest.raises(CheckpointError, match="weights_only"):
         load_checkpoint(tmp_path / "b" / "evil.ckpt")
+
+
+@pytest.mark.parametrize("name,size", [("efficientvit_m1", (256, 256)), ("efficientvit_m0", (256, 768)),
+                                       ("efficientvit_m0", (128, 128))])
+def test_window_attention_equals_timm(name, size):
+    import timm
+    from timm.models.efficientvit_msra import LocalWindowAttention
+
+    from efficientfuser.model.backbone import WindowAttention
+
+    torch.manual_seed(0)
+    ref = timm.create_model(name, pretrained=False, num_classes=0, img_size=size).eval()
+    for p in ref.parameters():
+        torch.nn.init.normal_(p, std=0.1)          # non-trivial everywhere (timm zero-inits some)
+    backbone = EfficientVitBackbone(name, size).eval()
+    assert not any(isinstance(m, LocalWindowAttention) for m in backbone.modules())
+    assert sum(isinstance(m, WindowAttention) for m in backbone.modules()) == sum(ref.stages[i].blocks.__len__()
+                                                                                 for i in range(3))
+    backbone.load_state_dict({k: v for k, v in ref.state_dict().items() if not k.startswith("head.")})
+    x = torch.rand(2, 3, *size)
+    with torch.no_grad():
+        assert torch.equal(backbone(x)[-1], ref.forward_features(x))

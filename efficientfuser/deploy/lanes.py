@@ -111,8 +111,8 @@ class LaneRuntime:
                                         providers=["CPUExecutionProvider"])
 
         self.lanes = {v: [session(f"{v}_{i}.onnx") for i in range(STAGES)] for v in VIEWS}
-        self.head = ort.InferenceSession(str(self.folder / "head.onnx"), session_options(),   # both cores
-                                         providers=["CPUExecutionProvider"])
+        self.head = ort.InferenceSession(str(self.folder / "head.onnx"), session_options(spin=True),
+                                         providers=["CPUExecutionProvider"])   # both cores
         self.pool = ThreadPoolExecutor(max_workers=1)   # the focus lane; main runs in the caller
 
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -13,7 +13,11 @@ from efficientfuser.deploy.export import CONFIG_METADATA_KEY
 from efficientfuser.model import INPUT_NAMES, OUTPUT_NAMES
 
 
-def session_options(threads: Optional[int] = None):
+def session_options(threads: Optional[int] = None, spin: bool = False):
+    """``spin``: pool threads spin between the operators of a run (a wake-up costs more than a
+    small matrix product) and stop the moment the run returns. Without it they sleep: idle
+    threads spinning after a run steal the cores from whatever runs next (another lane, the
+    simulator, a second model)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -21,9 +25,9 @@ def session_options(threads: Optional[int] = None):
     so.intra_op_num_threads = threads or os.cpu_count() or 1
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    # Idle pool threads spinning after a run steal the cores from whatever runs next (another
-    # lane, the simulator, a second model): let them sleep.
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+    if spin:
+        so.add_session_config_entry("session.force_spinning_stop", "1")
     return so
 
 

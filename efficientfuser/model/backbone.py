@@ -5,6 +5,10 @@ timm's ``EfficientVitMsra`` pads its local attention windows, so a rectangular i
 (the 768x256 wider view) runs through the same parameters as a square one: the window size
 is set by the shorter side, which stays 256, and every attention-bias table keeps the shape
 it has at ImageNet's 224, so the ImageNet weights load strictly at 256x256 and at 256x768.
+
+Each block's window attention runs through :class:`WindowAttention`: timm's parameters and
+arithmetic, with the windows reassembled by two transposes that onnxruntime runs ~4x faster
+than the single six-dimensional one timm's reverse becomes after graph optimisation.
 """
 from __future__ import annotations
 
@@ -12,6 +16,8 @@ from pathlib import Path
 
 import timm
 import torch
+import torch.nn.functional as F
+from timm.models.efficientvit_msra import LocalWindowAttention
 from torch import nn
 
 from efficientfuser.weights import WeightsError, load_strict, read_state_dict
@@ -24,12 +30,46 @@ class PretrainedWeightsError(WeightsError):
     pass
 
 
+class WindowAttention(nn.Module):
+    """timm's ``LocalWindowAttention`` (same ``attn`` module, so the same state-dict keys):
+    pad the map to whole windows, attend within each window, crop. Outputs equal timm's."""
+
+    def __init__(self, local: LocalWindowAttention):
+        super().__init__()
+        self.attn = local.attn                          # CascadedGroupAttention on one window
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        ws = self.attn.resolution
+        if h == ws and w == ws:
+            return self.attn(x)
+        pad_b, pad_r = (-h) % ws, (-w) % ws
+        nh, nw = (h + pad_b) // ws, (w + pad_r) // ws
+        # partition through channels-last, as timm does (already a fast transpose there)
+        x = F.pad(x.permute(0, 2, 3, 1), (0, 0, 0, pad_r, 0, pad_b))           # (B, pH, pW, C)
+        x = x.view(b, nh, ws, nw, ws, c).transpose(2, 3)                       # (B, nh, nw, ws, ws, C)
+        x = x.reshape(b * nh * nw, ws, ws, c).permute(0, 3, 1, 2)              # (B·nh·nw, C, ws, ws)
+        x = self.attn(x)
+        # reverse: first lay each window row side by side, then stack the rows
+        x = x.view(b, nh, nw, c, ws, ws).permute(0, 1, 3, 4, 2, 5)            # (B, nh, C, ws, nw, ws)
+        x = x.reshape(b, nh, c, ws, nw * ws).transpose(1, 2)                  # (B, C, nh, ws, pW)
+        return x.reshape(b, c, nh * ws, nw * ws)[:, :, :h, :w].contiguous()  # (B, C, H, W)
+
+
+def _use_window_attention(net: nn.Module) -> None:
+    for block in net.modules():
+        mixer = getattr(block, "mixer", None)
+        if mixer is not None and isinstance(mixer.m, LocalWindowAttention):
+            mixer.m = WindowAttention(mixer.m)
+
+
 class EfficientVitBackbone(nn.Module):
     """Patch embedding + the three EfficientViT stages; no pooling, no classifier."""
 
     def __init__(self, name: str, img_size: tuple[int, int]):
         super().__init__()
         net = timm.create_model(name, pretrained=False, num_classes=0, img_size=tuple(img_size))
+        _use_window_attention(net)
         self.name = name
         self.patch_embed = net.patch_embed                  # (B,3,H,W) -> (B,C0,H/16,W/16)
         self.stages = net.stages                            # three stages, strides 1, 2, 2
