@@ -27,7 +27,7 @@ control:
   turn_window: 10
   target_fallback: false
 train:
-  epochs: 3              # then `efficientfuser demo` fine-tunes on the expert's takeovers
+  epochs: 2              # then `efficientfuser demo` runs two rounds of takeovers + fine-tuning
   lr: 5.0e-4
   lr_second_phase: 1.0e-4
   second_phase_epoch: 2

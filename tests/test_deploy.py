@@ -41,19 +41,32 @@ def tiny_export(tmp_path_factory):
     return model, cfg, folder
 
 
+def _assert_matches_eager(runtime, model, cfg, seed: int) -> None:
+    """``runtime``'s outputs (an ONNX form of ``model``) on seeded inputs, within 1e-4 of eager."""
+    x = example_inputs(cfg.model, batch=1, seed=seed)
+    with torch.no_grad():
+        ref = model(**x)
+    got = runtime({k: x[k].numpy() for k in INPUT_NAMES})
+    for name in OUTPUT_NAMES:
+        np.testing.assert_allclose(got[name], ref[name].numpy(), atol=1e-4, rtol=0, err_msg=name)
+
+
 def test_onnxruntime_matches_eager_pytorch(tiny_export):
     model, cfg, folder = tiny_export
     onnx_model = OnnxModel(folder / "model.onnx")
     assert onnx_model.config == cfg                     # the config travels in the graph
     for seed in range(3):
-        x = example_inputs(cfg.model, batch=1, seed=seed)
-        with torch.no_grad():
-            ref = model(**x)
-        got = onnx_model({k: x[k].numpy() for k in INPUT_NAMES})
-        for name in OUTPUT_NAMES:
-            np.testing.assert_allclose(got[name], ref[name].numpy(), atol=1e-4, rtol=0, err_msg=name)
+        _assert_matches_eager(onnx_model, model, cfg, seed)
     with pytest.raises(ValueError, match="batch 1"):
         onnx_model({k: np.repeat(v.numpy(), 2, axis=0) for k, v in example_inputs(cfg.model).items()})
+
+
+def test_torchscript_exporter_matches_eager_pytorch(tiny_export, tmp_path):
+    model, cfg, _ = tiny_export
+    onnx_model = OnnxModel(export_onnx(model, cfg, tmp_path / "ts.onnx", dynamo=False), threads=1)
+    assert not any(m.training for m in model.modules())   # the exporter leaves the network as it was
+    assert onnx_model.config == cfg
+    _assert_matches_eager(onnx_model, model, cfg, seed=5)
 
 
 def test_policy_drives_the_same_on_torch_and_onnx(tiny_export):
@@ -83,12 +96,7 @@ def test_two_lane_runtime_matches_eager_and_drives(tiny_export, tmp_path):
     model, cfg, folder = tiny_export
     lanes = LaneRuntime(export_lanes(model, cfg, folder / "lanes"))
     assert lanes.config == cfg
-    x = example_inputs(cfg.model, batch=1, seed=7)
-    with torch.no_grad():
-        ref = model(**x)
-    got = lanes({k: x[k].numpy() for k in INPUT_NAMES})
-    for name in OUTPUT_NAMES:
-        np.testing.assert_allclose(got[name], ref[name].numpy(), atol=1e-4, rtol=0, err_msg=name)
+    _assert_matches_eager(lanes, model, cfg, seed=7)
     from efficientfuser.config import load_config as load
 
     load(folder / "config.yaml", ["control.onnx_path=lanes"]).save(folder / "config.yaml")  # a lanes folder too

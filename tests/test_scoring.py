@@ -91,6 +91,7 @@ def test_summary_of_hand_made_file(hand_file):
     assert pen["outside_route_lanes"] == pytest.approx(0.05)  # (0 + 0.1) / 2
     assert pen["collisions_layout"] == 0 and pen["stop_infraction"] == 0
     assert s["std_dev"]["score_composed"] == pytest.approx(math.sqrt(288.0))  # (12^2 + 12^2) / 1
+    assert s["driving_score_stderr"] == pytest.approx(math.sqrt(288.0) / math.sqrt(2))
     assert s["statuses"] == {"Completed": 1, "Failed - Agent deviated from the route": 1}
 
 

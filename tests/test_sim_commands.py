@@ -109,6 +109,36 @@ def test_model_checkpoint_evaluates_scores_and_reports(tmp_path):
     assert len(frames) >= 2 and frames[0].shape[1] > frames[0].shape[0]   # main | focus side by side
 
 
+def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
+    import os
+
+    from efficientfuser.checkpoint import save_checkpoint
+    from efficientfuser.cli import CommandError
+    from efficientfuser.model import build_model
+    from efficientfuser.sim.demo import _prepare, demo_command
+
+    cfg = load_config("sim_demo", ["model.decoder_depth=1", "extra.sim.timeout_base_s=3",
+                                   "extra.sim.timeout_per_m_s=0.02"])
+    folder = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
+    _prepare(folder, "onnx")
+    graph = folder / "model.onnx"
+    stamp = graph.stat().st_mtime_ns
+    _prepare(folder, "onnx")                                   # up to date: not written again
+    assert graph.stat().st_mtime_ns == stamp
+    weights = folder / "model.safetensors"
+    os.utime(weights, ns=(stamp + 10**9, stamp + 10**9))       # newer weights: exported again
+    _prepare(folder, "onnx")
+    assert graph.stat().st_mtime_ns > stamp
+    with pytest.raises(CommandError, match="--backend"):
+        demo_command(out=tmp_path / "demo", backend="tensorrt")     # refused before any work
+    assert not (tmp_path / "demo").exists()
+
+    runs = {b: evaluate("model", "sim-short", tmp_path / b / "r.json", checkpoint=folder, workers=1,
+                        progress=False, limit=1, backend=b) for b in ("torch", "onnx")}
+    for key in ("driving_score", "route_completion", "infraction_penalty"):
+        assert runs["onnx"][key] == pytest.approx(runs["torch"][key], abs=1e-3), key
+
+
 def test_sim_config_of_refuses_mismatched_camera():
     cfg = load_config("sim_demo", ["extra.sim.main_size=[96,96]"])
     with pytest.raises(ConfigError) as err:

@@ -18,8 +18,9 @@ class SimAgent:
         self.last_diagnostics: dict = {}
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, backend: Optional[str] = None) -> "SimAgent":
-        return cls(DrivingPolicy.from_checkpoint(path, backend=backend))
+    def from_checkpoint(cls, path: str | Path, backend: Optional[str] = None,
+                        threads: Optional[int] = None) -> "SimAgent":
+        return cls(DrivingPolicy.from_checkpoint(path, backend=backend, threads=threads))
 
     def reset(self) -> None:
         self.policy.reset()

@@ -143,11 +143,13 @@ class DrivingPolicy:
 
     # ------------------------------------------------------------------------------------------
     @classmethod
-    def from_checkpoint(cls, path: str | Path, backend: Optional[str] = None) -> "DrivingPolicy":
+    def from_checkpoint(cls, path: str | Path, backend: Optional[str] = None,
+                        threads: Optional[int] = None) -> "DrivingPolicy":
         """A policy for a checkpoint folder (or its weights file), with the ``config.yaml`` beside
         the weights; ``backend`` ("torch" / "onnx") overrides ``control.backend``. The ONNX file
         is ``control.onnx_path`` (relative to the checkpoint folder; a single graph or a two-lane
-        folder) or ``model.onnx`` there."""
+        folder) or ``model.onnx`` there; ``threads``: onnxruntime's cores for a single graph
+        (default all; the simulator's worker processes take one each)."""
         from efficientfuser.checkpoint import resolve_checkpoint
         from efficientfuser.config import load_config
 
@@ -168,7 +170,7 @@ class DrivingPolicy:
         onnx_path = Path(cfg.control.onnx_path) if cfg.control.onnx_path else Path("model.onnx")
         if not onnx_path.is_absolute():
             onnx_path = weights.parent / onnx_path
-        return cls(open_onnx(onnx_path), cfg)
+        return cls(open_onnx(onnx_path, threads), cfg)
 
     def set_route(self, route: list[tuple[tuple[float, float], int]], gps: bool = False) -> None:
         """Route points in (north, east) metres, or (lat, lon) degrees with ``gps``, each with

@@ -30,8 +30,11 @@ class _TupleOutputs(torch.nn.Module):
         return tuple(out[k] for k in OUTPUT_NAMES)
 
 
-def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int = 1) -> Path:
-    """Write ``out`` for a static batch (batch 1 is the fastest for driving)."""
+def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int = 1,
+                dynamo: bool = True) -> Path:
+    """Write ``out`` for a static batch (batch 1 is the fastest for driving). ``dynamo=False``
+    takes torch's TorchScript exporter: ~7 s instead of ~50 s for the 128 px demo network, the
+    same outputs (tested), for graphs written often (every checkpoint the demo drives)."""
     import onnx
 
     out = Path(out)
@@ -40,9 +43,10 @@ def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int 
     inputs = example_inputs(cfg.model, batch=batch)
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
-        torch.onnx.export(_TupleOutputs(model), tuple(inputs[k] for k in INPUT_NAMES), str(out),
+        # the wrapper in eval mode too: the TorchScript exporter restores the mode it finds
+        torch.onnx.export(_TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), str(out),
                           input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
-                          dynamo=True, optimize=True, verbose=False)
+                          verbose=False, **(dict(dynamo=True, optimize=True) if dynamo else dict(dynamo=False)))
     proto = onnx.load(str(out))
     entry = proto.metadata_props.add()
     entry.key, entry.value = CONFIG_METADATA_KEY, yaml.safe_dump(cfg.to_dict(), sort_keys=False)

@@ -58,11 +58,12 @@ class OnnxModel:
         return dict(zip(OUTPUT_NAMES, self.session.run(list(OUTPUT_NAMES), feeds)))
 
 
-def open_onnx(path: str | Path):
-    """An exported model: a single graph (.onnx file) or a two-lane folder (deploy/lanes.py)."""
+def open_onnx(path: str | Path, threads: Optional[int] = None):
+    """An exported model: a single graph (.onnx file, on ``threads`` cores, default all) or a
+    two-lane folder (deploy/lanes.py, which takes two cores by design)."""
     path = Path(path)
     if path.is_dir():
         from efficientfuser.deploy.lanes import LaneRuntime
 
         return LaneRuntime(path)
-    return OnnxModel(path)
+    return OnnxModel(path, threads)

@@ -134,9 +134,11 @@ def summarize(records: Sequence[dict]) -> dict:
     0-100, 0-100 and 0-1), ``routes``, ``completed``, ``km_driven``, ``infraction_counts``,
     ``infractions_per_km`` (leaderboard definition, see the module docstring),
     ``infractions_per_km_pooled``, ``penalties`` (mean share of score lost per penalised kind),
-    ``std_dev`` (sample std of each score) and ``statuses``.
+    ``std_dev`` (sample std of each score), ``driving_score_stderr`` (the standard error of
+    the mean DS: std / sqrt(routes); None for one route) and ``statuses``.
     """
     records = list(records)
+    std = {k: (None if math.isnan(v) else v) for k, v in score_std_dev(records).items()}
     return {
         "driving_score": _mean([r["scores"]["score_composed"] for r in records]),
         "route_completion": _mean([r["scores"]["score_route"] for r in records]),
@@ -149,7 +151,9 @@ def summarize(records: Sequence[dict]) -> dict:
         "infractions_per_km": infractions_per_km(records),
         "infractions_per_km_pooled": infractions_per_km_pooled(records),
         "penalties": penalties_incurred(records),
-        "std_dev": {k: (None if math.isnan(v) else v) for k, v in score_std_dev(records).items()},
+        "std_dev": std,
+        "driving_score_stderr": (None if std["score_composed"] is None
+                                 else std["score_composed"] / math.sqrt(len(records))),
         "statuses": status_counts(records),
     }
 

@@ -78,7 +78,7 @@ def _make_driver(job: _Job):
     if job.driver == "model":
         from efficientfuser.agents.sim_agent import SimAgent
 
-        return SimAgent.from_checkpoint(job.checkpoint, backend=job.backend)
+        return SimAgent.from_checkpoint(job.checkpoint, backend=job.backend, threads=1)
     if job.driver == "expert":
         return Expert(SimConfig.from_dict(job.sim))
     if job.driver == "tracker":
@@ -210,6 +210,7 @@ class _CollectJob:
     noise_fraction: float
     seed: int
     checkpoint: Optional[str] = None     # set: the model drives, the expert takes over
+    backend: Optional[str] = None        # the model's ("torch" / "onnx"; default: its config's)
 
 
 _collect_job: dict = {}
@@ -223,7 +224,7 @@ def _init_collector(job: _CollectJob) -> None:
     if job.checkpoint is not None:
         from efficientfuser.agents.sim_agent import SimAgent
 
-        _collect_job["agent"] = SimAgent.from_checkpoint(job.checkpoint)
+        _collect_job["agent"] = SimAgent.from_checkpoint(job.checkpoint, backend=job.backend, threads=1)
 
 
 def _collect_route(route: Route) -> dict:
@@ -267,13 +268,13 @@ def collect_routes(routes: list[Route], out: Path, sim: SimConfig, noise_fractio
 
 
 def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, workers: int = 2,
-                        progress: bool = True):
+                        progress: bool = True, backend: Optional[str] = None):
     """The model of ``checkpoint`` drives ``routes`` and the expert's takeovers are written under
     ``out`` (:mod:`efficientfuser.sim.interventions`); the summed InterventionStats. Every
     route is seeded on its own, so the data does not depend on ``workers``."""
     from efficientfuser.sim.interventions import InterventionStats
 
-    job = _CollectJob(str(out), checkpoint_sim_config(checkpoint).to_dict(), 0.0, 0, str(checkpoint))
+    job = _CollectJob(str(out), checkpoint_sim_config(checkpoint).to_dict(), 0.0, 0, str(checkpoint), backend)
     total = InterventionStats()
     Path(out).mkdir(parents=True, exist_ok=True)
     for stats in _map_routes(_intervene_route, routes, _init_collector, job, workers, "interventions",
@@ -284,7 +285,7 @@ def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, worker
 
 def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waiting_episodes: int = 32,
                     config: str = "sim_demo", noise_fraction: float = 0.5, seed: int = 0,
-                    workers: int = 2, checkpoint: Optional[Path] = None) -> int:
+                    workers: int = 2, checkpoint: Optional[Path] = None, backend: Optional[str] = None) -> int:
     """Collect expert demonstrations in TCP layout (training seeds, disjoint from the suites).
 
     --waiting-episodes adds drives in dense traffic with a timed challenger at the junction,
@@ -293,14 +294,15 @@ def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waitin
 
     --checkpoint CKPT collects interventions instead (HG-DAgger): the model drives other
     training routes, and each stretch where the expert had to take over becomes an episode
-    labelled with the expert's actions (the sim settings come from the checkpoint's config)."""
+    labelled with the expert's actions (the sim settings come from the checkpoint's config);
+    --backend onnx drives it with the checkpoint folder's model.onnx."""
     t0 = time.time()
     if checkpoint is not None:
         from efficientfuser.sim.interventions import describe
 
         routes = training_routes(episodes, seed0=INTERVENTION_SEED0) + training_routes(
             waiting_episodes, seed0=INTERVENTION_SEED0 + 40_000, waiting=True)
-        stats = intervention_routes(routes, out, checkpoint, workers)
+        stats = intervention_routes(routes, out, checkpoint, workers, backend=backend)
         print(f"{describe(stats)}; in {out} ({time.time() - t0:.1f} s)")
         return 0
     cfg = load_config(config)

@@ -19,20 +19,31 @@ from efficientfuser.config import Config, load_config
 
 
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", episodes: int = 32,
-                 waiting_episodes: int = 16, workers: int = 2, repetitions: int = 1,
+                 waiting_episodes: int = 16, workers: int = 2, repetitions: int = 2,
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
-                 finetune_epochs: int = 1, intervention_rounds: int = 1) -> int:
+                 finetune_epochs: int = 1, intervention_rounds: int = 2, backend: str = "onnx") -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
+
+    --backend onnx: every checkpoint the demo drives is exported beside its weights
+    (model.onnx) and driven on onnxruntime, ~6 ms a step against ~35 ms in eager PyTorch;
+    --backend torch drives the weights directly. --repetitions: each policy drives sim-short
+    that many times, the traffic reseeded each time; the table gives DS with its standard
+    error (~5 points over one repetition's 32 routes).
 
     After the first training the model drives other training routes while the expert watches;
     the stretches where the expert had to take over (interventions, HG-DAgger) join the data and
-    the model is fine-tuned on all of it for --finetune-epochs (0: no intervention round).
-    --intervention-rounds 2 repeats that with the fine-tuned model (DS 62.8 -> 70.6 on
-    sim-short, ~5 min more: docs/sim_demo.md)."""
+    the model is fine-tuned on all of it for --finetune-epochs (0: no intervention round); then
+    again with the fine-tuned model, --intervention-rounds times in all (docs/sim_demo.md: 3
+    epochs and one round scored DS 62.8 on one repetition of sim-short; 2 epochs and two rounds
+    70.9 +- 3.6 on two repetitions, a third round did not help)."""
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
     from efficientfuser.train.run import fit
 
+    if backend not in ("onnx", "torch"):
+        from efficientfuser.cli import CommandError
+
+        raise CommandError(f"--backend: 'onnx' or 'torch', got {backend!r}")
     t0 = time.time()
     out = Path(out)
     cfg = load_config(config, [f"train.epochs={epochs}"] if epochs else [])
@@ -45,24 +56,27 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     if not (run / "best" / "model.safetensors").exists():
         fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True)
     checkpoint = run / "best"
+    _prepare(checkpoint, backend)
     for r in range(1, intervention_rounds + 1 if finetune_epochs > 0 else 1):
         suffix = "" if r == 1 else f"_{r}"
         print(f"[3/4] intervention round {r}/{intervention_rounds}: the model drives, the expert takes "
               f"over where needed; fine-tuning on all the data ({finetune_epochs} epochs)")
         collect_command(out=data / f"interventions{suffix}", episodes=intervention_episodes,
-                        waiting_episodes=intervention_waiting, workers=workers, checkpoint=checkpoint)
+                        waiting_episodes=intervention_waiting, workers=workers, checkpoint=checkpoint,
+                        backend=backend)
         tuned = out / f"model_tuned{suffix}"
         if not (tuned / "best" / "model.safetensors").exists():
             fit(finetune_config(cfg, finetune_epochs), str(data), None, tuned, accelerator="cpu",
                 progress=True, init=checkpoint)
         checkpoint = tuned / "best"
+        _prepare(checkpoint, backend)
     print("[4/4] driving sim-short: model, expert, blind baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
         summaries[driver] = evaluate("blind" if driver == "baseline" else driver, "sim-short",
                                      out / driver / "results.json", checkpoint, workers, repetitions,
-                                     sim=sim_config_of(cfg))
-    keys = ("driving_score", "route_completion", "infraction_penalty", "routes")
+                                     backend=backend, sim=sim_config_of(cfg))
+    keys = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes")
     summary = {name: {k: s[k] for k in keys} | {"collisions_vehicle": s["infraction_counts"].get("collisions_vehicle", 0)}
                for name, s in summaries.items()}
     summary["model"]["ds_fraction_of_expert"] = round(
@@ -75,6 +89,18 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     print(f"model DS = {summary['model']['ds_fraction_of_expert']:.0%} of the expert's; "
           f"{out / 'summary.json'} and {out / 'report.md'} written in {summary['wall_s']:.0f} s")
     return 0
+
+
+def _prepare(checkpoint: Path, backend: str) -> None:
+    """Make ``checkpoint`` drivable on ``backend``: for onnx, its graph beside the weights
+    (written again when the weights are newer)."""
+    graph, weights = Path(checkpoint) / "model.onnx", Path(checkpoint) / "model.safetensors"
+    if backend == "onnx" and (not graph.exists() or graph.stat().st_mtime < weights.stat().st_mtime):
+        from efficientfuser.checkpoint import load_checkpoint
+        from efficientfuser.deploy.export import export_onnx
+
+        model, cfg = load_checkpoint(checkpoint)
+        export_onnx(model, cfg, graph, dynamo=False)
 
 
 def finetune_config(cfg: Config, epochs: int) -> Config:

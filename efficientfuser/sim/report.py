@@ -8,11 +8,14 @@ import numpy as np
 
 
 def score_table(summaries: dict[str, dict]) -> str:
-    lines = ["| policy | DS | RC | penalty | routes | vehicle collisions / km |",
+    """Markdown table of the summaries; DS with its standard error over the routes driven."""
+    lines = ["| policy | DS ± s.e. | RC | penalty | routes | vehicle collisions / km |",
              "|---|---|---|---|---|---|"]
     for name, s in summaries.items():
         crashes = s.get("infractions_per_km_pooled", {}).get("collisions_vehicle", 0.0)
-        lines.append(f"| {name} | {s['driving_score']:.1f} | {s['route_completion']:.1f} | "
+        se = s.get("driving_score_stderr")
+        ds = f"{s['driving_score']:.1f}" + (f" ± {se:.1f}" if se is not None else "")
+        lines.append(f"| {name} | {ds} | {s['route_completion']:.1f} | "
                      f"{s['infraction_penalty']:.3f} | {s['routes']} | {crashes:.2f} |")
     return "\n".join(lines)
 
