@@ -47,11 +47,11 @@ class WindowAttention(nn.Module):
         nh, nw = (h + pad_b) // ws, (w + pad_r) // ws
         # partition through channels-last, as timm does (already a fast transpose there)
         x = F.pad(x.permute(0, 2, 3, 1), (0, 0, 0, pad_r, 0, pad_b))           # (B, pH, pW, C)
-        x = x.view(b, nh, ws, nw, ws, c).transpose(2, 3)                       # (B, nh, nw, ws, ws, C)
+        x = x.reshape(b, nh, ws, nw, ws, c).transpose(2, 3)                    # (B, nh, nw, ws, ws, C)
         x = x.reshape(b * nh * nw, ws, ws, c).permute(0, 3, 1, 2)              # (B·nh·nw, C, ws, ws)
         x = self.attn(x)
         # reverse: first lay each window row side by side, then stack the rows
-        x = x.view(b, nh, nw, c, ws, ws).permute(0, 1, 3, 4, 2, 5)            # (B, nh, C, ws, nw, ws)
+        x = x.reshape(b, nh, nw, c, ws, ws).permute(0, 1, 3, 4, 2, 5)         # (B, nh, C, ws, nw, ws)
         x = x.reshape(b, nh, c, ws, nw * ws).transpose(1, 2)                  # (B, C, nh, ws, pW)
         return x.reshape(b, c, nh * ws, nw * ws)[:, :, :h, :w].contiguous()  # (B, C, H, W)
 
