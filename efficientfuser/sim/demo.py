@@ -5,7 +5,8 @@ beside the expert and the blind baseline, and print and save the scores.
 Everything lands under ``--out`` (default ``outputs/demo``): ``data/expert`` and
 ``data/interventions`` (TCP layout), ``model/`` (first training run) and ``model_tuned/``
 (the fine-tuned run; its ``best/`` is the checkpoint driven; round r > 1 of interventions
-adds ``data/interventions_r`` and ``model_tuned_r``), ``<policy>/results.json``
+adds ``data/interventions_r`` and ``model_tuned_r``; with the onnx backend each driven
+``best/`` also holds its ``model.onnx``), ``<policy>/results.json``
 (leaderboard format), ``report.md`` and ``summary.json``.
 """
 from __future__ import annotations
