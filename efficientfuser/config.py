@@ -168,6 +168,9 @@ class TrainConfig:
         _check(self.weight_decay >= 0, s, "weight_decay", "must be >= 0")
 
 
+BACKENDS = ("torch", "onnx")          # what runs the network when driving (control.backend)
+
+
 @dataclass
 class ControlConfig:
     """From network outputs to throttle/steer/brake: TCP's tracker, and the mixing rule."""
@@ -199,7 +202,7 @@ class ControlConfig:
     def __post_init__(self) -> None:
         s = self._section
         _check(self.mixing in ("dynamic", "tcp"), s, "mixing", f"must be 'dynamic' or 'tcp', got {self.mixing!r}")
-        _check(self.backend in ("torch", "onnx"), s, "backend", f"must be 'torch' or 'onnx', got {self.backend!r}")
+        _check(self.backend in BACKENDS, s, "backend", f"must be one of {BACKENDS}, got {self.backend!r}")
         _check(0.0 <= self.tcp_alpha <= 1.0, s, "tcp_alpha", "must be in [0, 1]")
         _check(0.0 < self.max_throttle <= 1.0, s, "max_throttle", "must be in (0, 1]")
         _check(self.stale_after > 0, s, "stale_after", "must be > 0")

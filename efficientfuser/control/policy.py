@@ -151,13 +151,13 @@ class DrivingPolicy:
         folder) or ``model.onnx`` there; ``threads``: onnxruntime's cores for a single graph
         (default all; the simulator's worker processes take one each)."""
         from efficientfuser.checkpoint import resolve_checkpoint
-        from efficientfuser.config import load_config
+        from efficientfuser.config import BACKENDS, load_config
 
         weights, config_file = resolve_checkpoint(path)
         cfg = load_config(config_file)
         backend = backend or cfg.control.backend
-        if backend not in ("torch", "onnx"):
-            raise ValueError(f"backend: must be 'torch' or 'onnx', got {backend!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend: must be one of {BACKENDS}, got {backend!r}")
         cfg.control.backend = backend
         if backend == "torch":
             from efficientfuser.checkpoint import load_checkpoint

@@ -46,7 +46,7 @@ def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int 
         # the wrapper in eval mode too: the TorchScript exporter restores the mode it finds
         torch.onnx.export(_TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), str(out),
                           input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
-                          verbose=False, **(dict(dynamo=True, optimize=True) if dynamo else dict(dynamo=False)))
+                          verbose=False, dynamo=dynamo, optimize=dynamo)   # optimize: a dynamo pass
     proto = onnx.load(str(out))
     entry = proto.metadata_props.add()
     entry.key, entry.value = CONFIG_METADATA_KEY, yaml.safe_dump(cfg.to_dict(), sort_keys=False)

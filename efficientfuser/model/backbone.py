@@ -57,7 +57,7 @@ class WindowAttention(nn.Module):
 
 
 def _use_window_attention(net: nn.Module) -> None:
-    for block in net.modules():
+    for block in list(net.modules()):              # a list: the loop replaces modules
         mixer = getattr(block, "mixer", None)
         if mixer is not None and isinstance(mixer.m, LocalWindowAttention):
             mixer.m = WindowAttention(mixer.m)

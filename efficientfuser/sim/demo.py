@@ -16,7 +16,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from efficientfuser.config import Config, load_config
+from efficientfuser.config import BACKENDS, Config, load_config
 
 
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", episodes: int = 32,
@@ -41,10 +41,10 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     from efficientfuser.sim.report import score_table, write_report
     from efficientfuser.train.run import fit
 
-    if backend not in ("onnx", "torch"):
+    if backend not in BACKENDS:
         from efficientfuser.cli import CommandError
 
-        raise CommandError(f"--backend: 'onnx' or 'torch', got {backend!r}")
+        raise CommandError(f"--backend: one of {BACKENDS}, got {backend!r}")
     t0 = time.time()
     out = Path(out)
     cfg = load_config(config, [f"train.epochs={epochs}"] if epochs else [])
