@@ -26,6 +26,11 @@ control:
   turn_kd: 0.075
   turn_window: 10
   target_fallback: false
+  # The sim expert gives actions, not TCP's Beta targets, so the control loss is the L1 on the
+  # Beta mean: steer is decoded as that mean (TCP's rule snaps to full lock wherever one Beta
+  # parameter is below 1: open-loop steer L1 0.141 against 0.033), acc by TCP's rule, whose
+  # go/stop snap was the better of the two there too (docs/sim_demo.md)
+  beta_decode: mean_steer
 train:
   epochs: 2              # then `efficientfuser demo` runs two rounds of takeovers + fine-tuning
   lr: 5.0e-4
@@ -37,4 +42,5 @@ train:
 extra:
   sim:
     main_size: [128, 128]
-    focus_size: [128, 128]
+    main_range_m: 96.0   # 0.75 m/px: 97 % of the cars the expert yields to are in view (64 m: 80 %)
+    focus_size: [128, 128] # 32 m, 0.25 m/px: the lanes near the car

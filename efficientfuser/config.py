@@ -118,7 +118,8 @@ class DataConfig:
 
 @dataclass
 class LossConfig:
-    """Loss weights (TCP's, and the loss estimator's)."""
+    """Loss weights (TCP's, and the loss estimator's), and the control target of samples
+    without Beta targets."""
 
     _section: ClassVar[str] = "train.loss"
     waypoint: float = 1.0
@@ -128,6 +129,9 @@ class LossConfig:
     feature: float = 0.05
     future_feature: float = 0.05
     loss_estimator: float = 1.0
+    # samples without Beta targets (has_dist 0): 0 = L1 on the Beta mean; k > 0 = the same KL as
+    # with targets, against Beta(1 + k m, 1 + k (1 - m)) whose mode m is the expert's action
+    action_concentration: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -169,6 +173,7 @@ class TrainConfig:
 
 
 BACKENDS = ("torch", "onnx")          # what runs the network when driving (control.backend)
+BETA_DECODES = ("tcp", "mean", "mean_steer")       # control.beta_decode: see control.mixing.beta_points
 
 
 @dataclass
@@ -178,6 +183,7 @@ class ControlConfig:
     _section: ClassVar[str] = "control"
     mixing: str = "dynamic"           # "dynamic" (loss estimator, eq. 4) | "tcp" (fixed alpha)
     tcp_alpha: float = 0.3            # TCP's weight on the waypoint branch when not turning
+    beta_decode: str = "tcp"          # the control branch's action: "tcp" (mode/edges) | "mean"
     backend: str = "torch"            # "torch" | "onnx"
     onnx_path: Optional[str] = None   # relative paths are taken from the checkpoint's folder
     turn_kp: float = 0.75
@@ -203,6 +209,8 @@ class ControlConfig:
         s = self._section
         _check(self.mixing in ("dynamic", "tcp"), s, "mixing", f"must be 'dynamic' or 'tcp', got {self.mixing!r}")
         _check(self.backend in BACKENDS, s, "backend", f"must be one of {BACKENDS}, got {self.backend!r}")
+        _check(self.beta_decode in BETA_DECODES, s, "beta_decode",
+               f"must be one of {BETA_DECODES}, got {self.beta_decode!r}")
         _check(0.0 <= self.tcp_alpha <= 1.0, s, "tcp_alpha", "must be in [0, 1]")
         _check(0.0 < self.max_throttle <= 1.0, s, "max_throttle", "must be in (0, 1]")
         _check(self.stale_after > 0, s, "stale_after", "must be > 0")

@@ -145,6 +145,23 @@ def test_decode_beta_action():
         decode_beta_action([1.0], [1.0])
 
 
+def test_decode_beta_action_by_the_mean():
+    # beta <= 1 < alpha: TCP's rule snaps to full lock; the mean 2/2.9 -> steer 2*0.69-1 = 0.38
+    assert decode_beta_action([2.0, 2.0], [2.0, 0.9]).steer == pytest.approx(1.0)
+    c = decode_beta_action([2.0, 2.0], [2.0, 0.9], rule="mean")
+    assert (c.throttle, c.steer, c.brake) == pytest.approx((0.0, 2 * 2.0 / 2.9 - 1, 0.0))
+    assert beta_to_unit(3.0, 2.0, "mean") == pytest.approx(0.6)     # not the mode 2/3
+    with pytest.raises(ValueError, match="'tcp' or 'mean'"):
+        beta_to_unit(3.0, 2.0, "median")
+    # mean_steer: TCP's rule on acc (Beta(2, 0.9) snaps to full throttle), the mean on steer
+    c = decode_beta_action([2.0, 2.0], [0.9, 0.9], rule="mean_steer")
+    assert (c.throttle, c.steer, c.brake) == pytest.approx((1.0, 2 * 2.0 / 2.9 - 1, 0.0))
+    c = decode_beta_action([0.8, 2.0], [5.5, 2.0], rule="mean_steer")    # acc 0: full brake
+    assert (c.throttle, c.steer, c.brake) == pytest.approx((0.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="'tcp', 'mean', 'mean_steer'"):
+        decode_beta_action([2.0, 2.0], [2.0, 2.0], rule="mode")
+
+
 # --- Prefer and the dynamic mix ---------------------------------------------------------------
 
 def test_prefer_from_losses_hand_values_and_extremes():

@@ -100,6 +100,21 @@ def test_tcp_mixing_switches_to_control_branch_when_turning():
     assert p.step(readings())[1]["branch"] == "traj"
 
 
+def test_beta_decode_chosen_by_config():
+    # steer Beta(2, 0.9): TCP's rule gives full lock (beta <= 1 < alpha), the mean 2 * 2/2.9 - 1
+    fake = dict(alpha=np.array([[3.0, 2.0]]), beta=np.array([[2.0, 0.9]]))
+    assert policy(FakeModel(**fake)).step(readings())[1]["ctrl"]["steer"] == pytest.approx(1.0)
+    cfg = small_config()
+    cfg.control = ControlConfig(beta_decode="mean")
+    p = DrivingPolicy(FakeModel(**fake), cfg)
+    p.set_route(ROUTE)
+    diag = p.step(readings())[1]
+    assert diag["ctrl"]["steer"] == pytest.approx(2 * 2.0 / 2.9 - 1)
+    assert diag["ctrl"]["throttle"] == pytest.approx(2 * 3.0 / 5.0 - 1)   # the mean, not the mode's 1/3
+    with pytest.raises(ValueError, match="control.beta_decode"):
+        ControlConfig(beta_decode="mode")
+
+
 def test_prefer_computed_from_losses_when_model_gives_none():
     controls, diag = policy(FakeModel(prefer=None)).step(readings())
     assert diag["prefer"] == pytest.approx(1 / (1 + math.exp(-0.4)))   # sigmoid(0.5 - 0.1)

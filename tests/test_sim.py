@@ -11,7 +11,7 @@ from efficientfuser.sim import render
 from efficientfuser.sim.config import SimConfig
 from efficientfuser.sim.expert import BlindDriver, Expert, ScriptedDriver, collect
 from efficientfuser.sim.routes import LANEFOLLOW, LEFT, RIGHT, STRAIGHT
-from efficientfuser.sim.suites import Route, Traffic, get_suite
+from efficientfuser.sim.suites import Route, Traffic, get_suite, training_routes
 from efficientfuser.sim.world import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, OUTSIDE_ROUTE_LANES,
                                       ROUTE_DEV, ROUTE_TIMEOUT, VEHICLE_BLOCKED, SimWorld,
                                       run_episode)
@@ -39,6 +39,21 @@ def test_suites_are_fixed_and_complete():
     assert get_suite("sim-short") == SHORT            # rebuilt identically
     for r in long:
         assert 250 < r.path().length < 800
+
+
+def test_training_routes_mix_traffic_like_the_suite():
+    from collections import Counter
+
+    pairs = lambda routes: Counter((r.scenario, r.density) for r in routes)   # noqa: E731
+    train = training_routes(64)
+    assert pairs(train[:32]) == pairs(SHORT)                  # sim-short's route x density mix
+    assert not {r.seed for r in train} & {r.seed for r in SHORT}
+    three_laps = training_routes(96)                          # each route in each density once
+    assert len(set(pairs(three_laps))) == len(set((r.scenario, d) for r in SHORT for d in ("low", "medium", "high")))
+    assert Counter(r.density for r in three_laps) == {"low": 32, "medium": 32, "high": 32}
+    lap2 = [(a.density, b.density) for a, b in zip(train[:32], train[32:])]
+    assert all(a != b for a, b in lap2)                       # the second lap moves each route on
+    assert {r.density for r in training_routes(8, waiting=True)} == {"high"}
 
 
 def test_plan_commands_follow_the_turn():
@@ -169,11 +184,18 @@ def test_expert_waits_for_crossing_traffic(world):
     """A car timed to cross in front: the expert brakes (yields) at some point, no crash."""
     route = SHORT[7].with_(seed=2, traffic_override=Traffic(initial=0, rate=0.0, challenger=True))
     expert = Expert(world.cfg)
-    waited = []
-    res = run_episode(route, expert, world=world,
-                      on_step=lambda o, c, w: waited.append(expert.waiting))
+    waited, yielded_to = [], set()
+
+    def watch(obs, control, w):
+        waited.append(expert.waiting)
+        assert (expert.conflict is not None) == expert.waiting   # it names the car it waits for
+        if expert.conflict is not None:
+            assert expert.conflict is not w.ego and expert.conflict in w.env.road.vehicles
+            yielded_to.add(id(expert.conflict))
+
+    res = run_episode(route, expert, world=world, on_step=watch)
     assert res.completed and not res.crashed
-    assert sum(waited) >= 5
+    assert sum(waited) >= 5 and len(yielded_to) >= 1
 
 
 def test_collect_writes_tcp_episodes(tmp_path):

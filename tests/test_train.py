@@ -13,7 +13,7 @@ from efficientfuser.config import LossConfig, load_config
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.data.synthetic import make_synthetic_dataset
 from efficientfuser.model import INPUT_NAMES, build_model
-from efficientfuser.train.losses import compute_losses, decoded_actions, tcp_metric
+from efficientfuser.train.losses import action_beta_targets, compute_losses, decoded_actions, tcp_metric
 from efficientfuser.train.module import EpochSampler, learning_rate
 from efficientfuser.train.run import batch_plan, fit
 
@@ -68,6 +68,34 @@ def test_losses_are_zero_at_the_targets_and_use_l1_without_distributions(tiny_da
     assert compute_losses(guess, nodist, LossConfig())["control"].item() == pytest.approx(expected.item(), rel=1e-5)
 
 
+def test_action_concentration_makes_beta_targets_from_the_actions(tiny_data):
+    cfg = load_config("cpu_tiny", TINY)
+    batch = _batch(cfg, tiny_data)
+    b = batch["main"].shape[0]
+    nodist = dict(batch, has_dist=torch.zeros(b), future_has_dist=torch.zeros_like(batch["future_has_dist"]))
+    kappa = 40.0
+    alpha, beta = action_beta_targets(batch["action"], kappa)
+    # mode (a - 1) / (a + b - 2) is the action mapped to [0, 1]; the concentration is kappa
+    acc = torch.where(batch["action"][:, 0] > 0, batch["action"][:, 0], -batch["action"][:, 2])
+    assert torch.allclose(2 * (alpha - 1) / (alpha + beta - 2) - 1, torch.stack([acc, batch["action"][:, 1]], 1), atol=1e-6)
+    assert torch.allclose(alpha + beta, torch.full_like(alpha, 2 + kappa))
+    fa, fb = action_beta_targets(batch["future_action"], kappa)
+    out = {"waypoints": batch["waypoints"], "alpha": alpha, "beta": beta, "future_alpha": fa,
+           "future_beta": fb, "pred_speed": batch["speed_target"], "feature": batch["feature"],
+           "future_feature": batch["future_feature"], "pred_loss_waypoint": torch.zeros(b, 1),
+           "pred_loss_control": torch.zeros(b, 1)}
+    weights = LossConfig(action_concentration=kappa)
+    losses = compute_losses(out, nodist, weights)
+    assert losses["control"].item() == pytest.approx(0.0, abs=1e-5)
+    assert losses["future_control"].item() == pytest.approx(0.0, abs=1e-5)
+    # a wider Beta at the same mode is penalised (KL > 0), which the L1 on the mean is not
+    wide = dict(out, alpha=(alpha - 1) / 4 + 1, beta=(beta - 1) / 4 + 1)
+    assert compute_losses(wide, nodist, weights)["control"].item() > 0.1
+    # where the data has Beta targets they are used as they are
+    assert compute_losses(out, batch, weights)["control"].item() == pytest.approx(
+        compute_losses(out, batch, LossConfig())["control"].item())
+
+
 def test_every_parameter_gets_a_gradient_without_expert_features(tiny_data):
     # DDP needs every parameter in the loss: the feature heads too when the data has no latent
     cfg = load_config("cpu_tiny", TINY)
@@ -88,6 +116,14 @@ def test_tcp_metric_weights_steer_five_times():
     assert decoded_actions(out["alpha"], out["beta"])[0].tolist() == pytest.approx([1 / 3, 0.0, 0.0])
     m = tcp_metric(out, batch)
     assert m["tcp_metric"].item() == pytest.approx(1.0 + 1 / 3 + 5 * 0.1 + 0.0, rel=1e-5)
+    # decoded by the mean (control.beta_decode: mean) the throttle is 2 * 3/5 - 1 = 0.2
+    m = tcp_metric(out, batch, "mean")
+    assert m["tcp_metric"].item() == pytest.approx(1.0 + 0.2 + 5 * 0.1 + 0.0, rel=1e-5)
+    # mean_steer: acc by TCP's rule (1/3), steer by the mean (Beta(2, 2): 0), as the agent does
+    wide = dict(out, alpha=torch.tensor([[3.0, 3.0]]), beta=torch.tensor([[2.0, 1.0]]))
+    assert decoded_actions(wide["alpha"], wide["beta"], "mean_steer")[0].tolist() == pytest.approx([1 / 3, 0.5, 0.0])
+    m = tcp_metric(wide, batch, "mean_steer")
+    assert m["tcp_metric"].item() == pytest.approx(1.0 + 1 / 3 + 5 * 0.4 + 0.0, rel=1e-5)
 
 
 def test_sampler_is_a_function_of_seed_epoch_and_rank(tiny_data):

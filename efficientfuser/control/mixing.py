@@ -1,7 +1,9 @@
 """From the two branches' outputs to one control: Beta decoding and the two mixing rules.
 
-* :func:`decode_beta_action`: TCP's deterministic action of the control branch's Beta
-  distributions over [acc, steer] (mode when both parameters exceed 1, else the edge or mean).
+* :func:`decode_beta_action`: the deterministic action of the control branch's Beta
+  distributions over [acc, steer]: TCP's rule (mode when both parameters exceed 1, else the edge
+  or mean), the mean (what the control loss trains on data without Beta targets), or
+  ``mean_steer``: TCP's rule on acc, the mean on steer (``control.beta_decode``).
 * :func:`prefer_from_losses`: the paper's eq. 4, the weight on the control branch from the loss
   estimator's predicted losses: ``1 - exp(k_c L_c) / (exp(k_c L_c) + exp(k_w L_w))``.
 * :func:`mix_dynamic`: ``Prefer * control branch + (1 - Prefer) * waypoint tracker``.
@@ -20,6 +22,8 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+
+from efficientfuser.config import BETA_DECODES
 
 STEER_HISTORY = 20        # TCP keeps this many |steer| values
 TURNING_STEER = 0.1       # a |steer| above this counts as steering
@@ -45,31 +49,54 @@ class Controls:
 FULL_BRAKE = Controls(0.0, 0.0, 1.0)
 
 
-def beta_points(alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
-    """TCP's point value in [0, 1] of Beta(alpha, beta), elementwise: the mode (a-1)/(a+b-2)
-    when both exceed 1; 0 when only beta does; 1 when only alpha does; the mean a/(a+b)
-    otherwise."""
+# control.beta_decode -> the point rule of [acc, steer]
+DECODE_RULES = {"tcp": ("tcp", "tcp"), "mean": ("mean", "mean"), "mean_steer": ("tcp", "mean")}
+assert set(DECODE_RULES) == set(BETA_DECODES)
+
+
+def beta_points(alpha: np.ndarray, beta: np.ndarray, rule: str = "tcp") -> np.ndarray:
+    """The point value in [0, 1] of Beta(alpha, beta), elementwise. ``rule="tcp"``: TCP's, the
+    mode (a-1)/(a+b-2) when both exceed 1; 0 when only beta does; 1 when only alpha does; the
+    mean a/(a+b) otherwise. ``rule="mean"``: the mean a/(a+b) always. TCP's rule suits Beta
+    targets (its KL loss shapes the whole distribution); a network trained by the L1 on the
+    mean leaves the concentration free, and there TCP's rule jumps to 0 or 1 wherever one
+    parameter falls below 1 (full lock where the mean asked for half)."""
+    if rule not in ("tcp", "mean"):
+        raise ValueError(f"Beta point rule: 'tcp' or 'mean', got {rule!r}")
     a, b = np.asarray(alpha, dtype=np.float64), np.asarray(beta, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         mode = (a - 1) / (a + b - 2)
         mean = a / np.maximum(a + b, 1e-5)
+    if rule == "mean":
+        return mean
     return np.where((a > 1) & (b > 1), mode,
                     np.where((a <= 1) & (b > 1), 0.0, np.where((b <= 1) & (a > 1), 1.0, mean)))
 
 
-def beta_to_unit(alpha: float, beta: float) -> float:
+def beta_to_unit(alpha: float, beta: float, rule: str = "tcp") -> float:
     """:func:`beta_points` of one distribution."""
-    return float(beta_points(np.float64(alpha), np.float64(beta)))
+    return float(beta_points(np.float64(alpha), np.float64(beta), rule))
 
 
-def decode_beta_action(alpha: Sequence[float], beta: Sequence[float]) -> Controls:
-    """Controls of the control branch from Beta parameters over [acc, steer]: each value is
-    mapped to [-1, 1] by 2x - 1; acc >= 0 is throttle, a negative acc is brake = |acc|."""
+def decode_acc_steer(alpha, beta, rule: str = "tcp") -> np.ndarray:
+    """(..., 2) Beta parameters over [acc, steer] -> (..., 2) [acc, steer] in [-1, 1], each
+    decoded by ``DECODE_RULES[rule]`` (``rule``: control.beta_decode)."""
+    if rule not in DECODE_RULES:
+        raise ValueError(f"Beta decoding: one of {BETA_DECODES}, got {rule!r}")
+    a, b = np.asarray(alpha, dtype=np.float64), np.asarray(beta, dtype=np.float64)
+    acc_rule, steer_rule = DECODE_RULES[rule]
+    unit = np.stack([beta_points(a[..., 0], b[..., 0], acc_rule),
+                     beta_points(a[..., 1], b[..., 1], steer_rule)], axis=-1)
+    return unit * 2 - 1
+
+
+def decode_beta_action(alpha: Sequence[float], beta: Sequence[float], rule: str = "tcp") -> Controls:
+    """Controls of the control branch from Beta parameters over [acc, steer]
+    (:func:`decode_acc_steer`); acc >= 0 is throttle, a negative acc is brake = |acc|."""
     alpha, beta = np.asarray(alpha, dtype=np.float64).reshape(-1), np.asarray(beta, dtype=np.float64).reshape(-1)
     if alpha.shape != (2,) or beta.shape != (2,):
         raise ValueError(f"alpha and beta must hold 2 values [acc, steer], got {alpha.shape}, {beta.shape}")
-    acc = beta_to_unit(alpha[0], beta[0]) * 2 - 1
-    steer = beta_to_unit(alpha[1], beta[1]) * 2 - 1
+    acc, steer = (float(v) for v in decode_acc_steer(alpha, beta, rule))
     throttle, brake = (acc, 0.0) if acc >= 0 else (0.0, -acc)
     return Controls(float(np.clip(throttle, 0, 1)), float(np.clip(steer, -1, 1)), float(np.clip(brake, 0, 1)))
 

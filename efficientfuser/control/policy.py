@@ -294,7 +294,7 @@ class DrivingPolicy:
             raise SafetyStop(f"model raised {type(exc).__name__}: {exc}") from None
         out = self._outputs(raw)
 
-        ctrl = decode_beta_action(out["alpha"], out["beta"])
+        ctrl = decode_beta_action(out["alpha"], out["beta"], cfg.control.beta_decode)
         throttle, steer, brake, tracker_meta = self.tracker.step(out["waypoints"], speed, target_ego)
         traj = Controls(throttle, steer, brake)
         loss_c = float(out["pred_loss_control"].reshape(-1)[0])

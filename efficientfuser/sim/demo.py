@@ -36,7 +36,8 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     the model is fine-tuned on all of it for --finetune-epochs (0: no intervention round); then
     again with the fine-tuned model, --intervention-rounds times in all (docs/sim_demo.md: 3
     epochs and one round scored DS 62.8 on one repetition of sim-short; 2 epochs and two rounds
-    70.9 +- 3.6 on two repetitions, a third round did not help)."""
+    70.9 +- 3.6 on two repetitions, a third round did not help; with configs/sim_demo.yaml's
+    steer decoding and 96 m view and the collection in sim-short's traffic mix 78.1 +- 3.8)."""
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
     from efficientfuser.train.run import fit

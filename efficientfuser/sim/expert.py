@@ -58,11 +58,12 @@ class Expert:
         self.p = params or ExpertParams()
         self.hint: Optional[int] = None
         self.waiting = False        # True when the last step yielded to a predicted conflict
+        self.conflict = None        # the vehicle it yielded to (diagnostics)
         self._shift = max(0, int(round(self.p.time_buffer / self.p.pred_dt)))
 
     def reset(self) -> None:
         self.hint = None
-        self.waiting = False
+        self.waiting, self.conflict = False, None
 
     def set_route(self, route_points) -> None:
         """The global plan is not needed: the expert follows the planned lanes themselves."""
@@ -227,7 +228,7 @@ class Expert:
             s_star = p.follow_gap + max(0.0, v * p.follow_time + v * dv / (2 * math.sqrt(4.0 * 3.0)))
             idm = 3.0 * (1 - (v / max(v_target, 0.5)) ** 4 - (s_star / max(lead_gap, 0.1)) ** 2)
             accel = min(accel, idm)
-        self.waiting = False
+        self.waiting, self.conflict = False, None
         if first_conflict is not None:
             k, other, po, ho = first_conflict
             s_c = float(s_go[k])
@@ -242,14 +243,14 @@ class Expert:
                 accel = min(accel, 2.0 * (v_ok - v), 0.0 if room < 3.0 else accel)
                 if need > p.comfort_brake:
                     accel = min(accel, -need * 1.1)
-                self.waiting = True
+                self.waiting, self.conflict = True, other
             else:
                 # too late to stop short: stop only if standing here is safe from it
                 still = self._overlap(np.repeat(ego.position[None], len(times), 0),
                                       np.full(len(times), ego.heading), po, ho, L, W)
                 if not still.any():
                     accel = min(accel, -self.cfg.max_brake)
-                    self.waiting = True
+                    self.waiting, self.conflict = True, other
                 else:
                     accel = max(accel, self.cfg.max_accel)
         if remaining < 1.0:

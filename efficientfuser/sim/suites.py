@@ -121,14 +121,16 @@ def get_suite(name: str) -> list[Route]:
 
 
 def training_routes(n: int, seed0: int = 50_000, waiting: bool = False) -> list[Route]:
-    """Routes for data collection on seeds disjoint from the suites' (1000+, 2000+). Same
-    scenario mix as sim-short; ``waiting=True`` gives dense traffic with a timed challenger at
-    the junction, i.e. more scenes where the expert yields."""
+    """Routes for data collection on seeds disjoint from the suites' (1000+, 2000+). The same
+    scenario and traffic mix as sim-short: the first 32 take its routes with their densities,
+    each further lap moves every route to the next density. ``waiting=True`` gives dense
+    traffic with a timed challenger at the junction, i.e. more scenes where the expert yields."""
     base = _short_routes()
     out = []
     for i in range(n):
         r = base[i % len(base)]
-        density = "high" if waiting else _DENS[(i // len(base)) % 3]
+        lap = i // len(base)
+        density = "high" if waiting else _DENS[(_DENS.index(r.density) + lap) % 3]
         out.append(r.with_(route_id=f"train{'-wait' if waiting else ''}_{i:04d}", index=i,
                            seed=seed0 + i, density=density))
     return out

@@ -4,7 +4,8 @@ Terms (weights in ``train.loss``):
 - waypoint: L1 between predicted and expert waypoints (ego frame, m);
 - control: 0.5 KL(Beta_expert || Beta_pred) on acc + 0.5 on steer, as TCP; for samples without
   Beta targets, L1 between the predicted Beta mean (mapped to [-1, 1]) and the expert's
-  [acc, steer];
+  [acc, steer], or (``action_concentration`` k > 0) the same KL against a Beta of
+  concentration k whose mode is the expert's action;
 - future_control: the same over the future steps;
 - speed: L1 between predicted and measured speed / speed_scale;
 - feature / future_feature: MSE against the expert's latent, only where the data has one;
@@ -20,7 +21,7 @@ import torch
 from torch.distributions import Beta, kl_divergence
 
 from efficientfuser.config import LossConfig
-from efficientfuser.control.mixing import beta_points
+from efficientfuser.control.mixing import decode_acc_steer
 
 log = logging.getLogger(__name__)
 _warned_no_feature = False
@@ -32,19 +33,36 @@ def _beta_kl(gt_alpha, gt_beta, alpha, beta) -> torch.Tensor:
     return 0.5 * kl[..., 0] + 0.5 * kl[..., 1]
 
 
+def _acc_steer(action) -> torch.Tensor:
+    """(..., 3) [throttle, steer, brake] -> (..., 2) [acc, steer] in [-1, 1]."""
+    acc = torch.where(action[..., 0] > 0, action[..., 0], -action[..., 2])
+    return torch.stack([acc, action[..., 1]], dim=-1)
+
+
 def _action_l1(action, alpha, beta) -> torch.Tensor:
     """(..., 3) expert [throttle, steer, brake] vs the Beta means -> (...)."""
-    acc = torch.where(action[..., 0] > 0, action[..., 0], -action[..., 2])
-    target = torch.stack([acc, action[..., 1]], dim=-1)                  # (..., 2) in [-1, 1]
     pred = 2 * alpha / (alpha + beta) - 1
-    return (pred - target).abs().mean(dim=-1)
+    return (pred - _acc_steer(action)).abs().mean(dim=-1)
 
 
-def _control_loss(action, gt_alpha, gt_beta, has_dist, alpha, beta) -> torch.Tensor:
-    """Per sample (and step): KL where Beta targets exist, else the action L1."""
+def action_beta_targets(action, concentration: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., 3) actions -> Beta (alpha, beta), each (..., 2), with mode at the action (mapped
+    to [0, 1]) and alpha + beta = 2 + ``concentration``."""
+    mode = ((_acc_steer(action) + 1) / 2).clamp(0.0, 1.0)
+    return 1 + concentration * mode, 1 + concentration * (1 - mode)
+
+
+def _control_loss(action, gt_alpha, gt_beta, has_dist, alpha, beta, concentration: float) -> torch.Tensor:
+    """Per sample (and step): KL where Beta targets exist; elsewhere the action L1, or with
+    ``concentration`` > 0 the KL against :func:`action_beta_targets`."""
+    known = has_dist > 0.5
+    if concentration > 0:
+        made_alpha, made_beta = action_beta_targets(action, concentration)
+        gt_alpha = torch.where(known[..., None], gt_alpha, made_alpha)
+        gt_beta = torch.where(known[..., None], gt_beta, made_beta)
+        known = torch.ones_like(known)
     kl = _beta_kl(gt_alpha.clamp_min(1e-3), gt_beta.clamp_min(1e-3), alpha, beta)
-    l1 = _action_l1(action, alpha, beta)
-    return torch.where(has_dist > 0.5, kl, l1)
+    return torch.where(known, kl, _action_l1(action, alpha, beta))
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -57,12 +75,13 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     """All terms and their weighted sum ``total``; every value is a scalar tensor."""
     global _warned_no_feature
     wp_per = (out["waypoints"] - batch["waypoints"]).abs().mean(dim=(1, 2))            # (B,)
+    kappa = weights.action_concentration
     ctrl_per = _control_loss(batch["action"], batch["action_alpha"], batch["action_beta"],
-                             batch["has_dist"], out["alpha"], out["beta"])              # (B,)
+                             batch["has_dist"], out["alpha"], out["beta"], kappa)       # (B,)
     steps = out["future_alpha"].shape[1]
     fut = _control_loss(batch["future_action"][:, :steps], batch["future_alpha"][:, :steps],
                         batch["future_beta"][:, :steps], batch["future_has_dist"][:, :steps],
-                        out["future_alpha"], out["future_beta"])                        # (B, F)
+                        out["future_alpha"], out["future_beta"], kappa)                 # (B, F)
     losses = {
         "waypoint": wp_per.mean(),
         "control": ctrl_per.mean(),
@@ -82,21 +101,24 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     est = ((out["pred_loss_waypoint"][:, 0] - wp_per.detach()).abs()
            + (out["pred_loss_control"][:, 0] - ctrl_per.detach()).abs())
     losses["loss_estimator"] = est.mean()
-    losses["total"] = sum(getattr(weights, k) * v for k, v in losses.items())
+    losses["total"] = sum(getattr(weights, k) * v for k, v in losses.items())   # weights by term name
     return losses
 
 
-def decoded_actions(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
-    """(B, 2) Beta parameters -> (B, 3) [throttle, steer, brake] as the agent decodes them."""
-    unit = beta_points(alpha.detach().cpu().numpy(), beta.detach().cpu().numpy()) * 2 - 1
+def decoded_actions(alpha: torch.Tensor, beta: torch.Tensor, rule: str = "tcp") -> torch.Tensor:
+    """(B, 2) Beta parameters -> (B, 3) [throttle, steer, brake] as the agent decodes them
+    (``rule``: control.beta_decode)."""
+    unit = decode_acc_steer(alpha.detach().cpu().numpy(), beta.detach().cpu().numpy(), rule)
     acc, steer = unit[:, 0], unit[:, 1]
     actions = np.stack([np.clip(acc, 0, 1), steer, np.clip(-acc, 0, 1)], axis=1)
     return torch.as_tensor(actions, dtype=alpha.dtype, device=alpha.device)
 
 
-def tcp_metric(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """TCP's validation metric: waypoint L1 + throttle L1 + 5 x steer L1 + brake L1."""
-    act = decoded_actions(out["alpha"], out["beta"])
+def tcp_metric(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
+               rule: str = "tcp") -> dict[str, torch.Tensor]:
+    """TCP's validation metric: waypoint L1 + throttle L1 + 5 x steer L1 + brake L1, the
+    actions decoded by ``rule`` as the agent decodes them."""
+    act = decoded_actions(out["alpha"], out["beta"], rule)
     err = (act - batch["action"]).abs().mean(dim=0)                                    # (3,)
     wp = (out["waypoints"] - batch["waypoints"]).abs().mean()
     return {"tcp_metric": wp + err[0] + 5 * err[1] + err[2], "throttle_l1": err[0],

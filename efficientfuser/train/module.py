@@ -89,7 +89,7 @@ class EfficientFuserModule(L.LightningModule):
         out = self(batch)
         losses = compute_losses(out, batch, self.cfg.train.loss)
         if stage == "val":
-            losses.update(tcp_metric(out, batch))
+            losses.update(tcp_metric(out, batch, self.cfg.control.beta_decode))
         n = batch["main"].shape[0]
         self.log_dict({f"{stage}/{k}": v.detach() for k, v in losses.items()}, batch_size=n,
                       on_step=stage == "train", on_epoch=True, sync_dist=stage == "val",
