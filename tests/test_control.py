@@ -156,7 +156,7 @@ def test_decode_beta_action_by_the_mean():
     # mean_steer: TCP's rule on acc (Beta(2, 0.9) snaps to full throttle), the mean on steer
     c = decode_beta_action([2.0, 2.0], [0.9, 0.9], rule="mean_steer")
     assert (c.throttle, c.steer, c.brake) == pytest.approx((1.0, 2 * 2.0 / 2.9 - 1, 0.0))
-    c = decode_beta_action([0.8, 2.0], [5.5, 2.0], rule="mean_steer")    # acc 0: full brake
+    c = decode_beta_action([0.8, 2.0], [5.5, 2.0], rule="mean_steer")    # acc Beta(0.8, 5.5): brake 1
     assert (c.throttle, c.steer, c.brake) == pytest.approx((0.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="'tcp', 'mean', 'mean_steer'"):
         decode_beta_action([2.0, 2.0], [2.0, 2.0], rule="mode")
