@@ -173,7 +173,7 @@ class TrainConfig:
 
 
 BACKENDS = ("torch", "onnx")          # what runs the network when driving (control.backend)
-BETA_DECODES = ("tcp", "mean", "mean_steer")       # control.beta_decode: see control.mixing.beta_points
+BETA_DECODES = ("tcp", "mean", "mean_steer")   # control.beta_decode: control.mixing.DECODE_RULES
 
 
 @dataclass
@@ -183,7 +183,8 @@ class ControlConfig:
     _section: ClassVar[str] = "control"
     mixing: str = "dynamic"           # "dynamic" (loss estimator, eq. 4) | "tcp" (fixed alpha)
     tcp_alpha: float = 0.3            # TCP's weight on the waypoint branch when not turning
-    beta_decode: str = "tcp"          # the control branch's action: "tcp" (mode/edges) | "mean"
+    beta_decode: str = "tcp"          # the control branch's action: "tcp" (mode/edges) | "mean" |
+                                      # "mean_steer" (TCP's rule on acc, the mean on steer)
     backend: str = "torch"            # "torch" | "onnx"
     onnx_path: Optional[str] = None   # relative paths are taken from the checkpoint's folder
     turn_kp: float = 0.75

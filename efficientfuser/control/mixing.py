@@ -1,9 +1,10 @@
 """From the two branches' outputs to one control: Beta decoding and the two mixing rules.
 
-* :func:`decode_beta_action`: the deterministic action of the control branch's Beta
-  distributions over [acc, steer]: TCP's rule (mode when both parameters exceed 1, else the edge
-  or mean), the mean (what the control loss trains on data without Beta targets), or
-  ``mean_steer``: TCP's rule on acc, the mean on steer (``control.beta_decode``).
+* :func:`decode_actions` (batched) and :func:`decode_beta_action` (one step): the deterministic
+  action of the control branch's Beta distributions over [acc, steer]: TCP's rule (mode when
+  both parameters exceed 1, else the edge or mean), the mean (what the control loss trains on
+  data without Beta targets), or ``mean_steer``: TCP's rule on acc, the mean on steer
+  (``control.beta_decode``).
 * :func:`prefer_from_losses`: the paper's eq. 4, the weight on the control branch from the loss
   estimator's predicted losses: ``1 - exp(k_c L_c) / (exp(k_c L_c) + exp(k_w L_w))``.
 * :func:`mix_dynamic`: ``Prefer * control branch + (1 - Prefer) * waypoint tracker``.
@@ -78,27 +79,25 @@ def beta_to_unit(alpha: float, beta: float, rule: str = "tcp") -> float:
     return float(beta_points(np.float64(alpha), np.float64(beta), rule))
 
 
-def decode_acc_steer(alpha, beta, rule: str = "tcp") -> np.ndarray:
-    """(..., 2) Beta parameters over [acc, steer] -> (..., 2) [acc, steer] in [-1, 1], each
-    decoded by ``DECODE_RULES[rule]`` (``rule``: control.beta_decode)."""
+def decode_actions(alpha, beta, rule: str = "tcp") -> np.ndarray:
+    """(..., 2) Beta parameters over [acc, steer] -> (..., 3) [throttle, steer, brake]: each
+    value decoded by ``DECODE_RULES[rule]`` (``rule``: control.beta_decode) and mapped to
+    [-1, 1] by 2x - 1; acc >= 0 is throttle, a negative acc is brake = |acc|."""
     if rule not in DECODE_RULES:
         raise ValueError(f"Beta decoding: one of {BETA_DECODES}, got {rule!r}")
     a, b = np.asarray(alpha, dtype=np.float64), np.asarray(beta, dtype=np.float64)
     acc_rule, steer_rule = DECODE_RULES[rule]
-    unit = np.stack([beta_points(a[..., 0], b[..., 0], acc_rule),
-                     beta_points(a[..., 1], b[..., 1], steer_rule)], axis=-1)
-    return unit * 2 - 1
+    acc = beta_points(a[..., 0], b[..., 0], acc_rule) * 2 - 1
+    steer = beta_points(a[..., 1], b[..., 1], steer_rule) * 2 - 1
+    return np.stack([np.clip(acc, 0, 1), np.clip(steer, -1, 1), np.clip(-acc, 0, 1)], axis=-1)
 
 
 def decode_beta_action(alpha: Sequence[float], beta: Sequence[float], rule: str = "tcp") -> Controls:
-    """Controls of the control branch from Beta parameters over [acc, steer]
-    (:func:`decode_acc_steer`); acc >= 0 is throttle, a negative acc is brake = |acc|."""
+    """Controls of the control branch from one pair of Beta parameters (:func:`decode_actions`)."""
     alpha, beta = np.asarray(alpha, dtype=np.float64).reshape(-1), np.asarray(beta, dtype=np.float64).reshape(-1)
     if alpha.shape != (2,) or beta.shape != (2,):
         raise ValueError(f"alpha and beta must hold 2 values [acc, steer], got {alpha.shape}, {beta.shape}")
-    acc, steer = (float(v) for v in decode_acc_steer(alpha, beta, rule))
-    throttle, brake = (acc, 0.0) if acc >= 0 else (0.0, -acc)
-    return Controls(float(np.clip(throttle, 0, 1)), float(np.clip(steer, -1, 1)), float(np.clip(brake, 0, 1)))
+    return Controls(*(float(v) for v in decode_actions(alpha, beta, rule)))
 
 
 def prefer_from_losses(loss_control: float, loss_waypoint: float, k_c: float = 1.0,

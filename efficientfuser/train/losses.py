@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
 import torch
 from torch.distributions import Beta, kl_divergence
 
 from efficientfuser.config import LossConfig
-from efficientfuser.control.mixing import decode_acc_steer
+from efficientfuser.control.mixing import decode_actions
 
 log = logging.getLogger(__name__)
 _warned_no_feature = False
@@ -101,16 +100,14 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     est = ((out["pred_loss_waypoint"][:, 0] - wp_per.detach()).abs()
            + (out["pred_loss_control"][:, 0] - ctrl_per.detach()).abs())
     losses["loss_estimator"] = est.mean()
-    losses["total"] = sum(getattr(weights, k) * v for k, v in losses.items())   # weights by term name
+    losses["total"] = sum(getattr(weights, k) * v for k, v in losses.items())
     return losses
 
 
 def decoded_actions(alpha: torch.Tensor, beta: torch.Tensor, rule: str = "tcp") -> torch.Tensor:
     """(B, 2) Beta parameters -> (B, 3) [throttle, steer, brake] as the agent decodes them
     (``rule``: control.beta_decode)."""
-    unit = decode_acc_steer(alpha.detach().cpu().numpy(), beta.detach().cpu().numpy(), rule)
-    acc, steer = unit[:, 0], unit[:, 1]
-    actions = np.stack([np.clip(acc, 0, 1), steer, np.clip(-acc, 0, 1)], axis=1)
+    actions = decode_actions(alpha.detach().cpu().numpy(), beta.detach().cpu().numpy(), rule)
     return torch.as_tensor(actions, dtype=alpha.dtype, device=alpha.device)
 
 
