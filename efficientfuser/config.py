@@ -101,6 +101,11 @@ class DataConfig:
                                                  # data; control.waypoint_dt = stride x frame step
     stationary_keep: float = 1.0                 # training keeps this fraction of the frames where
                                                  # the ego stands and the expert keeps braking
+    # sampling weights of route folders in training: {glob: w}, the glob matched (fnmatch, `*`
+    # crosses `/`) against each route folder's path under the data root, the first match wins,
+    # unmatched folders weigh 1; an epoch draws each sample w times on average (0: never) and
+    # has round(sum of the weights) samples. E.g. {"expert/*": 0.5, "interventions*": 3}
+    weights: dict[str, float] = field(default_factory=dict)
     gps_scale: tuple[float, float] = (111324.60662786, 111319.490945)  # deg -> m (lat, lon)
 
     def __post_init__(self) -> None:
@@ -114,6 +119,14 @@ class DataConfig:
         _check(self.waypoint_stride >= 1, s, "waypoint_stride", f"must be >= 1, got {self.waypoint_stride}")
         _check(0.0 < self.stationary_keep <= 1.0, s, "stationary_keep",
                f"must be in (0, 1], got {self.stationary_keep}")
+        _check(isinstance(self.weights, dict), s, "weights",
+               f"must be a mapping of glob -> weight, got {self.weights!r}")
+        for pattern, weight in self.weights.items():
+            _check(isinstance(pattern, str) and pattern != "", s, "weights",
+                   f"keys must be non-empty globs, got {pattern!r}")
+            _check(isinstance(weight, (int, float)) and not isinstance(weight, bool) and weight >= 0,
+                   s, f"weights[{pattern!r}]", f"must be a number >= 0, got {weight!r}")
+        self.weights = {p: float(w) for p, w in self.weights.items()}
 
 
 @dataclass

@@ -212,6 +212,30 @@ def test_standing_frames_are_thinned_for_training_only(tmp_path):
         config_from_dict({"data": {"stationary_keep": 0.0}})
 
 
+def test_route_weights_follow_the_first_matching_glob_in_folders_and_packed(tmp_path, caplog):
+    a, b = make_tcp_town(tmp_path)                     # town01/routes_a, town01/sub/routes_b
+    town = tmp_path / "town01"
+    cfg = copy.deepcopy(CFG)
+    cfg.data.weights = {"sub/*": 3.0, "routes_*": 0.5, "nothing*": 2.0}
+    with caplog.at_level("WARNING"):
+        folders = DrivingDataset(town, cfg, train=True)
+    assert folders.weights.tolist() == [0.5, 0.5, 3.0, 3.0]   # `*` crosses `/`: first match wins
+    assert "'nothing*' matches no route folder" in caplog.text
+    packed = DrivingDataset(pack_tcp_town(town, [a, b], town), cfg, train=True)
+    assert [packed.source.route_name(i) for i in range(4)] == ["routes_a", "routes_a", "sub/routes_b", "sub/routes_b"]
+    assert packed.weights.tolist() == folders.weights.tolist()
+    assert DrivingDataset(town, cfg, train=False).weights is None        # evaluation: every sample once
+    cfg.data.weights = {"nothing*": 2.0}
+    assert DrivingDataset(town, cfg, train=True).weights is None         # all 1: the plain sampler
+    cfg.data.weights = {"*": 0.0}
+    with pytest.raises(DataError, match="data.weights: every sample has weight 0"):
+        DrivingDataset(town, cfg, train=True)
+    with pytest.raises(Exception, match=r"data.weights\['sub/\*'\]: must be a number >= 0, got -1"):
+        config_from_dict({"data": {"weights": {"sub/*": -1}}})
+    with pytest.raises(Exception, match=r"data.weights: must be a mapping of glob -> weight"):
+        config_from_dict({"data": {"weights": ["sub/*"]}})
+
+
 def test_packed_index_reports_a_missing_key(tmp_path):
     a, b = make_tcp_town(tmp_path)
     packed = pack_tcp_town(tmp_path / "town01", [a], tmp_path / "town01")

@@ -144,6 +144,29 @@ def test_collision_is_counted_and_ends_the_route(world):
     assert rec["infractions"][COLLISIONS_VEHICLE]
 
 
+@pytest.mark.parametrize("speed", [0.0, 8.0])
+def test_trail_shows_where_a_moving_car_was(speed):
+    def trail_pixels(trail_s: float) -> int:
+        w = SimWorld(SimConfig(trail_s=trail_s))
+        w.reset(_empty(SHORT[7]))
+        lane = w.env.road_map.lane(w.path.lanes[0])
+        s = lane.local_coordinates(w.ego.position)[0] + 25.0
+        w.env.road.vehicles.append(Vehicle(w.env.road, lane.position(s, 0.0), lane.heading_at(s), speed))
+        for _ in range(4):
+            obs = w.step((0.0, 0.0, 1.0))              # the ego stands; the other car drives on
+        w.close()
+        return int(np.all(obs.front_rgb == render.TRAIL, axis=-1).sum())
+
+    assert SimConfig(trail_s=0.5).trail_steps == 2 and SimConfig().trail_steps == 0
+    assert trail_pixels(0.0) == 0
+    # 8 m/s at 5 Hz: 1.6 m a step, 0.6 s of trail = 4.8 m behind the car, ~6 px at 0.5 m/px
+    # of the 64 m view; a car at rest hides its trail under its own box
+    n = trail_pixels(0.6)
+    assert (n > 20) if speed else (n == 0)
+    with pytest.raises(ConfigError, match=r"sim\.trail_s"):
+        SimConfig(trail_s=-1.0)
+
+
 def test_offroad_gives_layout_outside_lanes_and_deviation(world):
     res = run_episode(_empty(SHORT[7]), ScriptedDriver([(0.5, 0.0, 0.0)] * 4 + [(0.5, -0.35, 0.0)]),
                       world=world)

@@ -131,6 +131,8 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
     assert graph.stat().st_mtime_ns > stamp
     with pytest.raises(CommandError, match="--backend"):
         demo_command(out=tmp_path / "demo", backend="tensorrt")     # refused before any work
+    with pytest.raises(CommandError, match="--intervention-weight: must be >= 0, got -1"):
+        demo_command(out=tmp_path / "demo", intervention_weight=-1)
     assert not (tmp_path / "demo").exists()
 
     runs = {b: evaluate("model", "sim-short", tmp_path / b / "r.json", checkpoint=folder, workers=1,
@@ -172,6 +174,9 @@ def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
     assert tuned.train.epochs == 2 and tuned.model == cfg.model and tuned.control == cfg.control
     assert [learning_rate(e, tuned.train) for e in (0, 1)] == [cfg.train.lr / 2, cfg.train.lr_second_phase]
     assert learning_rate(0, finetune_config(cfg, 1).train) == cfg.train.lr / 2
+    assert tuned.data == cfg.data
+    weighted = finetune_config(cfg, 1, {"interventions*": 3})
+    assert weighted.data.weights == {"interventions*": 3.0} and cfg.data.weights == {}
 
 
 def test_tracker_driver_follows_the_experts_plan_with_the_recipes_tracker(tmp_path):

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -137,6 +138,27 @@ def test_sampler_is_a_function_of_seed_epoch_and_rank(tiny_data):
     ranks = [list(EpochSampler(ds, 0, True, rank=r, world=3)) for r in range(3)]
     assert set(sum(ranks, [])) == set(range(len(ds)))          # every sample, padded by wrapping
     assert len({len(r) for r in ranks}) == 1
+
+
+class _Weighted:
+    weights = np.array([3.0, 0.0, 0.5, 0.5, 1.0, 1.0])
+
+    def __len__(self) -> int:
+        return len(self.weights)
+
+
+def test_weighted_sampler_draws_each_sample_its_weight_per_epoch():
+    epochs = []
+    for epoch in range(6):
+        ranks = [EpochSampler(_Weighted(), 0, True, rank=r, world=2) for r in range(2)]
+        for s in ranks:
+            s.set_epoch(epoch)
+        assert [len(s) for s in ranks] == [3, 3]                     # round(sum of weights) = 6
+        counts = np.bincount(sum((list(s) for s in ranks), []), minlength=6)
+        assert counts[[0, 1, 4, 5]].tolist() == [3, 0, 1, 1]
+        assert counts[2] + counts[3] == 1                            # one of the two halves
+        epochs.append(counts[2])
+    assert 0 < sum(epochs) < 6                                       # ... not always the same one
 
 
 def test_overfits_eight_samples(tiny_data):

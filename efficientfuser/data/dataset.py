@@ -10,7 +10,7 @@ from efficientfuser.config import Config
 
 from .augment import draw_jitter
 from .sample import SAMPLE_KEYS, sample_arrays, to_tensors
-from .sources import RawSample, open_source, stationary_subsample
+from .sources import RawSample, open_source, sample_weights, stationary_subsample
 
 __all__ = ["DrivingDataset", "SAMPLE_KEYS"]
 
@@ -23,6 +23,8 @@ class DrivingDataset(Dataset):
     drawn from (``train.seed``, epoch, index); call :meth:`set_epoch` before each epoch.
     With ``train`` and ``data.stationary_keep`` < 1, only that fraction of the standing-still
     frames is used (:func:`.sources.stationary_subsample`); evaluation sees every sample.
+    With ``train`` and ``data.weights``, :attr:`weights` holds each sample's sampling weight
+    (:func:`.sources.sample_weights`; None otherwise), which the training sampler draws by.
     """
 
     def __init__(self, path: str | Path, cfg: Config, train: bool) -> None:
@@ -36,6 +38,7 @@ class DrivingDataset(Dataset):
         keep = cfg.data.stationary_keep
         self.indices = (stationary_subsample(self.source, keep) if self.train and keep < 1.0
                         else range(len(self.source)))
+        self.weights = sample_weights(self.source, self.indices, cfg.data.weights) if self.train else None
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)

@@ -6,6 +6,8 @@ needs ``model.num_waypoints`` later frames in its route to be a sample.
 """
 from __future__ import annotations
 
+import fnmatch
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -19,6 +21,8 @@ from .safe_pickle import load_npy
 from .tcp import (FOCUS_DIR, Measurement, Supervision, find_routes, focus_image_path, image_path,
                   list_frames, parse_measurement, parse_supervision, read_measurement,
                   read_supervision, supervision_path)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,10 @@ class FolderSource:
     def describe(self, i: int) -> str:
         route, pos = self.index[i]
         return f"{route} frame {self.frames[route][pos]:04d}"
+
+    def route_name(self, i: int) -> str:
+        """The route folder of sample ``i``, relative to ``root`` (``expert/train_0003``)."""
+        return self.index[i][0].relative_to(self.root).as_posix()
 
     def state(self, i: int) -> tuple[float, np.ndarray]:
         """(speed, expert action) of sample ``i``, read without its images and futures."""
@@ -156,6 +164,13 @@ class PackedSource:
     def describe(self, i: int) -> str:
         return f"{self.path} sample {i}"
 
+    def route_name(self, i: int) -> str:
+        """The route folder of sample ``i``: its image path's folder above ``rgb/``, as stored."""
+        try:
+            return Path(_first_path(self.data["front_img"][i])).parent.parent.as_posix()
+        except ValueError as exc:
+            raise DataError(self.path, f"front_img[{i}]", str(exc)) from None
+
     def state(self, i: int) -> tuple[float, np.ndarray]:
         """(speed, expert action) of sample ``i``, read without its images and futures."""
         return self._ego(i).speed, self._supervision(i, None).action
@@ -231,6 +246,35 @@ def stationary_subsample(source: FolderSource | PackedSource, keep: float) -> li
                 continue
         indices.append(i)
     return indices
+
+
+def sample_weights(source: FolderSource | PackedSource, indices: Sequence[int],
+                   weights: dict[str, float]) -> Optional[np.ndarray]:
+    """``data.weights`` resolved per sample: the weight of the first glob matching the sample's
+    route folder, 1 where none does; None when every weight is 1. A glob that matches no route
+    folder is logged, since a typo would otherwise change nothing silently."""
+    if not weights:
+        return None
+    by_route: dict[str, float] = {}
+    used: set[str] = set()
+    out = np.ones(len(indices), dtype=np.float64)
+    for k, i in enumerate(indices):
+        name = source.route_name(i)
+        if name not in by_route:
+            match = next((p for p in weights if fnmatch.fnmatchcase(name, p)), None)
+            by_route[name] = 1.0 if match is None else weights[match]
+            used.update([match] if match is not None else [])
+        out[k] = by_route[name]
+    for pattern in weights:
+        if pattern not in used:
+            log.warning("data.weights: %r matches no route folder of %s", pattern, _where(source))
+    if out.sum() <= 0:
+        raise DataError(_where(source), "data.weights", "every sample has weight 0", kind=BAD_VALUE)
+    return None if np.all(out == 1.0) else out
+
+
+def _where(source: FolderSource | PackedSource) -> Path:
+    return source.root if isinstance(source, FolderSource) else source.path
 
 
 def open_source(path: str | Path, cfg: Config) -> FolderSource | PackedSource:

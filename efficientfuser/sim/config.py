@@ -31,6 +31,10 @@ class SimConfig:
     focus_range_m: float = 32.0
     view_center_ahead_m: float = 16.0    # both views are centred this far ahead of the ego
     draw_ego: bool = True
+    trail_s: float = 0.0                 # other vehicles are also drawn, in a darker colour, where
+                                         # they were at each policy step of the last trail_s: one
+                                         # frame shows which cars move (Roach's BEV, TCP's expert
+                                         # input, draws past time steps too); 0: off
     # --- control mapping (CARLA throttle/steer/brake -> highway-env acceleration/steering)
     max_accel: float = 4.0               # throttle 1 -> +max_accel
     max_brake: float = 6.0               # brake 1 -> -max_brake
@@ -76,6 +80,7 @@ class SimConfig:
         _check(self.timeout_base_s + self.timeout_per_m_s > 0, "timeout_base_s",
                "sim.timeout_base_s and sim.timeout_per_m_s cannot both be 0")
         _check(self.blocked_speed >= 0, "blocked_speed", "must be >= 0")
+        _check(self.trail_s >= 0, "trail_s", f"must be >= 0, got {self.trail_s}")
         _check(self.arrive_tolerance_m >= 0, "arrive_tolerance_m", "must be >= 0")
         _check(self.max_vehicles >= 0, "max_vehicles", "must be >= 0")
 
@@ -83,6 +88,11 @@ class SimConfig:
     def dt(self) -> float:
         """Seconds between two observations."""
         return 1.0 / self.policy_frequency
+
+    @property
+    def trail_steps(self) -> int:
+        """Past policy steps drawn behind each other vehicle (``trail_s`` / ``dt``)."""
+        return int(round(self.trail_s * self.policy_frequency))
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

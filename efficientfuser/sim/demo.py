@@ -22,7 +22,8 @@ from efficientfuser.config import BACKENDS, Config, load_config
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", episodes: int = 32,
                  waiting_episodes: int = 16, workers: int = 2, repetitions: int = 2,
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
-                 finetune_epochs: int = 1, intervention_rounds: int = 2, backend: str = "onnx") -> int:
+                 finetune_epochs: int = 1, intervention_rounds: int = 2, intervention_weight: float = 3.0,
+                 expert_weight: float = 0.5, backend: str = "onnx") -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
 
     --backend onnx: every checkpoint the demo drives is exported beside its weights
@@ -33,19 +34,23 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
 
     After the first training the model drives other training routes while the expert watches;
     the stretches where the expert had to take over (interventions, HG-DAgger) join the data and
-    the model is fine-tuned on all of it for --finetune-epochs (0: no intervention round); then
-    again with the fine-tuned model, --intervention-rounds times in all (docs/sim_demo.md: 3
+    the model is fine-tuned on all of it for --finetune-epochs (0: no intervention round), each
+    takeover frame drawn --intervention-weight times an epoch and each expert frame
+    --expert-weight times (``data.weights``); then again with the fine-tuned model,
+    --intervention-rounds times in all (docs/sim_demo.md: 3
     epochs and one round scored DS 62.8 on one repetition of sim-short; 2 epochs and two rounds
     70.9 +- 3.6 on two repetitions, a third round did not help; with configs/sim_demo.yaml's
-    steer decoding and 96 m view and the collection in sim-short's traffic mix 78.1 +- 3.8)."""
+    steer decoding and 96 m view and the collection in sim-short's traffic mix 78.1 +- 3.8;
+    with the takeovers weighted 3 and the expert frames 0.5, 84.5 +- 3.3)."""
+    from efficientfuser.cli import CommandError
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
-    from efficientfuser.train.run import fit
 
     if backend not in BACKENDS:
-        from efficientfuser.cli import CommandError
-
         raise CommandError(f"--backend: one of {BACKENDS}, got {backend!r}")
+    for flag, value in (("--intervention-weight", intervention_weight), ("--expert-weight", expert_weight)):
+        if not value >= 0:
+            raise CommandError(f"{flag}: must be >= 0, got {value}")
     t0 = time.time()
     out = Path(out)
     cfg = load_config(config, [f"train.epochs={epochs}"] if epochs else [])
@@ -54,24 +59,11 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     collect_command(out=data / "expert", episodes=episodes, waiting_episodes=waiting_episodes, config=config,
                     workers=workers)
     print(f"[2/4] training {cfg.name} ({cfg.train.epochs} epochs)")
-    run = out / "model"
-    if not (run / "best" / "model.safetensors").exists():
-        fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True)
-    checkpoint = run / "best"
-    _prepare(checkpoint, backend)
-    for r in range(1, intervention_rounds + 1 if finetune_epochs > 0 else 1):
-        suffix = "" if r == 1 else f"_{r}"
-        print(f"[3/4] intervention round {r}/{intervention_rounds}: the model drives, the expert takes "
-              f"over where needed; fine-tuning on all the data ({finetune_epochs} epochs)")
-        collect_command(out=data / f"interventions{suffix}", episodes=intervention_episodes,
-                        waiting_episodes=intervention_waiting, workers=workers, checkpoint=checkpoint,
-                        backend=backend)
-        tuned = out / f"model_tuned{suffix}"
-        if not (tuned / "best" / "model.safetensors").exists():
-            fit(finetune_config(cfg, finetune_epochs), str(data), None, tuned, accelerator="cpu",
-                progress=True, init=checkpoint)
-        checkpoint = tuned / "best"
-        _prepare(checkpoint, backend)
+    rounds = intervention_rounds if finetune_epochs > 0 else 0
+    weights = {"expert/*": expert_weight, "interventions*": intervention_weight}
+    tune = finetune_config(cfg, finetune_epochs, weights) if rounds else cfg
+    checkpoint = _train_and_tune(cfg, tune, out, backend, workers, intervention_episodes,
+                                 intervention_waiting, rounds)
     print("[4/4] driving sim-short: model, expert, blind baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
@@ -93,6 +85,34 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     return 0
 
 
+def _train_and_tune(cfg: Config, tune: Config, out: Path, backend: str, workers: int,
+                    intervention_episodes: int, intervention_waiting: int, rounds: int) -> Path:
+    """Train ``cfg`` on ``out/data/expert``, then the intervention rounds, each fine-tuning with
+    ``tune`` on all of ``out/data``; the checkpoint to drive."""
+    from efficientfuser.sim.commands import collect_command
+    from efficientfuser.train.run import fit
+
+    data, run = out / "data", out / "model"
+    if not (run / "best" / "model.safetensors").exists():
+        fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True)
+    checkpoint = run / "best"
+    _prepare(checkpoint, backend)
+    for r in range(1, rounds + 1):
+        suffix = "" if r == 1 else f"_{r}"
+        print(f"[3/4] intervention round {r}/{rounds}: the model drives, the expert takes "
+              f"over where needed; fine-tuning on all the data ({tune.train.epochs} epochs, "
+              f"weights {tune.data.weights})")
+        collect_command(out=data / f"interventions{suffix}", episodes=intervention_episodes,
+                        waiting_episodes=intervention_waiting, workers=workers, checkpoint=checkpoint,
+                        backend=backend)
+        tuned = out / f"model_tuned{suffix}"
+        if not (tuned / "best" / "model.safetensors").exists():
+            fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint)
+        checkpoint = tuned / "best"
+        _prepare(checkpoint, backend)
+    return checkpoint
+
+
 def _prepare(checkpoint: Path, backend: str) -> None:
     """Make ``checkpoint`` drivable on ``backend``: for onnx, its graph beside the weights
     (written again when the weights are newer)."""
@@ -105,9 +125,11 @@ def _prepare(checkpoint: Path, backend: str) -> None:
         export_onnx(model, cfg, graph, dynamo=False)
 
 
-def finetune_config(cfg: Config, epochs: int) -> Config:
+def finetune_config(cfg: Config, epochs: int, weights: dict[str, float] | None = None) -> Config:
     """The recipe for the intervention round: ``epochs`` epochs from the trained weights, the
-    first at half the recipe's learning rate, the rest at its second-phase rate."""
+    first at half the recipe's learning rate, the rest at its second-phase rate; ``weights``
+    (``data.weights``) replace the recipe's sampling weights when given."""
     t = cfg.train
-    return replace(cfg, train=replace(t, epochs=epochs, lr=t.lr / 2, second_phase_epoch=1,
-                                      halve_every=max(epochs, 1)))
+    data = cfg.data if weights is None else replace(cfg.data, weights=dict(weights))
+    return replace(cfg, data=data, train=replace(t, epochs=epochs, lr=t.lr / 2, second_phase_epoch=1,
+                                                 halve_every=max(epochs, 1)))

@@ -25,6 +25,7 @@ ROAD = (110, 110, 110)
 MARKING = (235, 235, 235)
 EGO = (40, 90, 230)
 OTHER = (235, 190, 40)
+TRAIL = (150, 125, 45)    # where the other vehicles were (SimConfig.trail_s)
 CRASHED = (220, 40, 40)
 
 

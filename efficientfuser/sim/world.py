@@ -29,6 +29,7 @@ ahead: ends). Route completion is the distance along the planned lanes.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional, Protocol
 
@@ -539,6 +540,8 @@ class SimWorld:
         self.monitor: Optional[InfractionMonitor] = None
         self.t = 0.0
         self.steps = 0
+        # id(vehicle) -> (vehicle, its corners at the last sim.trail_steps policy steps, oldest first)
+        self._trail: dict[int, tuple[Vehicle, deque]] = {}
 
     # -- episode
     def reset(self, route: Route) -> Observation:
@@ -553,6 +556,7 @@ class SimWorld:
         self.t = 0.0
         self.steps = 0
         self._wall0 = time.perf_counter()
+        self._trail = {}
         self.monitor.update(self.ego, self.env.road, self.t)
         return self.observe()
 
@@ -567,20 +571,38 @@ class SimWorld:
     def step(self, control) -> Observation:
         if self.monitor is None:
             raise RuntimeError("SimWorld.step before reset")
+        if self.cfg.trail_steps:
+            self._remember()
         self.env.step(control_to_action(control, self.cfg))
         self.t += self.cfg.dt
         self.steps += 1
         self.monitor.update(self.ego, self.env.road, self.t)
         return self.observe()
 
-    def views(self) -> tuple[np.ndarray, np.ndarray]:
+    def _remember(self) -> None:
+        """Before a step: add the other vehicles' boxes to their trails (vehicles gone are
+        forgotten; one seen for the first time has no trail yet)."""
+        trail = {}
+        for v in self._drawn_vehicles():
+            if v is self.ego:
+                continue
+            old = self._trail.get(id(v))
+            past = old[1] if old is not None and old[0] is v else deque(maxlen=self.cfg.trail_steps)
+            past.append(render.vehicle_corners(v.position, v.heading, v.LENGTH, v.WIDTH))
+            trail[id(v)] = (v, past)
+        self._trail = trail
+
+    def _drawn_vehicles(self) -> list[Vehicle]:
         ego = self.ego
-        boxes = []
-        for v in self.env.road.vehicles:
-            if v is ego and not self.cfg.draw_ego:
-                continue
-            if np.linalg.norm(v.position - ego.position) > 90:
-                continue
+        return [v for v in self.env.road.vehicles if (v is not ego or self.cfg.draw_ego)
+                and np.linalg.norm(v.position - ego.position) <= 90]
+
+    def views(self) -> tuple[np.ndarray, np.ndarray]:
+        """(main, focus) views of this step. With ``sim.trail_s`` the other vehicles' trails
+        are drawn first (the previous steps' boxes), then every vehicle's box on top."""
+        ego = self.ego
+        boxes = [(c, render.TRAIL) for _v, past in self._trail.values() for c in past]
+        for v in self._drawn_vehicles():
             color = render.EGO if v is ego else render.OTHER
             if v.crashed:
                 color = render.CRASHED

@@ -28,12 +28,19 @@ def learning_rate(epoch: int, cfg: TrainConfig) -> float:
 class EpochSampler(Sampler[int]):
     """A permutation drawn from (seed, epoch), strided over the ranks (padded to equal length).
     ``set_epoch`` (Lightning calls it before each epoch's loader starts) also tells the dataset,
-    whose augmentation is drawn from (seed, epoch, index)."""
+    whose augmentation is drawn from (seed, epoch, index).
+
+    A dataset with sampling ``weights`` (``data.weights``) gives epochs of round(sum(weights))
+    draws, sample i drawn floor or ceil of its weight (scaled to that total) times: systematic
+    sampling over the samples in order, so a weight of 0.5 takes every other frame of a route
+    and 3 takes each frame three times."""
 
     def __init__(self, dataset: DrivingDataset, seed: int, shuffle: bool, rank: int = 0, world: int = 1):
         self.dataset, self.seed, self.shuffle, self.rank, self.world = dataset, seed, shuffle, rank, world
         self.epoch = 0
-        self.per_rank = math.ceil(len(dataset) / world)
+        self.weights = getattr(dataset, "weights", None)
+        self.total = len(dataset) if self.weights is None else max(1, round(float(self.weights.sum())))
+        self.per_rank = math.ceil(self.total / world)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -44,9 +51,14 @@ class EpochSampler(Sampler[int]):
         return self.per_rank
 
     def __iter__(self) -> Iterator[int]:
-        n = len(self.dataset)
-        order = (np.random.default_rng([self.seed, self.epoch]).permutation(n) if self.shuffle
-                 else np.arange(n))
+        rng = np.random.default_rng([self.seed, self.epoch])
+        if self.weights is None:
+            order = rng.permutation(self.total) if self.shuffle else np.arange(self.total)
+        else:
+            edges = np.cumsum(self.weights) * (self.total / self.weights.sum())  # (n,) ends at total
+            picks = np.minimum(np.searchsorted(edges, rng.random() + np.arange(self.total), side="right"),
+                               len(edges) - 1)                                  # (total,) in order
+            order = rng.permutation(picks) if self.shuffle else picks
         order = np.resize(order, self.per_rank * self.world)  # pad by wrapping around
         return iter(order[self.rank::self.world].tolist())
 
