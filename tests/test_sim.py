@@ -221,6 +221,28 @@ def test_expert_waits_for_crossing_traffic(world):
     assert sum(waited) >= 5 and len(yielded_to) >= 1
 
 
+def test_run_on_makes_every_frame_up_to_the_routes_end_a_sample(tmp_path):
+    from efficientfuser.config import load_config
+    from efficientfuser.data.dataset import DrivingDataset
+    from efficientfuser.data.sources import needed_future
+
+    cfg = load_config("sim_demo")
+    k = needed_future(cfg)                                    # 8: 4 waypoints x stride 2
+    route = _empty(SHORT[0]).with_(route_id="t0")
+    plain = collect([route], tmp_path / "plain", SimConfig(), noise_fraction=0.0)
+    longer = collect([route], tmp_path / "run_on", SimConfig(), noise_fraction=0.0, run_on=k)
+    assert longer.frames == plain.frames + k
+    assert len(DrivingDataset(tmp_path / "plain", cfg, train=False)) == plain.frames - k
+    assert len(DrivingDataset(tmp_path / "run_on", cfg, train=False)) == plain.frames
+    ep = tmp_path / "run_on" / "t0"
+    last = json.loads((ep / "measurements" / f"{longer.frames - 1:04d}.json").read_text())
+    end = json.loads((tmp_path / "plain" / "t0" / "measurements" / f"{plain.frames - 1:04d}.json").read_text())
+    # straight on north (CARLA's frame: y points south) past the end, at the arrival's speed
+    assert last["y"] < end["y"] - 5 and last["x"] == pytest.approx(end["x"], abs=0.05)
+    assert last["speed"] == pytest.approx(end["speed"], abs=0.1)
+    assert np.load(ep / "supervision" / f"{longer.frames - 1:04d}.npz")["action"].tolist() == [0, 0, 0]
+
+
 def test_collect_writes_tcp_episodes(tmp_path):
     pytest.importorskip("efficientfuser.data.writer")
     routes = [SHORT[16].with_(route_id="t0", density="low")]

@@ -211,6 +211,7 @@ class _CollectJob:
     seed: int
     checkpoint: Optional[str] = None     # set: the model drives, the expert takes over
     backend: Optional[str] = None        # the model's ("torch" / "onnx"; default: its config's)
+    run_on: int = 0                      # expert episodes: steps recorded past the route's end
 
 
 _collect_job: dict = {}
@@ -235,7 +236,7 @@ def _collect_route(route: Route) -> dict:
 
     job: _CollectJob = _collect_job["job"]
     stats = collect([route], Path(job.out), SimConfig.from_dict(job.sim), noise_fraction=job.noise_fraction,
-                    seed=episode_seed(job.seed, route))
+                    seed=episode_seed(job.seed, route), run_on=job.run_on)
     return asdict(stats)
 
 
@@ -251,13 +252,14 @@ def _intervene_route(route: Route):
 
 
 def collect_routes(routes: list[Route], out: Path, sim: SimConfig, noise_fraction: float = 0.5,
-                   seed: int = 0, workers: int = 2, progress: bool = True):
+                   seed: int = 0, workers: int = 2, progress: bool = True, run_on: int = 0):
     """Expert episodes of ``routes`` written under ``out`` by ``workers`` processes; the summed
     :class:`~efficientfuser.sim.expert.CollectStats`. Each episode's noise is seeded by
-    :func:`episode_seed`, so the data is the same for any number of workers."""
+    :func:`episode_seed`, so the data is the same for any number of workers. ``run_on``: see
+    :func:`~efficientfuser.sim.expert.collect`."""
     from efficientfuser.sim.expert import CollectStats
 
-    job = _CollectJob(str(out), sim.to_dict(), float(noise_fraction), int(seed))
+    job = _CollectJob(str(out), sim.to_dict(), float(noise_fraction), int(seed), run_on=int(run_on))
     total = CollectStats()
     Path(out).mkdir(parents=True, exist_ok=True)
     for d in _map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress,
@@ -305,10 +307,14 @@ def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waitin
         stats = intervention_routes(routes, out, checkpoint, workers, backend=backend)
         print(f"{describe(stats)}; in {out} ({time.time() - t0:.1f} s)")
         return 0
+    from efficientfuser.data.sources import needed_future
+
     cfg = load_config(config)
     sim = sim_config_of(cfg)
     routes = training_routes(episodes) + training_routes(waiting_episodes, seed0=90_000, waiting=True)
-    stats = collect_routes(routes, out, sim, noise_fraction, seed, workers)
+    # past the route's end, the frames the last samples' waypoints need (the route's last 1.6 s
+    # were never samples, and a network trained without them stopped short of the end)
+    stats = collect_routes(routes, out, sim, noise_fraction, seed, workers, run_on=needed_future(cfg))
     print(f"{stats.kept}/{stats.episodes} episodes kept ({stats.crashed} crashed, dropped), "
           f"{stats.frames} frames, {stats.waiting_frames} of them yielding; in {out} "
           f"({time.time() - t0:.1f} s)")

@@ -41,7 +41,8 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     epochs and one round scored DS 62.8 on one repetition of sim-short; 2 epochs and two rounds
     70.9 +- 3.6 on two repetitions, a third round did not help; with configs/sim_demo.yaml's
     steer decoding and 96 m view and the collection in sim-short's traffic mix 78.1 +- 3.8;
-    with the takeovers weighted 3 and the expert frames 0.5, 84.5 +- 3.3)."""
+    with the takeovers weighted 3 and the expert frames 0.5, 84.5 +- 3.3; with the expert
+    episodes recorded past the route's end, 88.0 +- 3.1)."""
     from efficientfuser.cli import CommandError
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report

@@ -361,6 +361,9 @@ def beta_targets(action, k: float = BETA_TARGET_K) -> tuple[np.ndarray, np.ndarr
     return (1.0 + k * m).astype(np.float32), (1.0 + k * (1.0 - m)).astype(np.float32)
 
 
+RUN_ON_CONTROL = (0.0, 0.0, 0.0)   # past the route's end: coast straight on
+
+
 @dataclass
 class CollectStats:
     episodes: int = 0
@@ -374,7 +377,7 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
             noise_std: tuple[float, float] = (0.25, 0.15), save_every: int = 1,
             include_focus: bool = True, params: ExpertParams | None = None,
             seed: int = 0, log=None, beta_k: float = BETA_TARGET_K,
-            ap_brake_target: bool = False) -> CollectStats:
+            ap_brake_target: bool = False, run_on: int = 0) -> CollectStats:
     """Drive ``routes`` (``Route`` objects, e.g. ``suites.training_routes(n)`` or a suite)
     with the expert and write one TCP-layout episode per route under ``out_dir``.
 
@@ -391,7 +394,12 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
     which regresses the sparse braking labels to the median. ``only_ap_brake`` is then written
     as 0 unless ``ap_brake_target``: with it the dataset replaces the acc target of every
     yielding frame by TCP's full-brake Beta(0.8, 5.5), and the model learned never to start
-    (docs/sim_demo.md)."""
+    (docs/sim_demo.md).
+
+    ``run_on``: after arriving, the car coasts straight on (control 0, 0, 0) for this many
+    more steps, recorded with that control as label, so that the last frames before the route's
+    end have the later frames their waypoints need (``data.sources.needed_future``) and become
+    samples; the routes end 30 m before their spur does."""
     from efficientfuser.data.writer import EpisodeWriter
 
     cfg = sim_cfg or SimConfig()
@@ -414,18 +422,21 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
             expert.set_route(world.plan)
             hold, offset = 0, np.zeros(2)
             step, waits = 0, 0
+            def record(action, waiting: bool) -> None:
+                sup = {"action": np.array(action, dtype=np.float32),
+                       "only_ap_brake": np.array(float(waiting), dtype=np.float32)}
+                if beta_k > 0:
+                    sup["action_mu"], sup["action_sigma"] = beta_targets(action, beta_k)
+                    if not ap_brake_target:   # keep the target at the expert's action
+                        sup["only_ap_brake"] = np.array(0.0, dtype=np.float32)
+                writer.add(obs.front_rgb, measurements_of(obs), sup,
+                           focus_rgb=obs.focus_rgb if include_focus else None)
+
             try:
                 while not world.done:
                     clean = expert.step(obs)
                     if step % save_every == 0:
-                        sup = {"action": np.array(clean, dtype=np.float32),
-                               "only_ap_brake": np.array(float(expert.waiting), dtype=np.float32)}
-                        if beta_k > 0:
-                            sup["action_mu"], sup["action_sigma"] = beta_targets(clean, beta_k)
-                            if not ap_brake_target:   # keep the target at the expert's action
-                                sup["only_ap_brake"] = np.array(0.0, dtype=np.float32)
-                        writer.add(obs.front_rgb, measurements_of(obs), sup,
-                                   focus_rgb=obs.focus_rgb if include_focus else None)
+                        record(clean, expert.waiting)
                         waits += int(expert.waiting)
                     control = clean
                     if noisy:
@@ -437,6 +448,13 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
                         control = (max(acc, 0.0), float(np.clip(clean[1] + offset[1], -1, 1)),
                                    max(-acc, 0.0))
                     obs = world.step(control)
+                    step += 1
+                for _ in range(run_on if world.monitor.completed else 0):
+                    if world.ego.crashed:
+                        break
+                    if step % save_every == 0:
+                        record(RUN_ON_CONTROL, False)
+                    obs = world.step(RUN_ON_CONTROL)
                     step += 1
             except BaseException:
                 writer.abort()
