@@ -159,8 +159,8 @@ def test_trail_shows_where_a_moving_car_was(speed):
 
     assert SimConfig(trail_s=0.5).trail_steps == 2 and SimConfig().trail_steps == 0
     assert trail_pixels(0.0) == 0
-    # 8 m/s at 5 Hz: 1.6 m a step, 0.6 s of trail = 4.8 m behind the car, ~6 px at 0.5 m/px
-    # of the 64 m view; a car at rest hides its trail under its own box
+    # 8 m/s at 5 Hz: 1.6 m a step, 0.6 s of trail = 4.8 m behind the car, ~10 x 4 px at the 64 m
+    # view's 0.5 m/px (40 px measured); a car at rest hides its trail under its own box
     n = trail_pixels(0.6)
     assert (n > 20) if speed else (n == 0)
     with pytest.raises(ConfigError, match=r"sim\.trail_s"):

@@ -364,6 +364,17 @@ def beta_targets(action, k: float = BETA_TARGET_K) -> tuple[np.ndarray, np.ndarr
 RUN_ON_CONTROL = (0.0, 0.0, 0.0)   # past the route's end: coast straight on
 
 
+def _supervision(action, waiting: bool, beta_k: float, ap_brake_target: bool) -> dict:
+    """One frame's labels as :func:`collect` writes them (see there)."""
+    sup = {"action": np.array(action, dtype=np.float32),
+           "only_ap_brake": np.array(float(waiting), dtype=np.float32)}
+    if beta_k > 0:
+        sup["action_mu"], sup["action_sigma"] = beta_targets(action, beta_k)
+        if not ap_brake_target:   # keep the target at the expert's action
+            sup["only_ap_brake"] = np.array(0.0, dtype=np.float32)
+    return sup
+
+
 @dataclass
 class CollectStats:
     episodes: int = 0
@@ -422,14 +433,10 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
             expert.set_route(world.plan)
             hold, offset = 0, np.zeros(2)
             step, waits = 0, 0
+
             def record(action, waiting: bool) -> None:
-                sup = {"action": np.array(action, dtype=np.float32),
-                       "only_ap_brake": np.array(float(waiting), dtype=np.float32)}
-                if beta_k > 0:
-                    sup["action_mu"], sup["action_sigma"] = beta_targets(action, beta_k)
-                    if not ap_brake_target:   # keep the target at the expert's action
-                        sup["only_ap_brake"] = np.array(0.0, dtype=np.float32)
-                writer.add(obs.front_rgb, measurements_of(obs), sup,
+                writer.add(obs.front_rgb, measurements_of(obs),
+                           _supervision(action, waiting, beta_k, ap_brake_target),
                            focus_rgb=obs.focus_rgb if include_focus else None)
 
             try:
