@@ -11,7 +11,7 @@ from efficientfuser.config import ControlConfig
 from efficientfuser.control.mixing import (
     Controls,
     TurningStatus,
-    beta_to_unit,
+    beta_points,
     decode_beta_action,
     finalize,
     mix_dynamic,
@@ -130,8 +130,8 @@ def test_braking_cases(waypoints, speed, brake):
     (0.2, 0.6, 0.25),
     (1.0, 1.0, 0.5),
 ])
-def test_beta_to_unit(a, b, x):
-    assert beta_to_unit(a, b) == pytest.approx(x)
+def test_beta_points(a, b, x):
+    assert float(beta_points(a, b)) == pytest.approx(x)
 
 
 def test_decode_beta_action():
@@ -150,9 +150,9 @@ def test_decode_beta_action_by_the_mean():
     assert decode_beta_action([2.0, 2.0], [2.0, 0.9]).steer == pytest.approx(1.0)
     c = decode_beta_action([2.0, 2.0], [2.0, 0.9], rule="mean")
     assert (c.throttle, c.steer, c.brake) == pytest.approx((0.0, 2 * 2.0 / 2.9 - 1, 0.0))
-    assert beta_to_unit(3.0, 2.0, "mean") == pytest.approx(0.6)     # not the mode 2/3
+    assert float(beta_points(3.0, 2.0, "mean")) == pytest.approx(0.6)     # not the mode 2/3
     with pytest.raises(ValueError, match="'tcp' or 'mean'"):
-        beta_to_unit(3.0, 2.0, "median")
+        beta_points(3.0, 2.0, "median")
     # mean_steer: TCP's rule on acc (Beta(2, 0.9) snaps to full throttle), the mean on steer
     c = decode_beta_action([2.0, 2.0], [0.9, 0.9], rule="mean_steer")
     assert (c.throttle, c.steer, c.brake) == pytest.approx((1.0, 2 * 2.0 / 2.9 - 1, 0.0))

@@ -74,11 +74,6 @@ def beta_points(alpha: np.ndarray, beta: np.ndarray, rule: str = "tcp") -> np.nd
                     np.where((a <= 1) & (b > 1), 0.0, np.where((b <= 1) & (a > 1), 1.0, mean)))
 
 
-def beta_to_unit(alpha: float, beta: float, rule: str = "tcp") -> float:
-    """:func:`beta_points` of one distribution."""
-    return float(beta_points(np.float64(alpha), np.float64(beta), rule))
-
-
 def decode_actions(alpha, beta, rule: str = "tcp") -> np.ndarray:
     """(..., 2) Beta parameters over [acc, steer] -> (..., 3) [throttle, steer, brake]: each
     value decoded by ``DECODE_RULES[rule]`` (``rule``: control.beta_decode) and mapped to

@@ -263,7 +263,8 @@ def sample_weights(source: FolderSource | PackedSource, indices: Sequence[int],
         if name not in by_route:
             match = next((p for p in weights if fnmatch.fnmatchcase(name, p)), None)
             by_route[name] = 1.0 if match is None else weights[match]
-            used.update([match] if match is not None else [])
+            if match is not None:
+                used.add(match)
         out[k] = by_route[name]
     for pattern in weights:
         if pattern not in used:

@@ -354,11 +354,14 @@ BETA_TARGET_K = 0.0    # concentration of the Beta targets written by ``collect`
 def beta_targets(action, k: float = BETA_TARGET_K) -> tuple[np.ndarray, np.ndarray]:
     """Beta(alpha, beta) over [acc, steer] whose mode is the expert's action: with
     m = (acc + 1) / 2 resp. (steer + 1) / 2 (acc = throttle - brake), alpha = 1 + k m and
-    beta = 1 + k (1 - m); TCP's ``action_mu`` / ``action_sigma``."""
-    throttle, steer, brake = (float(v) for v in action)
-    acc = throttle if throttle > 0 else -brake
-    m = np.clip((np.array([acc, steer]) + 1.0) / 2.0, 0.0, 1.0)
-    return (1.0 + k * m).astype(np.float32), (1.0 + k * (1.0 - m)).astype(np.float32)
+    beta = 1 + k (1 - m); TCP's ``action_mu`` / ``action_sigma``. The same targets training
+    builds for data without them (:func:`efficientfuser.train.losses.action_beta_targets`)."""
+    import torch
+
+    from efficientfuser.train.losses import action_beta_targets
+
+    alpha, beta = action_beta_targets(torch.as_tensor(action, dtype=torch.float64), float(k))
+    return alpha.numpy().astype(np.float32), beta.numpy().astype(np.float32)
 
 
 RUN_ON_CONTROL = (0.0, 0.0, 0.0)   # past the route's end: coast straight on
