@@ -39,6 +39,8 @@ train:
   halve_every: 2
   batch_size: 32
   num_workers: 1
+  ema_decay: 0.98        # export an average of the last ~50 steps: the fine-tuning ends at a flat lr
+  channels_last: true
 extra:
   sim:
     main_size: [128, 128]

@@ -169,6 +169,9 @@ class TrainConfig:
     seed: int = 0
     val_every: int = 1
     max_steps: int = -1                    # -1: run all epochs
+    ema_decay: float = 0.0                 # > 0: export (last/, best/) and validate an exponential
+                                           # moving average of the weights, updated every step
+    channels_last: bool = False            # NHWC images and conv weights: ~20 % faster steps on CPU
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -183,6 +186,7 @@ class TrainConfig:
                    f"must divide batch_size={self.batch_size}, got {self.micro_batch_size}")
         _check(self.num_workers >= 0, s, "num_workers", "must be >= 0")
         _check(self.weight_decay >= 0, s, "weight_decay", "must be >= 0")
+        _check(0 <= self.ema_decay < 1, s, "ema_decay", f"must be in [0, 1), got {self.ema_decay}")
 
 
 BACKENDS = ("torch", "onnx")          # what runs the network when driving (control.backend)

@@ -183,12 +183,76 @@ def _weights(folder: Path) -> dict[str, torch.Tensor]:
     return load_file(str(folder / "model.safetensors"))
 
 
+def test_weight_average_follows_each_optimizer_step_and_swaps_in_and_out():
+    from types import SimpleNamespace
+
+    from efficientfuser.train.run import WeightAverage
+
+    model = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.BatchNorm1d(2))
+    module = SimpleNamespace(model=model)
+    ema = WeightAverage(decay=0.75)
+    trainer = SimpleNamespace(global_step=0)
+    ema.on_fit_start(trainer, module)
+    w0 = model[0].weight.detach().clone()
+    with torch.no_grad():
+        model[0].weight.add_(4.0)
+    model[1].num_batches_tracked.fill_(7)
+    ema.on_train_batch_end(trainer, module, None, None, 0)       # global step 0: no step taken yet
+    torch.testing.assert_close(ema.average["0.weight"], w0)
+    trainer.global_step = 1
+    for _ in range(2):                                           # the second: accumulating, skipped
+        ema.on_train_batch_end(trainer, module, None, None, 0)
+    torch.testing.assert_close(ema.average["0.weight"], w0 + 1.0)  # 0.75 w0 + 0.25 (w0 + 4)
+    assert int(ema.average["1.num_batches_tracked"]) == 7
+    with ema.applied(module):
+        torch.testing.assert_close(model[0].weight.detach(), w0 + 1.0)
+    torch.testing.assert_close(model[0].weight.detach(), w0 + 4.0)
+    restored = WeightAverage(decay=0.75)
+    restored.load_state_dict(ema.state_dict())
+    restored.on_fit_start(trainer, module)                       # keeps the restored average
+    torch.testing.assert_close(restored.average["0.weight"], w0 + 1.0)
+    assert restored.step == 1
+
+
+def test_channels_last_trains_the_same_network(tiny_data):
+    from efficientfuser.train.module import EfficientFuserModule
+
+    runs = []
+    for flag in ("false", "true"):
+        cfg = load_config("cpu_tiny", TINY + [f"train.channels_last={flag}"])
+        torch.manual_seed(0)
+        module = EfficientFuserModule(cfg, load_pretrained=False)
+        batch = _batch(cfg, tiny_data)
+        loss = compute_losses(module(batch), batch, cfg.train.loss)["total"]
+        loss.backward()
+        runs.append((module, loss.detach()))
+    (plain, loss_a), (nhwc, loss_b) = runs
+    convs = [p for p in nhwc.model.parameters() if p.dim() == 4]
+    assert convs and all(p.is_contiguous(memory_format=torch.channels_last) for p in convs)
+    assert not all(p.is_contiguous(memory_format=torch.channels_last) for p in plain.model.parameters()
+                   if p.dim() == 4)
+    torch.testing.assert_close(loss_a, loss_b, rtol=1e-5, atol=1e-6)
+    pairs = [(a.grad.flatten(), b.grad.flatten()) for a, b in zip(plain.model.parameters(), nhwc.model.parameters())
+             if a.grad is not None]
+    g_a, g_b = torch.cat([a for a, _ in pairs]), torch.cat([b for _, b in pairs])
+    assert (g_a - g_b).norm() <= 1e-4 * g_a.norm()           # only the float summation order differs
+
+
+def test_ema_decay_must_be_below_one():
+    from efficientfuser.config import ConfigError
+
+    with pytest.raises(ConfigError, match="train.ema_decay"):
+        load_config("cpu_tiny", ["train.ema_decay=1.0"])
+
+
 @pytest.mark.slow
-def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_data, tmp_path):
-    cfg = load_config("cpu_tiny", TINY + ["train.epochs=2", "train.batch_size=4", "data.augment=true"])
+@pytest.mark.parametrize("ema", [0.0, 0.5])
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_data, tmp_path, ema):
+    common = TINY + ["train.batch_size=4", "data.augment=true", f"train.ema_decay={ema}"]
+    cfg = load_config("cpu_tiny", common + ["train.epochs=2"])
     straight = fit(cfg, str(tiny_data), None, tmp_path / "straight", accelerator="cpu", progress=False,
                    load_pretrained=False)
-    half = load_config("cpu_tiny", TINY + ["train.epochs=1", "train.batch_size=4", "data.augment=true"])
+    half = load_config("cpu_tiny", common + ["train.epochs=1"])
     first = fit(half, str(tiny_data), None, tmp_path / "resumed", accelerator="cpu", progress=False)
     fit(cfg, str(tiny_data), None, tmp_path / "resumed", accelerator="cpu", progress=False,
         resume=first / "checkpoints" / "last.ckpt")
@@ -196,6 +260,9 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_data, tmp_pa
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
+    live = torch.load(straight / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    moved = [k for k in a if not torch.equal(a[k], live[f"model.{k}"])]
+    assert bool(moved) == (ema > 0), moved[:3]                # exported: the average, not the live weights
 
 
 def test_init_starts_from_the_checkpoint_and_refuses_another_shape(tiny_data, tmp_path):

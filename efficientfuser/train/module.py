@@ -93,9 +93,13 @@ class EfficientFuserModule(L.LightningModule):
         super().__init__()
         self.cfg = cfg
         self.model = build_model(cfg.model, load_pretrained=load_pretrained)
+        self.memory_format = torch.channels_last if cfg.train.channels_last else torch.contiguous_format
+        self.model.to(memory_format=self.memory_format)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        return self.model(**{k: batch[k] for k in INPUT_NAMES})
+        inputs = {k: batch[k] for k in INPUT_NAMES}
+        return self.model(**{k: v.contiguous(memory_format=self.memory_format) if v.dim() == 4 else v
+                             for k, v in inputs.items()})
 
     def _step(self, batch: dict[str, torch.Tensor], stage: str) -> torch.Tensor:
         out = self(batch)

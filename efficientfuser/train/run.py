@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import logging
 import os
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import lightning as L
 import torch
@@ -25,23 +26,82 @@ from efficientfuser.train.module import DrivingDataModule, EfficientFuserModule
 log = logging.getLogger(__name__)
 
 
+class WeightAverage(L.Callback):
+    """``train.ema_decay``: an exponential moving average of the model's state, updated after
+    every optimizer step (``avg <- d avg + (1 - d) w``, BatchNorm statistics alike; integer
+    buffers copied), starting from the weights the run starts with. Validation runs on it and
+    :class:`ExportWeights` saves it; its state travels in Lightning's checkpoint (``--resume``)."""
+
+    def __init__(self, decay: float):
+        self.decay = decay
+        self.average: Optional[dict[str, torch.Tensor]] = None
+        self.step = 0                                 # the trainer's global step at the last update
+
+    def on_fit_start(self, trainer: L.Trainer, module: EfficientFuserModule) -> None:
+        if self.average is None:                      # else restored by load_state_dict (resume)
+            self.average = {k: v.detach().clone() for k, v in module.model.state_dict().items()}
+
+    @torch.no_grad()
+    def on_train_batch_end(self, trainer: L.Trainer, module: EfficientFuserModule, outputs, batch,
+                           batch_idx: int) -> None:
+        if trainer.global_step == self.step:          # accumulating gradients: no step taken
+            return
+        self.step = trainer.global_step
+        for name, value in module.model.state_dict().items():
+            average = self.average[name]
+            if average.is_floating_point():
+                average.lerp_(value, 1.0 - self.decay)
+            else:
+                average.copy_(value)
+
+    def _swap_in(self, module: EfficientFuserModule) -> dict[str, torch.Tensor]:
+        """Load the average into the model; returns the trained state it replaced."""
+        live = {k: v.detach().clone() for k, v in module.model.state_dict().items()}
+        module.model.load_state_dict(self.average)
+        return live
+
+    @contextmanager
+    def applied(self, module: EfficientFuserModule) -> Iterator[None]:
+        """The average in the model for the ``with`` block, the trained weights back after it."""
+        live = self._swap_in(module)
+        try:
+            yield
+        finally:
+            module.model.load_state_dict(live)
+
+    def on_validation_epoch_start(self, trainer: L.Trainer, module: EfficientFuserModule) -> None:
+        self._live = self._swap_in(module)
+
+    def on_validation_epoch_end(self, trainer: L.Trainer, module: EfficientFuserModule) -> None:
+        module.model.load_state_dict(self._live)
+        self._live = None
+
+    def state_dict(self) -> dict:
+        return {"average": self.average, "step": self.step}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.average, self.step = state["average"], int(state["step"])
+
+
 class ExportWeights(L.Callback):
     """After every epoch: ``last/`` and, when validation improves, ``best/`` (safetensors +
-    config.yaml), written by rank 0 only."""
+    config.yaml), written by rank 0 only; the weights of ``average`` when given."""
 
-    def __init__(self, out: Path, cfg: Config):
-        self.out, self.cfg = out, cfg
+    def __init__(self, out: Path, cfg: Config, average: Optional[WeightAverage] = None):
+        self.out, self.cfg, self.average = out, cfg, average
         self.best = float("inf")
 
     def on_train_epoch_end(self, trainer: L.Trainer, module: EfficientFuserModule) -> None:
         if not trainer.is_global_zero:
             return
-        save_checkpoint(self.out / "last", module.model, self.cfg)
         metric = trainer.callback_metrics.get("val/tcp_metric")
         value = float(metric) if metric is not None else -float(trainer.current_epoch)
-        if value <= self.best:
-            self.best = value
-            save_checkpoint(self.out / "best", module.model, self.cfg)
+        improved = value <= self.best
+        self.best = min(self.best, value)
+        with self.average.applied(module) if self.average is not None else nullcontext():
+            save_checkpoint(self.out / "last", module.model, self.cfg)
+            if improved:
+                save_checkpoint(self.out / "best", module.model, self.cfg)
 
     def state_dict(self) -> dict:
         return {"best": self.best}
@@ -80,6 +140,7 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
     if init is not None:
         load_weights(module.model, init)
     datamodule = DrivingDataModule(cfg, data, val, per_device)
+    average = WeightAverage(cfg.train.ema_decay) if cfg.train.ema_decay > 0 else None
     trainer = L.Trainer(
         default_root_dir=str(out),
         max_epochs=cfg.train.epochs,
@@ -96,7 +157,7 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
                 L.pytorch.loggers.CSVLogger(str(out), name="csv")],
         callbacks=[L.pytorch.callbacks.ModelCheckpoint(dirpath=str(out / "checkpoints"), save_last=True,
                                                        save_top_k=0, every_n_epochs=1),
-                   ExportWeights(out, cfg)],
+                   *([average] if average is not None else []), ExportWeights(out, cfg, average)],
         enable_progress_bar=progress,
         enable_model_summary=False,
         log_every_n_steps=1,
