@@ -5,6 +5,7 @@ Output folder layout (``--out``, default ``runs/<config name>``)::
     config.yaml             the resolved configuration of this run
     last/                   model.safetensors + config.yaml after the latest epoch
     best/                   the same for the best val/tcp_metric (or the latest without --val)
+                            (with train.ema_decay > 0 both hold the weights' moving average)
     checkpoints/last.ckpt   Lightning's full state (optimizer, schedule, loop) for --resume
     tb/, csv/               TensorBoard and CSV logs
 """
