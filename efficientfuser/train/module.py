@@ -97,9 +97,8 @@ class EfficientFuserModule(L.LightningModule):
         self.model.to(memory_format=self.memory_format)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        inputs = {k: batch[k] for k in INPUT_NAMES}
-        return self.model(**{k: v.contiguous(memory_format=self.memory_format) if v.dim() == 4 else v
-                             for k, v in inputs.items()})
+        return self.model(**{k: batch[k].contiguous(memory_format=self.memory_format) if batch[k].dim() == 4
+                             else batch[k] for k in INPUT_NAMES})
 
     def _step(self, batch: dict[str, torch.Tensor], stage: str) -> torch.Tensor:
         out = self(batch)

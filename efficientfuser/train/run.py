@@ -40,7 +40,7 @@ class WeightAverage(L.Callback):
 
     def on_fit_start(self, trainer: L.Trainer, module: EfficientFuserModule) -> None:
         if self.average is None:                      # else restored by load_state_dict (resume)
-            self.average = {k: v.detach().clone() for k, v in module.model.state_dict().items()}
+            self.average = _copy_state(module.model)
 
     @torch.no_grad()
     def on_train_batch_end(self, trainer: L.Trainer, module: EfficientFuserModule, outputs, batch,
@@ -57,7 +57,7 @@ class WeightAverage(L.Callback):
 
     def _swap_in(self, module: EfficientFuserModule) -> dict[str, torch.Tensor]:
         """Load the average into the model; returns the trained state it replaced."""
-        live = {k: v.detach().clone() for k, v in module.model.state_dict().items()}
+        live = _copy_state(module.model)
         module.model.load_state_dict(self.average)
         return live
 
@@ -82,6 +82,10 @@ class WeightAverage(L.Callback):
 
     def load_state_dict(self, state: dict) -> None:
         self.average, self.step = state["average"], int(state["step"])
+
+
+def _copy_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
 class ExportWeights(L.Callback):
