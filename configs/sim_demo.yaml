@@ -31,6 +31,10 @@ control:
   # parameter is below 1: open-loop steer L1 0.141 against 0.033), acc by TCP's rule, whose
   # go/stop snap was the better of the two there too (docs/sim_demo.md)
   beta_decode: mean_steer
+  # standing 10 s, creep 1.5 s (control/creep.py): a one-frame network cannot tell when the car
+  # it waits for has gone; on the six demo models of runs 28-33 this lifted DS from 84.0 to
+  # 87.8 on average (docs/sim_demo.md)
+  creep_after_s: 10.0
 train:
   epochs: 2              # then `efficientfuser demo` runs two rounds of takeovers + fine-tuning
   lr: 5.0e-4

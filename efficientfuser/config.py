@@ -222,6 +222,9 @@ class ControlConfig:
     max_throttle: float = 0.75
     waypoint_dt: float = 0.5          # seconds between waypoints
     stale_after: float = 0.5          # a sensor reading older than this (s) is stale: full brake
+    creep_after_s: float = 0.0        # standing this long (s): creep (control/creep.py); 0: off
+    creep_for_s: float = 1.5          # ... for this long (s)
+    creep_throttle: float = 0.4       # ... with at least this throttle and no brake
 
     def __post_init__(self) -> None:
         s = self._section
@@ -232,6 +235,10 @@ class ControlConfig:
         _check(0.0 <= self.tcp_alpha <= 1.0, s, "tcp_alpha", "must be in [0, 1]")
         _check(0.0 < self.max_throttle <= 1.0, s, "max_throttle", "must be in (0, 1]")
         _check(self.stale_after > 0, s, "stale_after", "must be > 0")
+        _check(self.creep_after_s >= 0, s, "creep_after_s", f"must be >= 0 (0: off), got {self.creep_after_s}")
+        _check(self.creep_for_s > 0, s, "creep_for_s", f"must be > 0, got {self.creep_for_s}")
+        _check(0.0 < self.creep_throttle <= self.max_throttle, s, "creep_throttle",
+               f"must be in (0, control.max_throttle={self.max_throttle}], got {self.creep_throttle}")
 
 
 @dataclass

@@ -254,3 +254,50 @@ def test_focus_camera_required_when_configured():
     assert_full_brake(*p.step(readings()), "missing focus_rgb")
     _, diag = p.step(readings(focus_rgb=np.zeros((40, 40, 3), np.uint8)))
     assert diag["reason"] is None
+
+
+def test_creep_unit_timing():
+    from efficientfuser.control.creep import Creep
+    from efficientfuser.control.mixing import Controls
+
+    off = Creep(0.0, 1.5, 0.4)
+    assert not any(off.active(t, 0.0) for t in np.arange(0, 60, 0.2))
+    c = Creep(after_s=10.0, for_s=1.0, throttle=0.4)
+    # standing from t=0: nothing until 10 s, then 1 s of creep, then the wait starts over
+    states = {round(t, 1): c.active(t, 0.0) for t in np.arange(0.0, 23.0, 0.5)}
+    assert [t for t, on in states.items() if on] == [10.0, 10.5, 21.0, 21.5]
+    # moving resets the wait
+    c.reset()
+    assert not c.active(0.0, 0.0) and not c.active(9.5, 0.0)
+    assert not c.active(9.8, 2.0) and not c.active(19.5, 0.0) and c.active(29.5, 0.0)
+    # while creeping: the throttle is at least creep_throttle, no brake, the policy's steer
+    assert c.apply(Controls(0.0, 0.3, 1.0)).as_tuple() == (0.4, 0.3, 0.0)
+    assert c.apply(Controls(0.6, -0.2, 0.0)).as_tuple() == (0.6, -0.2, 0.0)
+
+
+def test_creep_in_policy_after_standing():
+    braking = FakeModel(waypoints=np.zeros((1, 4, 2)), alpha=np.array([[1.5, 2.0]]),
+                        beta=np.array([[6.0, 2.0]]))    # stand: zero waypoints, braking Beta
+    cfg = small_config()
+    cfg.control = ControlConfig(creep_after_s=2.0, creep_for_s=0.5, creep_throttle=0.3)
+    p = DrivingPolicy(braking, cfg)
+    p.set_route(ROUTE)
+    out = [p.step(readings(speed=0.0, timestamp=t, stamps={}))
+           for t in np.arange(0.0, 3.0, 0.2)]
+    branches = [d["branch"] for _, d in out]
+    first = branches.index("creep")
+    assert first == 10                                  # 2.0 s of standing
+    assert branches[first:first + 3] == ["creep"] * 3   # 2.0, 2.2, 2.4 < 2.5
+    assert branches[first + 3] != "creep"
+    for (c, d), b in zip(out, branches):
+        if b == "creep":
+            assert (c.throttle, c.brake) == (0.3, 0.0)
+        else:
+            assert c.throttle == 0.0 and c.brake > 0
+    # off by default; bad settings are refused with the field named
+    assert "creep" not in [policy(braking).step(readings(speed=0.0, timestamp=t, stamps={}))[1]["branch"]
+                           for t in np.arange(0.0, 30.0, 1.0)]
+    with pytest.raises(ValueError, match="control.creep_throttle"):
+        ControlConfig(creep_throttle=0.9)          # above max_throttle 0.75
+    with pytest.raises(ValueError, match="control.creep_after_s"):
+        ControlConfig(creep_after_s=-1.0)

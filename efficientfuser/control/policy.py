@@ -27,6 +27,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from efficientfuser.config import Config
+from efficientfuser.control.creep import Creep
 from efficientfuser.control.mixing import (
     Controls,
     TurningStatus,
@@ -138,6 +139,8 @@ class DrivingPolicy:
                                     cfg.data.gps_scale)
         self.tracker = WaypointTracker(cfg.control)
         self.status = TurningStatus()
+        c = cfg.control
+        self.creep = Creep(c.creep_after_s, c.creep_for_s, c.creep_throttle)
         self.steps = 0
         self._last_reason: Optional[str] = None
 
@@ -181,6 +184,7 @@ class DrivingPolicy:
         """Forget the controllers' history (PID windows, turning status); the route stays."""
         self.tracker.reset()
         self.status.reset()
+        self.creep.reset()
         self.steps = 0
         self._last_reason = None
 
@@ -306,6 +310,9 @@ class DrivingPolicy:
         else:
             controls, info = mix_tcp(ctrl, traj, self.status.turning, cfg.control.tcp_alpha,
                                      cfg.control.max_throttle)
+        creeping = self.creep.active(r.timestamp, speed)
+        if creeping:
+            controls = self.creep.apply(controls)
         diagnostics.update(
             waypoints=out["waypoints"].tolist(),
             pred_loss_control=loss_c,
@@ -313,7 +320,7 @@ class DrivingPolicy:
             prefer=prefer,
             prefer_from_losses=computed,
             control_weight=info["control_weight"],
-            branch=info["branch"],
+            branch="creep" if creeping else info["branch"],
             turning=self.status.turning,
             ctrl=ctrl.as_dict(),
             traj=traj.as_dict(),
