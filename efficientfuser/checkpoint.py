@@ -7,11 +7,13 @@ the missing, unexpected and mismatched keys named.
 from __future__ import annotations
 
 from pathlib import Path
-
+from typing import TYPE_CHECKING
 
 from efficientfuser.config import Config, load_config
-from efficientfuser.model import EfficientFuser, build_model
 from efficientfuser.weights import WeightsError, load_strict, read_state_dict
+
+if TYPE_CHECKING:   # the network (torch) is imported by the functions that build or save one
+    from efficientfuser.model import EfficientFuser
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.yaml"
@@ -55,6 +57,8 @@ def load_weights(model: EfficientFuser, path: str | Path) -> Path:
 def load_checkpoint(path: str | Path) -> tuple[EfficientFuser, Config]:
     """The network and the configuration it was trained with, in eval mode."""
     cfg = load_config(resolve_checkpoint(path)[1])
+    from efficientfuser.model import build_model
+
     model = build_model(cfg.model, load_pretrained=False)
     load_weights(model, path)
     return model.eval(), cfg

@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Type
+from typing import TYPE_CHECKING, Type
 
-import torch
+if TYPE_CHECKING:   # torch is imported where tensors are read: the ONNX path runs without it
+    import torch
 
 
 class WeightsError(RuntimeError):
@@ -22,6 +23,8 @@ def read_state_dict(path: str | Path, error: Type[Exception] = WeightsError) -> 
         from safetensors.torch import load_file
 
         return load_file(str(path))
+    import torch
+
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # refused by weights_only, or corrupt

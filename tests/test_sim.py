@@ -254,3 +254,34 @@ def test_collect_writes_tcp_episodes(tmp_path):
         assert key in meas
     sup = np.load(ep / "supervision" / "0000.npz")
     assert sup["action"].shape == (3,)
+
+
+def test_road_shortcuts_agree_with_highway_env():
+    """TrafficRoad's neighbour search and collision pre-check skip only cars highway-env's own
+    code would pass over: same neighbours, and every pair it finds touching is a close pair."""
+    from highway_env.road.regulation import RegulatedRoad
+
+    w = SimWorld(SimConfig())
+    try:
+        obs = w.reset(SHORT[9].with_(density="high"))
+        expert = Expert(w.cfg)
+        expert.set_route(w.plan)
+        road, checked, touching = w.env.road, 0, 0
+        dt = 1.0 / w.cfg.simulation_frequency
+        for _ in range(60):
+            for v in road.vehicles:
+                assert road.neighbour_vehicles(v) == RegulatedRoad.neighbour_vehicles(road, v)
+                checked += 1
+            pairs = set(road.close_pairs(dt))
+            for i, a in enumerate(road.vehicles):
+                for j in range(i + 1, len(road.vehicles)):
+                    hit, will, _ = a._is_colliding(road.vehicles[j], dt)
+                    if hit or will:
+                        touching += 1
+                        assert (i, j) in pairs
+            if w.done:
+                break
+            obs = w.step(expert.step(obs))
+        assert checked > 300 and touching > 0   # queued cars come within the pre-check
+    finally:
+        w.close()

@@ -34,7 +34,7 @@ def read_rgb(path: str | Path, expected_hw: Optional[tuple[int, int]] = None,
     return rgb
 
 
-def write_png(path: str | Path, rgb: np.ndarray, compress_level: int = 3) -> None:
+def write_png(path: str | Path, rgb: np.ndarray, compress_level: int = 1) -> None:
     Image.fromarray(rgb, mode="RGB").save(path, format="PNG", compress_level=compress_level)
 
 

@@ -13,9 +13,9 @@ import torch
 import yaml
 
 from efficientfuser.config import Config, load_config
-from efficientfuser.model import INPUT_NAMES, OUTPUT_NAMES, EfficientFuser, build_model, example_inputs
+from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
+from efficientfuser.model import EfficientFuser, build_model, example_inputs
 
-CONFIG_METADATA_KEY = "efficientfuser_config"
 
 
 class _TupleOutputs(torch.nn.Module):

@@ -21,7 +21,7 @@ import torch
 import yaml
 
 from efficientfuser.config import Config, config_from_dict
-from efficientfuser.deploy.export import CONFIG_METADATA_KEY
+from efficientfuser.interface import CONFIG_METADATA_KEY
 from efficientfuser.model import INPUT_NAMES, OUTPUT_NAMES, EfficientFuser, example_inputs
 
 STAGES = 3

@@ -9,8 +9,7 @@ import numpy as np
 import yaml
 
 from efficientfuser.config import Config, config_from_dict
-from efficientfuser.deploy.export import CONFIG_METADATA_KEY
-from efficientfuser.model import INPUT_NAMES, OUTPUT_NAMES
+from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
 
 
 def session_options(threads: Optional[int] = None, spin: bool = False):

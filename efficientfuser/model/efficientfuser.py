@@ -17,15 +17,13 @@ from torch import nn
 
 from efficientfuser.config import ModelConfig
 from efficientfuser.model.backbone import EfficientVitBackbone
+from efficientfuser.interface import INPUT_NAMES, OUTPUT_NAMES  # noqa: F401 (re-exported)
 from efficientfuser.model.decoder import Decoder
 from efficientfuser.model.fusion import BidirectionalFusion
 from efficientfuser.model.heads import ControlHead, LossEstimator, MeasurementEncoder, WaypointGRU, mlp
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-INPUT_NAMES = ("main", "focus", "speed", "target_point", "command")
-OUTPUT_NAMES = ("waypoints", "alpha", "beta", "future_alpha", "future_beta", "pred_speed", "feature",
-                "future_feature", "pred_loss_control", "pred_loss_waypoint", "prefer")
 
 
 class EfficientFuser(nn.Module):

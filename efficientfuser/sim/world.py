@@ -43,6 +43,7 @@ from highway_env import utils
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
 
 from efficientfuser.sim import render
 from efficientfuser.sim.config import SimConfig
@@ -125,6 +126,63 @@ class TrafficRoad(RegulatedRoad):
                         loser.target_speed = 0
                         loser.is_yielding = True
                         loser.yield_timer = 0
+
+    def step(self, dt: float) -> None:
+        """``RegulatedRoad.step`` (the rules every few steps, then every car's step and the
+        collision checks), with the pairs of cars farther apart than highway-env's own spherical
+        pre-check (``RoadObject._is_colliding``) skipped in one array operation; the close pairs
+        go through ``handle_collisions`` in highway-env's order."""
+        self.steps += 1
+        if self.steps % int(1 / dt / self.REGULATION_FREQUENCY) == 0:
+            self.enforce_road_rules()
+        vehicles = self.vehicles
+        for v in vehicles:
+            v.step(dt)
+        for i, j in self.close_pairs(dt):
+            vehicles[i].handle_collisions(vehicles[j], dt)
+        for v in vehicles:
+            for other in self.objects:
+                v.handle_collisions(other, dt)
+
+    def close_pairs(self, dt: float) -> list[tuple[int, int]]:
+        """(i, j), i < j in row order: the pairs of ``vehicles`` within highway-env's spherical
+        collision pre-check, (diagonal_i + diagonal_j) / 2 + speed_i dt (a hair wider, so that
+        ties are left to highway-env)."""
+        vehicles = self.vehicles
+        if len(vehicles) < 2:
+            return []
+        pos = np.array([v.position for v in vehicles], dtype=float)              # (n, 2)
+        half = np.array([v.diagonal / 2 for v in vehicles])                       # (n,)
+        reach = half[:, None] + half[None, :] + np.array([v.speed * dt for v in vehicles])[:, None]
+        dist = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)         # (n, n)
+        close = np.triu(dist <= reach + 1e-6, k=1)
+        return [(int(i), int(j)) for i, j in zip(*np.nonzero(close))]
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        """highway-env's preceding and following vehicle on ``lane_index`` (default: the
+        vehicle's lane), testing only the cars inside the lane's box
+        (``FastRoadNetwork.near_lane``); the others cannot be on the lane."""
+        if self.neighbour_vehicles_connected_lanes or not hasattr(self.network, "near_lane"):
+            return super().neighbour_vehicles(vehicle, lane_index)
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lane = self.network.get_lane(lane_index)
+        x0, y0, x1, y1 = self.network.near_lane(lane_index)
+        s = lane.local_coordinates(vehicle.position)[0]
+        s_front = s_rear = v_front = v_rear = None
+        for v in self.vehicles + self.objects:
+            x, y = v.position[0], v.position[1]
+            if v is vehicle or not (x0 <= x <= x1 and y0 <= y <= y1) or isinstance(v, Landmark):
+                continue
+            s_v, lat_v = lane.local_coordinates(v.position)
+            if not lane.on_lane(v.position, s_v, lat_v, margin=1):
+                continue
+            if s <= s_v and (s_front is None or s_v <= s_front):
+                s_front, v_front = s_v, v
+            if s_v < s and (s_rear is None or s_v > s_rear):
+                s_rear, v_rear = s_v, v
+        return v_front, v_rear
 
     def _inside(self, v) -> bool:
         junctions = getattr(self, "junction_of", {})
