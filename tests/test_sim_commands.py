@@ -183,3 +183,20 @@ def test_tracker_driver_follows_the_experts_plan_with_the_recipes_tracker(tmp_pa
     # the sim recipe's tracker on perfect waypoints drives the first routes without a fault
     summary = evaluate("tracker", "sim-short", tmp_path / "r.json", limit=2, progress=False, config="sim_demo")
     assert summary["routes"] == 2 and summary["driving_score"] == pytest.approx(100.0)
+
+
+def test_onnx_and_expert_workers_import_no_torch():
+    """What a worker driving the expert, the baseline or an ONNX model imports leaves torch out
+    (importing it costs each spawned worker seconds)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import efficientfuser.sim.commands, efficientfuser.sim.expert, efficientfuser.sim.interventions\n"
+            "import efficientfuser.agents.sim_agent, efficientfuser.deploy.runtime, efficientfuser.checkpoint\n"
+            "from efficientfuser.sim.commands import _one_torch_thread\n"
+            "_one_torch_thread('onnx')\n"
+            "print(sorted(m for m in ('torch', 'timm', 'lightning') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "[]"

@@ -17,7 +17,6 @@ from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NA
 from efficientfuser.model import EfficientFuser, build_model, example_inputs
 
 
-
 class _TupleOutputs(torch.nn.Module):
     """The network with positional inputs and a tuple of outputs in OUTPUT_NAMES order."""
 

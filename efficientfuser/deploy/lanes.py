@@ -21,8 +21,8 @@ import torch
 import yaml
 
 from efficientfuser.config import Config, config_from_dict
-from efficientfuser.interface import CONFIG_METADATA_KEY
-from efficientfuser.model import INPUT_NAMES, OUTPUT_NAMES, EfficientFuser, example_inputs
+from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
+from efficientfuser.model import EfficientFuser, example_inputs
 
 STAGES = 3
 VIEWS = ("main", "focus")

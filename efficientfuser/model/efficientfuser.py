@@ -16,8 +16,8 @@ import torch
 from torch import nn
 
 from efficientfuser.config import ModelConfig
-from efficientfuser.model.backbone import EfficientVitBackbone
 from efficientfuser.interface import INPUT_NAMES, OUTPUT_NAMES  # noqa: F401 (re-exported)
+from efficientfuser.model.backbone import EfficientVitBackbone
 from efficientfuser.model.decoder import Decoder
 from efficientfuser.model.fusion import BidirectionalFusion
 from efficientfuser.model.heads import ControlHead, LossEstimator, MeasurementEncoder, WaypointGRU, mlp

@@ -44,7 +44,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     with the takeovers weighted 3 and the expert frames 0.5, 84.5 +- 3.3; with the expert
     episodes recorded past the route's end, 88.0 +- 3.1, but 70.9 with train.seed 1; with
     configs/sim_demo.yaml's moving average of the weights and channels-last training,
-    88.4 +- 3.1 and 81.1 with seed 1)."""
+    88.4 +- 3.1 and 81.1 with seed 1; with its creep out of a 10 s stand, 89.7 +- 2.9)."""
     from efficientfuser.cli import CommandError
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
