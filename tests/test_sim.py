@@ -266,12 +266,14 @@ def test_road_shortcuts_agree_with_highway_env():
         obs = w.reset(SHORT[9].with_(density="high"))
         expert = Expert(w.cfg)
         expert.set_route(w.plan)
-        road, checked, touching = w.env.road, 0, 0
+        road, checked, found, touching = w.env.road, 0, 0, 0
         dt = 1.0 / w.cfg.simulation_frequency
         for _ in range(60):
             for v in road.vehicles:
-                assert road.neighbour_vehicles(v) == RegulatedRoad.neighbour_vehicles(road, v)
+                pair = road.neighbour_vehicles(v)
+                assert pair == RegulatedRoad.neighbour_vehicles(road, v)
                 checked += 1
+                found += pair != (None, None)
             pairs = set(road.close_pairs(dt))
             for i, a in enumerate(road.vehicles):
                 for j in range(i + 1, len(road.vehicles)):
@@ -282,6 +284,6 @@ def test_road_shortcuts_agree_with_highway_env():
             if w.done:
                 break
             obs = w.step(expert.step(obs))
-        assert checked > 300 and touching > 0   # queued cars come within the pre-check
+        assert checked > 300 and found > 200 and touching > 0   # queued cars come within the pre-check
     finally:
         w.close()
