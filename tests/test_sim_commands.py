@@ -194,8 +194,6 @@ def test_onnx_and_expert_workers_import_no_torch():
     code = ("import sys\n"
             "import efficientfuser.sim.commands, efficientfuser.sim.expert, efficientfuser.sim.interventions\n"
             "import efficientfuser.agents.sim_agent, efficientfuser.deploy.runtime, efficientfuser.checkpoint\n"
-            "from efficientfuser.sim.commands import _one_torch_thread\n"
-            "_one_torch_thread('onnx')\n"
             "print(sorted(m for m in ('torch', 'timm', 'lightning') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1])

@@ -151,8 +151,9 @@ class DrivingPolicy:
         """A policy for a checkpoint folder (or its weights file), with the ``config.yaml`` beside
         the weights; ``backend`` ("torch" / "onnx") overrides ``control.backend``. The ONNX file
         is ``control.onnx_path`` (relative to the checkpoint folder; a single graph or a two-lane
-        folder) or ``model.onnx`` there; ``threads``: onnxruntime's cores for a single graph
-        (default all; the simulator's worker processes take one each)."""
+        folder) or ``model.onnx`` there; ``threads``: the cores the network may use, onnxruntime's
+        for a single graph or torch's (process-wide) in eager mode (default all; the simulator's
+        worker processes take one each)."""
         from efficientfuser.checkpoint import resolve_checkpoint
         from efficientfuser.config import BACKENDS, load_config
 
@@ -163,8 +164,12 @@ class DrivingPolicy:
             raise ValueError(f"backend: must be one of {BACKENDS}, got {backend!r}")
         cfg.control.backend = backend
         if backend == "torch":
+            import torch
+
             from efficientfuser.checkpoint import load_checkpoint
 
+            if threads:
+                torch.set_num_threads(threads)
             module, cfg_loaded = load_checkpoint(path)
             cfg_loaded.control.backend = backend
             return cls(TorchModel(module), cfg_loaded)

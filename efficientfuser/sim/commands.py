@@ -49,13 +49,6 @@ def checkpoint_sim_config(checkpoint: str | Path) -> SimConfig:
     return sim_config_of(load_config(resolve_checkpoint(checkpoint)[1]))
 
 
-def _backend_of(checkpoint: str | Path, backend: Optional[str]) -> str:
-    """The backend a checkpoint is driven on: ``backend``, else its config's ``control.backend``."""
-    from efficientfuser.checkpoint import resolve_checkpoint
-
-    return backend or load_config(resolve_checkpoint(checkpoint)[1]).control.backend
-
-
 def repeated(routes: list[Route], repetitions: int) -> list[Route]:
     """Each route ``repetitions`` times with its traffic reseeded (rep 0 is the suite's seed)."""
     out = []
@@ -96,20 +89,11 @@ def _make_driver(job: _Job):
     return BlindDriver()
 
 
-def _one_torch_thread(backend: Optional[str]) -> None:
-    """A worker process runs on one core; torch is imported only for a model driven in torch
-    (the ONNX, expert and baseline workers start seconds faster without it)."""
-    if backend == "torch":
-        import torch
-
-        torch.set_num_threads(1)
-
-
 def _init_worker(job: _Job) -> None:
+    """A worker runs on one core (``threads=1`` for a model); torch is imported only for a model
+    driven in torch, so the ONNX, expert and baseline workers start seconds faster."""
     from efficientfuser.sim.world import SimWorld
 
-    if job.driver == "model":
-        _one_torch_thread(_backend_of(job.checkpoint, job.backend))
     _worker_state["driver"] = _make_driver(job)
     _worker_state["world"] = SimWorld(SimConfig.from_dict(job.sim))
 
@@ -235,7 +219,6 @@ _collect_job: dict = {}
 def _init_collector(job: _CollectJob) -> None:
     _collect_job["job"] = job
     if job.checkpoint is not None:
-        _one_torch_thread(_backend_of(job.checkpoint, job.backend))
         from efficientfuser.agents.sim_agent import SimAgent
 
         _collect_job["agent"] = SimAgent.from_checkpoint(job.checkpoint, backend=job.backend, threads=1)
