@@ -191,6 +191,31 @@ def test_waypoint_stride_takes_every_kth_future_frame_in_folders_and_packed(tmp_
         short[0]
 
 
+def test_folder_frames_are_parsed_once_and_read_back_unchanged(tmp_path, monkeypatch):
+    import efficientfuser.data.sources as sources
+
+    route = tmp_path / "town01" / "r"
+    write_tcp_route(route, tcp_frames(100.0, 50.0, 2.0, 1.0, 0.0, (110.0, 45.0), -1, n=10))
+    fresh = [DrivingDataset(tmp_path, CFG, train=False)[i] for i in range(6)]
+    parsed = {"measurement": 0, "supervision": 0}
+
+    def counting(name, read):
+        def wrapper(*args):
+            parsed[name] += 1
+            return read(*args)
+        return wrapper
+
+    monkeypatch.setattr(sources, "read_measurement", counting("measurement", sources.read_measurement))
+    monkeypatch.setattr(sources, "read_supervision", counting("supervision", sources.read_supervision))
+    ds = DrivingDataset(tmp_path, CFG, train=False)
+    assert len(ds) == 6                                # 10 frames, 4 waypoints
+    for _ in range(2):                                 # two epochs
+        for i in range(len(ds)):
+            for key in SAMPLE_KEYS:
+                np.testing.assert_array_equal(ds[i][key].numpy(), fresh[i][key].numpy(), err_msg=key)
+    assert parsed == {"measurement": 10, "supervision": 10}   # each frame once, not 2 x 6 x 5
+
+
 def test_standing_frames_are_thinned_for_training_only(tmp_path):
     frames = tcp_frames(0.0, 0.0, 0.0, 0.0, 0.0, (10.0, 0.0), 4, n=14)
     for k, f in enumerate(frames):

@@ -179,6 +179,21 @@ def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
     assert weighted.data.weights == {"interventions*": 3.0} and cfg.data.weights == {}
 
 
+def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
+    from efficientfuser.cli import CommandError
+    from efficientfuser.sim.demo import demo_command, round_configs
+
+    cfg = load_config("sim_demo")
+    weights = {"interventions*": 3.0}
+    tunes = round_configs(cfg, 3, 1, 2, weights)
+    assert [t.train.epochs for t in tunes] == [1, 1, 2]
+    assert all(t.data.weights == weights for t in tunes)
+    assert [t.train.epochs for t in round_configs(cfg, 2, 1, 0, weights)] == [1, 1]   # 0: as the others
+    assert round_configs(cfg, 0, 1, 2, weights) == []
+    with pytest.raises(CommandError, match="--last-finetune-epochs: must be >= 0, got -1"):
+        demo_command(out=Path("/nonexistent/demo"), last_finetune_epochs=-1)
+
+
 def test_tracker_driver_follows_the_experts_plan_with_the_recipes_tracker(tmp_path):
     # the sim recipe's tracker on perfect waypoints drives the first routes without a fault
     summary = evaluate("tracker", "sim-short", tmp_path / "r.json", limit=2, progress=False, config="sim_demo")

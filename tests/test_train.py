@@ -207,11 +207,14 @@ def test_weight_average_follows_each_optimizer_step_and_swaps_in_and_out():
     with ema.applied(module):
         torch.testing.assert_close(model[0].weight.detach(), w0 + 1.0)
     torch.testing.assert_close(model[0].weight.detach(), w0 + 4.0)
+    trainer.global_step = 2                                      # still follows the live weights
+    ema.on_train_batch_end(trainer, module, None, None, 0)
+    torch.testing.assert_close(ema.average["0.weight"], w0 + 1.75)  # 0.75 (w0 + 1) + 0.25 (w0 + 4)
     restored = WeightAverage(decay=0.75)
     restored.load_state_dict(ema.state_dict())
     restored.on_fit_start(trainer, module)                       # keeps the restored average
-    torch.testing.assert_close(restored.average["0.weight"], w0 + 1.0)
-    assert restored.step == 1
+    torch.testing.assert_close(restored.average["0.weight"], w0 + 1.75)
+    assert restored.step == 2
 
 
 def test_channels_last_trains_the_same_network(tiny_data):

@@ -45,7 +45,9 @@ def needed_future(cfg: Config) -> int:
 
 
 class FolderSource:
-    """Samples straight from route folders found under ``root``."""
+    """Samples straight from route folders found under ``root``. Each frame's measurement and
+    supervision are parsed once and kept (a few hundred bytes each; a sample reads its own and
+    its future frames', so without the cache every frame is parsed ~9 times an epoch)."""
 
     def __init__(self, root: str | Path, cfg: Config) -> None:
         self.root = Path(root)
@@ -57,6 +59,21 @@ class FolderSource:
         self.index: list[tuple[Path, int]] = [
             (route, pos) for route in self.routes
             for pos in range(len(self.frames[route]) - n_future)]
+        self._measurements: dict[tuple[Path, int], Measurement] = {}
+        self._supervisions: dict[tuple[Path, int], Supervision] = {}
+
+    def _measurement(self, route: Path, frame: int) -> Measurement:
+        key = (route, frame)
+        if key not in self._measurements:
+            self._measurements[key] = read_measurement(route / "measurements" / f"{frame:04d}.json")
+        return self._measurements[key]
+
+    def _supervision(self, route: Path, frame: int) -> Supervision:
+        key = (route, frame)
+        if key not in self._supervisions:
+            self._supervisions[key] = read_supervision(supervision_path(route, frame),
+                                                       self.cfg.model.feature_dim)
+        return self._supervisions[key]
 
     def __len__(self) -> int:
         return len(self.index)
@@ -73,8 +90,7 @@ class FolderSource:
         """(speed, expert action) of sample ``i``, read without its images and futures."""
         route, pos = self.index[i]
         frame = self.frames[route][pos]
-        speed = read_measurement(route / "measurements" / f"{frame:04d}.json").speed
-        return speed, read_supervision(supervision_path(route, frame), self.cfg.model.feature_dim).action
+        return self._measurement(route, frame).speed, self._supervision(route, frame).action
 
     def raw(self, i: int) -> RawSample:
         route, pos = self.index[i]
@@ -82,13 +98,10 @@ class FolderSource:
         frame = frames[pos]
         n_wp, n_fut = self.cfg.model.num_waypoints, self.cfg.model.future_steps
         k = self.cfg.data.waypoint_stride
-        meas_dir = route / "measurements"
-        ego = read_measurement(meas_dir / f"{frame:04d}.json")
-        future = [read_measurement(meas_dir / f"{f:04d}.json") for f in frames[pos + k:pos + k * n_wp + 1:k]]
-        dim = self.cfg.model.feature_dim
-        sup = read_supervision(supervision_path(route, frame), dim)
-        fut_sup = [read_supervision(supervision_path(route, f), dim)
-                   for f in frames[pos + k:pos + k * n_fut + 1:k]]
+        ego = self._measurement(route, frame)
+        future = [self._measurement(route, f) for f in frames[pos + k:pos + k * n_wp + 1:k]]
+        sup = self._supervision(route, frame)
+        fut_sup = [self._supervision(route, f) for f in frames[pos + k:pos + k * n_fut + 1:k]]
         return RawSample(
             where=f"{route} frame {frame:04d}", image=image_path(route, frame),
             focus_image=focus_image_path(route, frame), ego=ego,

@@ -23,7 +23,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
                  waiting_episodes: int = 16, workers: int = 2, repetitions: int = 2,
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
                  finetune_epochs: int = 1, intervention_rounds: int = 2, intervention_weight: float = 3.0,
-                 expert_weight: float = 0.5, backend: str = "onnx") -> int:
+                 expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 2) -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
 
     --backend onnx: every checkpoint the demo drives is exported beside its weights
@@ -37,21 +37,25 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     the model is fine-tuned on all of it for --finetune-epochs (0: no intervention round), each
     takeover frame drawn --intervention-weight times an epoch and each expert frame
     --expert-weight times (``data.weights``); then again with the fine-tuned model,
-    --intervention-rounds times in all (docs/sim_demo.md: 3
+    --intervention-rounds times in all; the last round's fine-tuning runs
+    --last-finetune-epochs (0: --finetune-epochs) (docs/sim_demo.md: 3
     epochs and one round scored DS 62.8 on one repetition of sim-short; 2 epochs and two rounds
     70.9 +- 3.6 on two repetitions, a third round did not help; with configs/sim_demo.yaml's
     steer decoding and 96 m view and the collection in sim-short's traffic mix 78.1 +- 3.8;
     with the takeovers weighted 3 and the expert frames 0.5, 84.5 +- 3.3; with the expert
     episodes recorded past the route's end, 88.0 +- 3.1, but 70.9 with train.seed 1; with
     configs/sim_demo.yaml's moving average of the weights and channels-last training,
-    88.4 +- 3.1 and 81.1 with seed 1; with its creep out of a 10 s stand, 89.7 +- 2.9)."""
+    88.4 +- 3.1 and 81.1 with seed 1; with its creep out of a 10 s stand, 89.7 +- 2.9, five
+    trainings 87.1 on average; three seeds on the faster training 82.2 with one epoch in the
+    last round, 86.8 with two)."""
     from efficientfuser.cli import CommandError
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
 
     if backend not in BACKENDS:
         raise CommandError(f"--backend: one of {BACKENDS}, got {backend!r}")
-    for flag, value in (("--intervention-weight", intervention_weight), ("--expert-weight", expert_weight)):
+    for flag, value in (("--intervention-weight", intervention_weight), ("--expert-weight", expert_weight),
+                        ("--last-finetune-epochs", last_finetune_epochs)):
         if not value >= 0:
             raise CommandError(f"{flag}: must be >= 0, got {value}")
     t0 = time.time()
@@ -64,9 +68,9 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     print(f"[2/4] training {cfg.name} ({cfg.train.epochs} epochs)")
     rounds = intervention_rounds if finetune_epochs > 0 else 0
     weights = {"expert/*": expert_weight, "interventions*": intervention_weight}
-    tune = finetune_config(cfg, finetune_epochs, weights) if rounds else cfg
-    checkpoint = _train_and_tune(cfg, tune, out, backend, workers, intervention_episodes,
-                                 intervention_waiting, rounds)
+    tunes = round_configs(cfg, rounds, finetune_epochs, last_finetune_epochs, weights)
+    checkpoint = _train_and_tune(cfg, tunes, out, backend, workers, intervention_episodes,
+                                 intervention_waiting)
     print("[4/4] driving sim-short: model, expert, blind baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
@@ -88,10 +92,10 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     return 0
 
 
-def _train_and_tune(cfg: Config, tune: Config, out: Path, backend: str, workers: int,
-                    intervention_episodes: int, intervention_waiting: int, rounds: int) -> Path:
-    """Train ``cfg`` on ``out/data/expert``, then the intervention rounds, each fine-tuning with
-    ``tune`` on all of ``out/data``; the checkpoint to drive."""
+def _train_and_tune(cfg: Config, tunes: list[Config], out: Path, backend: str, workers: int,
+                    intervention_episodes: int, intervention_waiting: int) -> Path:
+    """Train ``cfg`` on ``out/data/expert``, then one intervention round per entry of ``tunes``,
+    each fine-tuning with its config on all of ``out/data``; the checkpoint to drive."""
     from efficientfuser.sim.commands import collect_command
     from efficientfuser.train.run import fit
 
@@ -100,7 +104,8 @@ def _train_and_tune(cfg: Config, tune: Config, out: Path, backend: str, workers:
         fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True)
     checkpoint = run / "best"
     _prepare(checkpoint, backend)
-    for r in range(1, rounds + 1):
+    rounds = len(tunes)
+    for r, tune in enumerate(tunes, start=1):
         suffix = "" if r == 1 else f"_{r}"
         print(f"[3/4] intervention round {r}/{rounds}: the model drives, the expert takes "
               f"over where needed; fine-tuning on all the data ({tune.train.epochs} epochs, "
@@ -126,6 +131,16 @@ def _prepare(checkpoint: Path, backend: str) -> None:
 
         model, cfg = load_checkpoint(checkpoint)
         export_onnx(model, cfg, graph, dynamo=False)
+
+
+def round_configs(cfg: Config, rounds: int, epochs: int, last_epochs: int,
+                  weights: dict[str, float]) -> list[Config]:
+    """The fine-tuning recipe of each intervention round (:func:`finetune_config`): ``epochs``
+    epochs each, the last round ``last_epochs`` where that is > 0."""
+    per_round = [epochs] * rounds
+    if rounds and last_epochs > 0:
+        per_round[-1] = last_epochs
+    return [finetune_config(cfg, n, weights) for n in per_round]
 
 
 def finetune_config(cfg: Config, epochs: int, weights: dict[str, float] | None = None) -> Config:

@@ -41,6 +41,13 @@ class WeightAverage(L.Callback):
     def on_fit_start(self, trainer: L.Trainer, module: EfficientFuserModule) -> None:
         if self.average is None:                      # else restored by load_state_dict (resume)
             self.average = _copy_state(module.model)
+        # the live tensors, paired with their averages once: load_state_dict copies into them in
+        # place, so the pairs stay valid; one foreach lerp instead of ~1200 (12 ms -> 3 ms a step)
+        live = module.model.state_dict()
+        floats = [k for k, v in live.items() if v.is_floating_point()]
+        others = [k for k, v in live.items() if not v.is_floating_point()]
+        self._pairs = ([self.average[k] for k in floats], [live[k] for k in floats],
+                       [(self.average[k], live[k]) for k in others])
 
     @torch.no_grad()
     def on_train_batch_end(self, trainer: L.Trainer, module: EfficientFuserModule, outputs, batch,
@@ -48,12 +55,10 @@ class WeightAverage(L.Callback):
         if trainer.global_step == self.step:          # accumulating gradients: no step taken
             return
         self.step = trainer.global_step
-        for name, value in module.model.state_dict().items():
-            average = self.average[name]
-            if average.is_floating_point():
-                average.lerp_(value, 1.0 - self.decay)
-            else:
-                average.copy_(value)
+        averages, values, others = self._pairs
+        torch._foreach_lerp_(averages, values, 1.0 - self.decay)
+        for average, value in others:                 # integer buffers (BatchNorm's step count)
+            average.copy_(value)
 
     def _swap_in(self, module: EfficientFuserModule) -> dict[str, torch.Tensor]:
         """Load the average into the model; returns the trained state it replaced."""
@@ -165,7 +170,7 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
                    *([average] if average is not None else []), ExportWeights(out, cfg, average)],
         enable_progress_bar=progress,
         enable_model_summary=False,
-        log_every_n_steps=1,
+        log_every_n_steps=10,
         num_sanity_val_steps=0,
         deterministic=False,
     )
