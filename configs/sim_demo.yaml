@@ -42,7 +42,8 @@ train:
   second_phase_epoch: 2
   halve_every: 2
   batch_size: 32
-  num_workers: 0         # samples read in the training process, which then gets both cores' threads: 1.91-1.95 it/s against 1.61-1.63 with one loader worker
+  num_workers: 0         # samples read in the training process, which then gets both cores' torch
+                         # threads: 1.91-1.95 it/s against 1.61-1.63 with one loader worker
   ema_decay: 0.98        # export an average of the last ~50 steps: the fine-tuning ends at a flat lr
   channels_last: true
 extra:
