@@ -11,8 +11,8 @@ from efficientfuser.config import Config
 from .errors import MISSING_FILE, DataError
 from .images import read_rgb
 from .sources import FolderSource, PackedSource, open_source
-from .tcp import (FOCUS_DIR, focus_image_path, image_path, list_frames, read_measurement,
-                  read_supervision, supervision_path)
+from .tcp import (FOCUS_DIR, focus_image_path, image_path, list_frames, measurement_path,
+                  read_measurement, read_supervision, supervision_path)
 
 
 @dataclass
@@ -62,7 +62,7 @@ def _check_folders(src: FolderSource, cfg: Config, report: CheckReport, decode: 
         frames = list_frames(route)
         report.frames += len(frames)
         for frame in frames:
-            _attempt(report, lambda: read_measurement(route / "measurements" / f"{frame:04d}.json"))
+            _attempt(report, lambda: read_measurement(measurement_path(route, frame)))
             _attempt(report, lambda: read_supervision(supervision_path(route, frame), dim))
             _attempt(report, lambda: _check_image(image_path(route, frame), cfg.data.camera_size,
                                                   decode, "rgb"))

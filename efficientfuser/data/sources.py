@@ -19,7 +19,7 @@ from efficientfuser.config import Config
 from .errors import BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINITE, DataError
 from .safe_pickle import load_npy
 from .tcp import (FOCUS_DIR, Measurement, Supervision, find_routes, focus_image_path, image_path,
-                  list_frames, parse_measurement, parse_supervision, read_measurement,
+                  list_frames, measurement_path, parse_measurement, parse_supervision, read_measurement,
                   read_supervision, supervision_path)
 
 log = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ class FolderSource:
     def _measurement(self, route: Path, frame: int) -> Measurement:
         key = (route, frame)
         if key not in self._measurements:
-            self._measurements[key] = read_measurement(route / "measurements" / f"{frame:04d}.json")
+            self._measurements[key] = read_measurement(measurement_path(route, frame))
         return self._measurements[key]
 
     def _supervision(self, route: Path, frame: int) -> Supervision:

@@ -163,6 +163,10 @@ def read_measurement(path: str | Path) -> Measurement:
     return parse_measurement(read_json(path), path)
 
 
+def measurement_path(route: Path, frame: int) -> Path:
+    return route / MEAS_DIR / f"{frame:04d}.json"
+
+
 def supervision_path(route: Path, frame: int) -> Path:
     """TCP's pickled ``%04d.npy`` if present, else this project's ``%04d.npz`` if present,
     else the ``.npy`` name (reading it then reports the file missing)."""

@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import BAD_VALUE, MISSING_KEY, NON_FINITE, DataError
 from .images import write_png
-from .tcp import FOCUS_DIR, MEAS_DIR, RGB_DIR, SUP_DIR, parse_measurement
+from .tcp import FOCUS_DIR, MEAS_DIR, RGB_DIR, SUP_DIR, measurement_path, parse_measurement
 
 PARTIAL_PREFIX = ".partial-"
 
@@ -87,7 +87,7 @@ class EpisodeWriter:
         elif (self.partial / FOCUS_DIR).is_dir():
             raise DataError(where, "focus_rgb", "missing, earlier frames had one")
         write_png(self.partial / RGB_DIR / f"{frame:04d}.png", front_rgb)
-        (self.partial / MEAS_DIR / f"{frame:04d}.json").write_text(json.dumps(meas, indent=1))
+        measurement_path(self.partial, frame).write_text(json.dumps(meas, indent=1))
         np.savez(self.partial / SUP_DIR / f"{frame:04d}.npz", **sup)
         self.count += 1
         return frame
