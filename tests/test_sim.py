@@ -203,6 +203,20 @@ def test_expert_arrives(world, i):
     assert res.outside_lanes_percent < 5
 
 
+def test_a_driver_that_does_not_look_drives_the_same_episode_without_images(world):
+    """The expert reads no image, so its views are not drawn; drawing them changes nothing."""
+    seen = {}
+
+    def watch(obs, control, w):
+        seen.setdefault(w.draw_views, []).append(obs.front_rgb is None and obs.focus_rgb is None)
+
+    blind = run_episode(SHORT[9], Expert(world.cfg), world=world, on_step=watch)
+    drawn = run_episode(SHORT[9], Expert(world.cfg), world=world, on_step=watch, views=True)
+    assert all(seen[False]) and not any(seen[True])
+    assert blind.controls == drawn.controls and blind.steps == drawn.steps > 10
+    assert blind.infractions == drawn.infractions and blind.route_completion == drawn.route_completion
+    assert world.draw_views                     # the world is handed back drawing
+
 def test_expert_waits_for_crossing_traffic(world):
     """A car timed to cross in front: the expert brakes (yields) at some point, no crash."""
     route = SHORT[7].with_(seed=2, traffic_override=Traffic(initial=0, rate=0.0, challenger=True))

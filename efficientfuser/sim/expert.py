@@ -53,6 +53,8 @@ class ExpertParams:
 class Expert:
     """Privileged rule-based driver; ``step(obs) -> (throttle, steer, brake)``."""
 
+    uses_views = False              # reads the privileged state, never the images
+
     def __init__(self, cfg: SimConfig | None = None, params: ExpertParams | None = None) -> None:
         self.cfg = cfg or SimConfig()
         self.p = params or ExpertParams()
@@ -265,6 +267,8 @@ class Expert:
 class BlindDriver:
     """The blind baseline: constant throttle, zero steering, no brake."""
 
+    uses_views = False
+
     def __init__(self, throttle: float = 0.5) -> None:
         self.throttle = float(throttle)
 
@@ -284,6 +288,8 @@ class PlanTracker:
     apart (what a perfect network would predict), steered and throttled by
     :class:`~efficientfuser.control.pid.WaypointTracker` with ``control``. It measures the
     tracker alone (docs/sim_demo.md: TCP's gains scored DS 66, the sim recipe's 100)."""
+
+    uses_views = False
 
     def __init__(self, cfg: SimConfig, control, num_waypoints: int = 4) -> None:
         self.cfg, self.control, self.n = cfg, control, int(num_waypoints)

@@ -440,8 +440,8 @@ class Privileged:
 
 @dataclass
 class Observation:
-    front_rgb: np.ndarray                 # (H, W, 3) uint8, main view
-    focus_rgb: np.ndarray                 # (h, w, 3) uint8, zoomed view, same centre
+    front_rgb: Optional[np.ndarray]       # (H, W, 3) uint8, main view (None: not drawn)
+    focus_rgb: Optional[np.ndarray]       # (h, w, 3) uint8, zoomed view, same centre
     speed: float                          # m/s
     position: tuple[float, float]         # (north, east) m, GPS-like
     compass: float                        # rad, clockwise from north
@@ -452,6 +452,9 @@ class Observation:
 
 
 class Driver(Protocol):
+    """A driver whose ``uses_views`` is False (the expert, the baselines) reads no image, so
+    :func:`run_episode` does not draw them: a fifth of the expert's evaluation time."""
+
     def reset(self) -> None: ...
     def set_route(self, route_points: list) -> None: ...
     def step(self, observation: Observation): ...
@@ -600,6 +603,7 @@ class SimWorld:
         self.steps = 0
         # id(vehicle) -> (vehicle, its corners at the last sim.trail_steps policy steps, oldest first)
         self._trail: dict[int, tuple[Vehicle, deque]] = {}
+        self.draw_views = True      # False: observations carry no images (front_rgb None)
 
     # -- episode
     def reset(self, route: Route) -> Observation:
@@ -673,7 +677,7 @@ class SimWorld:
 
     def observe(self) -> Observation:
         ego = self.ego
-        main, focus = self.views()
+        main, focus = self.views() if self.draw_views else (None, None)
         ne = world_to_ne(ego.position)
         target, command = self.planner.run_step(ne)
         return Observation(
@@ -736,12 +740,16 @@ class EpisodeResult:
 
 
 def run_episode(route: Route, driver, sim_cfg: SimConfig | None = None, record_frames: bool = False,
-                on_step: Optional[Callable] = None, world: Optional[SimWorld] = None) -> EpisodeResult:
+                on_step: Optional[Callable] = None, world: Optional[SimWorld] = None,
+                views: Optional[bool] = None) -> EpisodeResult:
     """Drive ``route`` with ``driver`` (``reset()``, ``set_route(plan)``, ``step(obs) ->
     (throttle, steer, brake)``) until the route ends. ``on_step(obs, control, world)`` is
-    called after each control; pass ``world`` to reuse one simulator across routes."""
+    called after each control; pass ``world`` to reuse one simulator across routes. ``views``:
+    draw the images (default: unless the driver's ``uses_views`` is False and no frames are
+    recorded); the episode is the same either way."""
     own = world is None
     world = world or SimWorld(sim_cfg)
+    world.draw_views = bool(views) if views is not None else (record_frames or getattr(driver, "uses_views", True))
     try:
         obs = world.reset(route)
         driver.reset()
@@ -759,5 +767,6 @@ def run_episode(route: Route, driver, sim_cfg: SimConfig | None = None, record_f
         result.frames, result.controls = frames, controls
         return result
     finally:
+        world.draw_views = True
         if own:
             world.close()
