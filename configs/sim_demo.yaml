@@ -36,7 +36,7 @@ control:
   # 87.8 on average (docs/sim_demo.md)
   creep_after_s: 10.0
 train:
-  epochs: 2              # then `efficientfuser demo` runs two rounds of takeovers + fine-tuning
+  epochs: 2              # then `efficientfuser demo` runs three rounds of takeovers + fine-tuning
   lr: 5.0e-4
   lr_second_phase: 1.0e-4
   second_phase_epoch: 2

@@ -22,7 +22,7 @@ from efficientfuser.config import BACKENDS, Config, load_config
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", episodes: int = 32,
                  waiting_episodes: int = 16, workers: int = 2, repetitions: int = 2,
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
-                 finetune_epochs: int = 1, intervention_rounds: int = 2, intervention_weight: float = 3.0,
+                 finetune_epochs: int = 1, intervention_rounds: int = 3, intervention_weight: float = 3.0,
                  expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 2) -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
 
@@ -38,16 +38,9 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     takeover frame drawn --intervention-weight times an epoch and each expert frame
     --expert-weight times (``data.weights``); then again with the fine-tuned model,
     --intervention-rounds times in all; the last round's fine-tuning runs
-    --last-finetune-epochs (0: --finetune-epochs) (docs/sim_demo.md: 3
-    epochs and one round scored DS 62.8 on one repetition of sim-short; 2 epochs and two rounds
-    70.9 +- 3.6 on two repetitions, a third round did not help; with configs/sim_demo.yaml's
-    steer decoding and 96 m view and the collection in sim-short's traffic mix 78.1 +- 3.8;
-    with the takeovers weighted 3 and the expert frames 0.5, 84.5 +- 3.3; with the expert
-    episodes recorded past the route's end, 88.0 +- 3.1, but 70.9 with train.seed 1; with
-    configs/sim_demo.yaml's moving average of the weights and channels-last training,
-    88.4 +- 3.1 and 81.1 with seed 1; with its creep out of a 10 s stand, 89.7 +- 2.9, five
-    trainings 87.1 on average; three seeds on the faster training 82.2 with one epoch in the
-    last round, 86.8 with two)."""
+    --last-finetune-epochs (0: --finetune-epochs). docs/sim_demo.md has the runs behind each
+    default: the three rounds, the last of 2 epochs, scored DS 90.9 on average over five
+    training seeds (89.4-94.2; the expert 99.1), two rounds 87.0."""
     from efficientfuser.cli import CommandError
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
