@@ -217,6 +217,7 @@ def test_a_driver_that_does_not_look_drives_the_same_episode_without_images(worl
     assert blind.infractions == drawn.infractions and blind.route_completion == drawn.route_completion
     assert world.draw_views                     # the world is handed back drawing
 
+
 def test_expert_waits_for_crossing_traffic(world):
     """A car timed to cross in front: the expert brakes (yields) at some point, no crash."""
     route = SHORT[7].with_(seed=2, traffic_override=Traffic(initial=0, rate=0.0, challenger=True))

@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import BAD_VALUE, MISSING_KEY, NON_FINITE, DataError
 from .images import write_png
-from .tcp import FOCUS_DIR, MEAS_DIR, RGB_DIR, SUP_DIR, measurement_path, parse_measurement
+from .tcp import FOCUS_DIR, MEAS_DIR, RGB_DIR, SUP_DIR, image_path, measurement_path, parse_measurement
 
 PARTIAL_PREFIX = ".partial-"
 
@@ -86,7 +86,7 @@ class EpisodeWriter:
             write_png(self.partial / FOCUS_DIR / f"{frame:04d}.png", focus_rgb)
         elif (self.partial / FOCUS_DIR).is_dir():
             raise DataError(where, "focus_rgb", "missing, earlier frames had one")
-        write_png(self.partial / RGB_DIR / f"{frame:04d}.png", front_rgb)
+        write_png(image_path(self.partial, frame), front_rgb)
         measurement_path(self.partial, frame).write_text(json.dumps(meas, indent=1))
         np.savez(self.partial / SUP_DIR / f"{frame:04d}.npz", **sup)
         self.count += 1
