@@ -172,6 +172,9 @@ class TrainConfig:
     ema_decay: float = 0.0                 # > 0: export (last/, best/) and validate an exponential
                                            # moving average of the weights, updated every step
     channels_last: bool = False            # NHWC images and conv weights: ~20 % faster steps on CPU
+    freeze_image_stages: int = 0           # fine-tuning: hold the image path's first N stages
+                                           # fixed (both views' patch embedding, stages 0..N-1 and
+                                           # the fusion after each; eval-mode BatchNorm); 0: none
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -187,6 +190,8 @@ class TrainConfig:
         _check(self.num_workers >= 0, s, "num_workers", "must be >= 0")
         _check(self.weight_decay >= 0, s, "weight_decay", "must be >= 0")
         _check(0 <= self.ema_decay < 1, s, "ema_decay", f"must be in [0, 1), got {self.ema_decay}")
+        _check(self.freeze_image_stages >= 0, s, "freeze_image_stages",
+               f"must be >= 0, got {self.freeze_image_stages}")
 
 
 BACKENDS = ("torch", "onnx")          # what runs the network when driving (control.backend)

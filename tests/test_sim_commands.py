@@ -177,6 +177,7 @@ def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
     assert tuned.data == cfg.data
     weighted = finetune_config(cfg, 1, {"interventions*": 3})
     assert weighted.data.weights == {"interventions*": 3.0} and cfg.data.weights == {}
+    assert tuned.train.freeze_image_stages == 0 and finetune_config(cfg, 1, freeze=2).train.freeze_image_stages == 2
 
 
 def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
@@ -192,6 +193,9 @@ def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
     assert round_configs(cfg, 0, 1, 2, weights) == []
     with pytest.raises(CommandError, match="--last-finetune-epochs: must be >= 0, got -1"):
         demo_command(out=Path("/nonexistent/demo"), last_finetune_epochs=-1)
+    assert [t.train.freeze_image_stages for t in round_configs(cfg, 2, 1, 2, weights, freeze=1)] == [1, 1]
+    with pytest.raises(CommandError, match="--finetune-freeze: 0 to 3"):
+        demo_command(out=Path("/nonexistent/demo"), finetune_freeze=4)
 
 
 def test_tracker_driver_follows_the_experts_plan_with_the_recipes_tracker(tmp_path):

@@ -241,6 +241,48 @@ def test_channels_last_trains_the_same_network(tiny_data):
     assert (g_a - g_b).norm() <= 1e-4 * g_a.norm()           # only the float summation order differs
 
 
+def test_freezing_image_stages_holds_them_and_their_batchnorm_fixed(tiny_data, tmp_path):
+    from efficientfuser.train.module import EfficientFuserModule
+
+    init = tmp_path / "init"
+    fit(load_config("cpu_tiny", TINY + ["train.max_steps=1"]), str(tiny_data), None, init,
+        accelerator="cpu", progress=False)
+    cfg = load_config("cpu_tiny", TINY + ["train.max_steps=3", "train.freeze_image_stages=2"])
+    fit(cfg, str(tiny_data), None, tmp_path / "tuned", accelerator="cpu", progress=False,
+        init=init / "last")
+    before, after = _weights(init / "last"), _weights(tmp_path / "tuned" / "last")
+    module = EfficientFuserModule(cfg, load_pretrained=False)
+    model = module.model
+    frozen_ids = {id(p) for part in module.frozen for p in part.parameters()}
+    names = {id(p): n for n, p in model.named_parameters()}
+    frozen = {names[i] for i in frozen_ids}
+    frozen_buffers = {f"{prefix}.{b}" for prefix, part in model.named_modules() if part in module.frozen
+                      for b, _ in part.named_buffers()} & set(before)        # the saved ones
+    assert "main_backbone.patch_embed.conv1.conv.weight" in frozen and "fusions.1.main_from_focus.q.weight" in frozen
+    assert not any(n.startswith(("main_backbone.stages.2", "fusions.2", "decoder")) for n in frozen)
+    assert any(k.endswith("running_mean") for k in frozen_buffers)
+    for key in frozen | frozen_buffers:                         # weights and running statistics
+        assert torch.equal(before[key], after[key]), key
+    moved = [k for k in before if k not in frozen and not torch.equal(before[k], after[k])]
+    assert any(k.startswith("main_backbone.stages.2") for k in moved) and any(k.startswith("decoder") for k in moved)
+    module.train()
+    assert all(not part.training for part in module.frozen) and model.decoder.training
+    assert all(not p.requires_grad for part in module.frozen for p in part.parameters())
+
+
+def test_freeze_image_stages_is_checked_against_the_model():
+    from efficientfuser.config import ConfigError
+    from efficientfuser.train.module import EfficientFuserModule
+
+    with pytest.raises(ConfigError, match="train.freeze_image_stages: must be >= 0"):
+        load_config("cpu_tiny", ["train.freeze_image_stages=-1"])
+    with pytest.raises(ConfigError, match="train.freeze_image_stages: the image path has 3 stages"):
+        EfficientFuserModule(load_config("cpu_tiny", TINY + ["train.freeze_image_stages=4"]), load_pretrained=False)
+    full = EfficientFuserModule(load_config("cpu_tiny", TINY + ["train.freeze_image_stages=3"]), load_pretrained=False)
+    trainable = {n.split(".")[0] for n, p in full.model.named_parameters() if p.requires_grad}
+    assert not trainable & {"main_backbone", "focus_backbone", "fusions"} and "decoder" in trainable
+
+
 def test_ema_decay_must_be_below_one():
     from efficientfuser.config import ConfigError
 

@@ -91,6 +91,21 @@ class EfficientFuser(nn.Module):
         backbone = self.main_backbone if view == "main" else self.focus_backbone
         return backbone.stage(i, self.fuse(i - 1, view, own, other))
 
+    def image_stages(self, n: int) -> list[nn.Module]:
+        """The image path's first ``n`` stages, in order: both patch embeddings, then per stage
+        i < n both views' stage i and the fusion after it (``train.freeze_image_stages``)."""
+        stages = len(self.main_backbone.stages)
+        if not 0 <= n <= stages:
+            raise ValueError(f"the image path has {stages} stages, asked for the first {n}")
+        if n == 0:
+            return []
+        parts = [self.main_backbone.patch_embed, self.focus_backbone.patch_embed]
+        for i in range(n):
+            parts += [self.main_backbone.stages[i], self.focus_backbone.stages[i]]
+            if self.fusions is not None:
+                parts.append(self.fusions[i])
+        return parts
+
     def encode_images(self, main: torch.Tensor, focus: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Both backbones, fused after every stage; returns the last-stage token grids
         (B, n_main, dim) and (B, n_focus, dim)."""

@@ -23,7 +23,8 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
                  waiting_episodes: int = 16, workers: int = 2, repetitions: int = 2,
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
                  finetune_epochs: int = 1, intervention_rounds: int = 3, intervention_weight: float = 3.0,
-                 expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 2) -> int:
+                 expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 2,
+                 finetune_freeze: int = 1) -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
 
     --backend onnx: every checkpoint the demo drives is exported beside its weights
@@ -38,10 +39,13 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     takeover frame drawn --intervention-weight times an epoch and each expert frame
     --expert-weight times (``data.weights``); then again with the fine-tuned model,
     --intervention-rounds times in all; the last round's fine-tuning runs
-    --last-finetune-epochs (0: --finetune-epochs). docs/sim_demo.md has the runs behind each
-    default: the three rounds, the last of 2 epochs, scored DS 90.9 on average over five
-    training seeds (89.4-94.2; the expert 99.1), two rounds 87.0."""
+    --last-finetune-epochs (0: --finetune-epochs). --finetune-freeze N holds the image path's
+    first N stages fixed while fine-tuning (``train.freeze_image_stages``: both views' patch
+    embedding, stages 0..N-1 and the fusion after each; the default 1: the patch embeddings,
+    stage 0 and its fusion, the costliest part of a step at 128x128). docs/sim_demo.md has the
+    runs behind each default."""
     from efficientfuser.cli import CommandError
+    from efficientfuser.model.backbone import IMAGE_STAGES
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
 
@@ -51,6 +55,8 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
                         ("--last-finetune-epochs", last_finetune_epochs)):
         if not value >= 0:
             raise CommandError(f"{flag}: must be >= 0, got {value}")
+    if not 0 <= finetune_freeze <= IMAGE_STAGES:
+        raise CommandError(f"--finetune-freeze: 0 to {IMAGE_STAGES} (the image path's stages), got {finetune_freeze}")
     t0 = time.time()
     out = Path(out)
     cfg = load_config(config, [f"train.epochs={epochs}"] if epochs else [])
@@ -61,7 +67,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     print(f"[2/4] training {cfg.name} ({cfg.train.epochs} epochs)")
     rounds = intervention_rounds if finetune_epochs > 0 else 0
     weights = {"expert/*": expert_weight, "interventions*": intervention_weight}
-    tunes = round_configs(cfg, rounds, finetune_epochs, last_finetune_epochs, weights)
+    tunes = round_configs(cfg, rounds, finetune_epochs, last_finetune_epochs, weights, finetune_freeze)
     checkpoint = _train_and_tune(cfg, tunes, out, backend, workers, intervention_episodes,
                                  intervention_waiting)
     print("[4/4] driving sim-short: model, expert, blind baseline")
@@ -127,20 +133,22 @@ def _prepare(checkpoint: Path, backend: str) -> None:
 
 
 def round_configs(cfg: Config, rounds: int, epochs: int, last_epochs: int,
-                  weights: dict[str, float]) -> list[Config]:
+                  weights: dict[str, float], freeze: int = 0) -> list[Config]:
     """The fine-tuning recipe of each intervention round (:func:`finetune_config`): ``epochs``
     epochs each, the last round ``last_epochs`` where that is > 0."""
     per_round = [epochs] * rounds
     if rounds and last_epochs > 0:
         per_round[-1] = last_epochs
-    return [finetune_config(cfg, n, weights) for n in per_round]
+    return [finetune_config(cfg, n, weights, freeze) for n in per_round]
 
 
-def finetune_config(cfg: Config, epochs: int, weights: dict[str, float] | None = None) -> Config:
+def finetune_config(cfg: Config, epochs: int, weights: dict[str, float] | None = None,
+                    freeze: int = 0) -> Config:
     """The recipe for the intervention round: ``epochs`` epochs from the trained weights, the
     first at half the recipe's learning rate, the rest at its second-phase rate; ``weights``
-    (``data.weights``) replace the recipe's sampling weights when given."""
+    (``data.weights``) replace the recipe's sampling weights when given; the image path's
+    first ``freeze`` stages held fixed (``train.freeze_image_stages``)."""
     t = cfg.train
     data = cfg.data if weights is None else replace(cfg.data, weights=dict(weights))
     return replace(cfg, data=data, train=replace(t, epochs=epochs, lr=t.lr / 2, second_phase_epoch=1,
-                                                 halve_every=max(epochs, 1)))
+                                                 halve_every=max(epochs, 1), freeze_image_stages=freeze))

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from efficientfuser.config import Config, TrainConfig
+from efficientfuser.config import Config, ConfigError, TrainConfig
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.model import INPUT_NAMES, build_model
 from efficientfuser.train.losses import compute_losses, tcp_metric
@@ -95,6 +95,20 @@ class EfficientFuserModule(L.LightningModule):
         self.model = build_model(cfg.model, load_pretrained=load_pretrained)
         self.memory_format = torch.channels_last if cfg.train.channels_last else torch.contiguous_format
         self.model.to(memory_format=self.memory_format)
+        try:
+            self.frozen = self.model.image_stages(cfg.train.freeze_image_stages)
+        except ValueError as exc:
+            raise ConfigError(f"train.freeze_image_stages: {exc}") from exc
+        for part in self.frozen:          # no gradients, so no backward through them; eval mode
+            part.requires_grad_(False).eval()
+
+    def train(self, mode: bool = True) -> "EfficientFuserModule":
+        """``train()`` (Lightning calls it after validation) that keeps the frozen stages in
+        eval mode: their BatchNorm normalises with, and keeps, the statistics they came with."""
+        super().train(mode)
+        for part in self.frozen:
+            part.eval()
+        return self
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return self.model(**{k: batch[k].contiguous(memory_format=self.memory_format) if batch[k].dim() == 4
