@@ -24,7 +24,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
                  finetune_epochs: int = 1, intervention_rounds: int = 3, intervention_weight: float = 3.0,
                  expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 2,
-                 finetune_freeze: int = 1) -> int:
+                 finetune_freeze: int = 0) -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
 
     --backend onnx: every checkpoint the demo drives is exported beside its weights
@@ -41,9 +41,10 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     --intervention-rounds times in all; the last round's fine-tuning runs
     --last-finetune-epochs (0: --finetune-epochs). --finetune-freeze N holds the image path's
     first N stages fixed while fine-tuning (``train.freeze_image_stages``: both views' patch
-    embedding, stages 0..N-1 and the fusion after each; the default 1: the patch embeddings,
-    stage 0 and its fusion, the costliest part of a step at 128x128). docs/sim_demo.md has the
-    runs behind each default."""
+    embedding, stages 0..N-1 and the fusion after each): with 1, the fine-tuning steps skip the
+    backward pass of the costliest part at 128x128, but over five seeds the DS spread widened
+    (81.9-93.8, mean 89.4) and the default stays 0. docs/sim_demo.md has the runs behind each
+    default."""
     from efficientfuser.cli import CommandError
     from efficientfuser.model.backbone import IMAGE_STAGES
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
