@@ -151,6 +151,9 @@ class LossConfig:
             _check(getattr(self, f.name) >= 0, self._section, f.name, "must be >= 0")
 
 
+IMAGE_STAGES = 3    # every EfficientViT (MSRA) variant: three stages after the patch embedding
+
+
 @dataclass
 class TrainConfig:
     """The paper's recipe by default: Adam, wd 1e-7, 5e-4 for 60 epochs then 1e-4, halved every 30."""
@@ -192,6 +195,8 @@ class TrainConfig:
         _check(0 <= self.ema_decay < 1, s, "ema_decay", f"must be in [0, 1), got {self.ema_decay}")
         _check(self.freeze_image_stages >= 0, s, "freeze_image_stages",
                f"must be >= 0, got {self.freeze_image_stages}")
+        _check(self.freeze_image_stages <= IMAGE_STAGES, s, "freeze_image_stages",
+               f"the image path has {IMAGE_STAGES} stages, asked for the first {self.freeze_image_stages}")
 
 
 BACKENDS = ("torch", "onnx")          # what runs the network when driving (control.backend)

@@ -253,9 +253,8 @@ def test_freezing_image_stages_holds_them_and_their_batchnorm_fixed(tiny_data, t
     before, after = _weights(init / "last"), _weights(tmp_path / "tuned" / "last")
     module = EfficientFuserModule(cfg, load_pretrained=False)
     model = module.model
-    frozen_ids = {id(p) for part in module.frozen for p in part.parameters()}
-    names = {id(p): n for n, p in model.named_parameters()}
-    frozen = {names[i] for i in frozen_ids}
+    frozen = {f"{prefix}.{n}" for prefix, part in model.named_modules() if part in module.frozen
+              for n, _ in part.named_parameters()}
     frozen_buffers = {f"{prefix}.{b}" for prefix, part in model.named_modules() if part in module.frozen
                       for b, _ in part.named_buffers()} & set(before)        # the saved ones
     assert "main_backbone.patch_embed.conv1.conv.weight" in frozen and "fusions.1.main_from_focus.q.weight" in frozen

@@ -24,7 +24,6 @@ from efficientfuser.weights import WeightsError, load_strict, read_state_dict
 
 HUB_IDS = {f"efficientvit_m{i}": f"timm/efficientvit_m{i}.r224_in1k" for i in range(6)}
 _CLASSIFIER_PREFIX = "head."  # timm's ImageNet classifier, which the backbone leaves out
-IMAGE_STAGES = 3              # every EfficientViT (MSRA) variant: three stages after the patch embedding
 
 
 class PretrainedWeightsError(WeightsError):

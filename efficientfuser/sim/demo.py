@@ -16,7 +16,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from efficientfuser.config import BACKENDS, Config, load_config
+from efficientfuser.config import BACKENDS, IMAGE_STAGES, Config, load_config
 
 
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", episodes: int = 32,
@@ -46,7 +46,6 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     (81.9-93.8, mean 89.4) and the default stays 0. docs/sim_demo.md has the runs behind each
     default."""
     from efficientfuser.cli import CommandError
-    from efficientfuser.model.backbone import IMAGE_STAGES
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
 

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from efficientfuser.config import Config, ConfigError, TrainConfig
+from efficientfuser.config import Config, TrainConfig
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.model import INPUT_NAMES, build_model
 from efficientfuser.train.losses import compute_losses, tcp_metric
@@ -95,10 +95,7 @@ class EfficientFuserModule(L.LightningModule):
         self.model = build_model(cfg.model, load_pretrained=load_pretrained)
         self.memory_format = torch.channels_last if cfg.train.channels_last else torch.contiguous_format
         self.model.to(memory_format=self.memory_format)
-        try:
-            self.frozen = self.model.image_stages(cfg.train.freeze_image_stages)
-        except ValueError as exc:
-            raise ConfigError(f"train.freeze_image_stages: {exc}") from exc
+        self.frozen = self.model.image_stages(cfg.train.freeze_image_stages)
         for part in self.frozen:          # no gradients, so no backward through them; eval mode
             part.requires_grad_(False).eval()
 
