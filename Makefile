@@ -1,4 +1,6 @@
-# Two commands for a fresh machine: `make demo` and `make test`. Each builds .venv first.
+# Two commands for a fresh machine: `make demo` and `make test`. Each builds .venv first: pip
+# without byte-compiling all the dependencies, then only the modules the project imports
+# (efficientfuser/warm_bytecode.py).
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
@@ -10,7 +12,8 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --upgrade pip
-	$(VENV)/bin/pip install --quiet -e '.[test]'
+	$(VENV)/bin/pip install --quiet --no-compile -e '.[test]'
+	$(VENV)/bin/python -m efficientfuser.warm_bytecode
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -35,6 +35,12 @@ def _check(ok: bool, section: str, name: str, message: str) -> None:
 # ----------------------------------------------------------------------------------------------
 # sections
 
+# every EfficientViT (MSRA) variant: three stages after the patch embedding, local attention in
+# 7x7 windows at ImageNet's 224 (the size of the attention-bias tables in timm's weights)
+IMAGE_STAGES = 3
+IMAGENET_WINDOW = 7
+
+
 @dataclass
 class ModelConfig:
     """The network (paper section 2). Sizes are (height, width) in pixels."""
@@ -44,6 +50,9 @@ class ModelConfig:
     focus_backbone: str = "efficientvit_m0"  # timm name, focus (zoomed front) view
     main_size: tuple[int, int] = (256, 256)
     focus_size: tuple[int, int] = (256, 256)
+    attention_window: int = 7                # the backbones' local attention window (timm's and
+                                             # ImageNet's 7); a stage whose grid fits in it attends
+                                             # over the whole grid, else over padded windows
     cross_attention: bool = True             # fuse the two views after every backbone stage
     cross_attention_heads: int = 4
     cross_attention_pool0: int = 2           # key/value pooling of the stage-0 maps (1 = none)
@@ -80,6 +89,10 @@ class ModelConfig:
         _check(0 <= self.future_steps <= self.num_waypoints, s, "future_steps",
                f"must be in [0, num_waypoints={self.num_waypoints}]")
         _check(self.cross_attention_pool0 >= 1, s, "cross_attention_pool0", "must be >= 1")
+        _check(self.attention_window >= 1, s, "attention_window", f"must be >= 1, got {self.attention_window}")
+        _check(self.attention_window == IMAGENET_WINDOW or not (self.pretrained or self.focus_pretrained),
+               s, "attention_window", f"ImageNet weights hold {IMAGENET_WINDOW}x{IMAGENET_WINDOW} attention-bias "
+               f"tables: keep {IMAGENET_WINDOW} with model.pretrained, got {self.attention_window}")
         _check(self.decoder_head_dim >= 8, s, "decoder_head_dim", "must be >= 8")
         _check(self.mlp_ratio > 0, s, "mlp_ratio", "must be > 0")
         for name in ("k_c", "k_w"):
@@ -149,9 +162,6 @@ class LossConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             _check(getattr(self, f.name) >= 0, self._section, f.name, "must be >= 0")
-
-
-IMAGE_STAGES = 3    # every EfficientViT (MSRA) variant: three stages after the patch embedding
 
 
 @dataclass

@@ -34,6 +34,9 @@ def test_recipes_set_what_the_paper_rows_change():
     ({"model": {"main_size": [100, 256]}}, r"model.main_size: must be \[height, width\], multiples of 32"),
     ({"model": {"dpeth": 3}}, r"model.dpeth: unknown field"),
     ({"control": {"mixing": "average"}}, r"control.mixing: must be 'dynamic' or 'tcp'"),
+    ({"model": {"attention_window": 0}}, r"model.attention_window: must be >= 1, got 0"),
+    ({"model": {"attention_window": 8, "pretrained": "timm-hub"}},
+     r"model.attention_window: ImageNet weights hold 7x7 attention-bias tables: keep 7"),
     ({"train": {"batch_size": 256, "micro_batch_size": 100}}, r"train.micro_batch_size: must divide"),
     ({"train": {"loss": {"speed": -1}}}, r"train.loss.speed: must be >= 0"),
     ({"train": {"epochs": "ten"}}, r"train.epochs: must be an integer"),
@@ -61,3 +64,23 @@ def test_set_flag_can_be_repeated():
     parser, _ = build_parser(argv)
     assert parser.parse_args(argv).set == ["train.lr=1e-4", "train.epochs=2", "model.k_c=2"]
     assert parser.parse_args(["train", "--data", "d"]).set is None
+
+
+@pytest.mark.slow
+def test_warm_bytecode_caches_what_the_project_imports(tmp_path):
+    """``make venv`` installs without pip's byte-compilation and then runs this module: the
+    bytecode of the project's imports (torch, onnxruntime, the simulator, the project) must be
+    written, even where PYTHONDONTWRITEBYTECODE is set. PYTHONPYCACHEPREFIX keeps the test's
+    caches in tmp_path."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1", PYTHONPYCACHEPREFIX=str(tmp_path))
+    done = subprocess.run([sys.executable, "-m", "efficientfuser.warm_bytecode"], env=env,
+                          capture_output=True, text=True, check=True)
+    assert "byte-compiled the imports of" in done.stdout
+    cached = {p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*.pyc")}
+    for module in ("torch/__init__", "onnxruntime/__init__", "highway_env/__init__", "lightning/__init__",
+                   "efficientfuser/cli", "efficientfuser/sim/demo"):
+        assert any(f"/{module}." in "/" + path for path in cached), module

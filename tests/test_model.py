@@ -184,3 +184,24 @@ def test_window_attention_equals_timm(name, size):
     x = torch.rand(2, 3, *size)
     with torch.no_grad():
         assert torch.equal(backbone(x)[-1], ref.forward_features(x))
+
+
+def test_an_attention_window_the_size_of_the_grid_attends_unpadded(monkeypatch):
+    """At 128 px stage 0's grid is 8x8: timm's 7x7 windows pad it to four windows of 49
+    positions; ``model.attention_window: 8`` makes it one window over the 64 real positions."""
+    from efficientfuser.model import backbone as bb
+
+    torch.manual_seed(0)
+    padded, whole = (bb.EfficientVitBackbone("efficientvit_m0", (128, 128), window).eval() for window in (7, 8))
+    windows = {w: [m.attn.resolution for m in b.modules() if isinstance(m, bb.WindowAttention)]
+               for w, b in ((7, padded), (8, whole))}
+    assert windows == {7: [7, 4, 4, 2, 2, 2], 8: [8, 4, 4, 2, 2, 2]}     # stages 1-2: one window anyway
+    shapes = {k: v.shape for k, v in padded.state_dict().items()}
+    changed = {k for k, v in whole.state_dict().items() if v.shape != shapes[k]}
+    assert changed and all(k.startswith("stages.0.") and "attention_bias" in k for k in changed)
+    pads, pad = [], bb.F.pad
+    monkeypatch.setattr(bb.F, "pad", lambda x, p: pads.append(tuple(p)) or pad(x, p))
+    x = torch.rand(2, 3, 128, 128)
+    with torch.no_grad():
+        assert whole(x)[-1].shape == padded(x)[-1].shape == (2, 192, 2, 2)
+    assert pads == [(0, 0, 0, 6, 0, 6)]            # only the 7-window stage-0 block padded, 8 -> 14

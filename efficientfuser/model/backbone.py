@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from timm.models.efficientvit_msra import LocalWindowAttention
 from torch import nn
 
+from efficientfuser.config import IMAGE_STAGES, IMAGENET_WINDOW
 from efficientfuser.weights import WeightsError, load_strict, read_state_dict
 
 HUB_IDS = {f"efficientvit_m{i}": f"timm/efficientvit_m{i}.r224_in1k" for i in range(6)}
@@ -64,11 +65,14 @@ def _use_window_attention(net: nn.Module) -> None:
 
 
 class EfficientVitBackbone(nn.Module):
-    """Patch embedding + the three EfficientViT stages; no pooling, no classifier."""
+    """Patch embedding + the three EfficientViT stages; no pooling, no classifier. ``window``:
+    the local attention window of every stage (timm's 7); a stage whose grid is no larger
+    attends over the whole grid at once, unpadded."""
 
-    def __init__(self, name: str, img_size: tuple[int, int]):
+    def __init__(self, name: str, img_size: tuple[int, int], window: int = IMAGENET_WINDOW):
         super().__init__()
-        net = timm.create_model(name, pretrained=False, num_classes=0, img_size=tuple(img_size))
+        net = timm.create_model(name, pretrained=False, num_classes=0, img_size=tuple(img_size),
+                                window_size=(window,) * IMAGE_STAGES)
         _use_window_attention(net)
         self.name = name
         self.patch_embed = net.patch_embed                  # (B,3,H,W) -> (B,C0,H/16,W/16)

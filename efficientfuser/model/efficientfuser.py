@@ -30,8 +30,8 @@ class EfficientFuser(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.main_backbone = EfficientVitBackbone(cfg.main_backbone, cfg.main_size)
-        self.focus_backbone = EfficientVitBackbone(cfg.focus_backbone, cfg.focus_size)
+        self.main_backbone = EfficientVitBackbone(cfg.main_backbone, cfg.main_size, cfg.attention_window)
+        self.focus_backbone = EfficientVitBackbone(cfg.focus_backbone, cfg.focus_size, cfg.attention_window)
         wm, wf = self.main_backbone.widths, self.focus_backbone.widths
         self.fusions = nn.ModuleList(
             BidirectionalFusion(wm[i], wf[i], cfg.cross_attention_heads,
