@@ -1,11 +1,13 @@
 """``make venv``'s last step: byte-compile the modules the project imports, once.
 
 The venv is installed with ``pip install --no-compile``: pip would otherwise compile every one
-of the dependencies' ~12,700 Python files, a third of the install's time, though the demo and
-the tests import only a part of them. This imports that part with bytecode writing switched on
+of the dependencies' ~12,700 Python files, though the demo and the tests import only ~4,500
+modules. This imports those with bytecode writing switched on
 (``sys.dont_write_bytecode``, which the machine's PYTHONDONTWRITEBYTECODE sets), so that each
 later process reads the cached bytecode instead of compiling what it imports. A module left
-out here still works: a process that imports it compiles it in memory.
+out here still works: a process that imports it compiles it in memory. Measured on a new venv:
+82 s for the install with pip's compilation, 71 s this way, and the same import times after
+(docs/sim_demo.md, runs 72-79).
 
     python -m efficientfuser.warm_bytecode
 """

@@ -86,7 +86,8 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out, summaries, "sim-short", gif_driver=("model", str(checkpoint)))
     print(score_table(summaries))
-    print(f"model DS = {summary['model']['ds_fraction_of_expert']:.0%} of the expert's; "
+    # one decimal: 89.7 % must not print as the bar's 90 %
+    print(f"model DS = {summary['model']['ds_fraction_of_expert']:.1%} of the expert's; "
           f"{out / 'summary.json'} and {out / 'report.md'} written in {summary['wall_s']:.0f} s")
     return 0
 
