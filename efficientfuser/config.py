@@ -50,7 +50,7 @@ class ModelConfig:
     focus_backbone: str = "efficientvit_m0"  # timm name, focus (zoomed front) view
     main_size: tuple[int, int] = (256, 256)
     focus_size: tuple[int, int] = (256, 256)
-    attention_window: int = 7                # the backbones' local attention window (timm's and
+    attention_window: int = IMAGENET_WINDOW  # the backbones' local attention window (timm's and
                                              # ImageNet's 7); a stage whose grid fits in it attends
                                              # over the whole grid, else over padded windows
     cross_attention: bool = True             # fuse the two views after every backbone stage
