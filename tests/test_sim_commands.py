@@ -217,3 +217,42 @@ def test_onnx_and_expert_workers_import_no_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.stdout.strip() == "[]"
+
+
+def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_path, monkeypatch):
+    # round r drives the r-th block: other traffic each round, and over three rounds of 24 every
+    # scenario of sim-short (the first 24 routes are intersections and roundabouts, no merge)
+    from efficientfuser.cli import CommandError
+    from efficientfuser.sim import commands
+    from efficientfuser.sim.demo import _train_and_tune, round_configs
+    from efficientfuser.sim.interventions import InterventionStats
+    from efficientfuser.train import run
+
+    driven = []
+    monkeypatch.setattr(commands, "intervention_routes",
+                        lambda routes, out, *a, **kw: driven.append(routes) or InterventionStats())
+    commands.collect_command(out=tmp_path / "i", episodes=24, waiting_episodes=8, checkpoint=tmp_path,
+                             route_block=2)
+    (block,) = driven
+    assert [r.route_id for r in block] == ([f"train_{i:04d}" for i in range(48, 72)]
+                                           + [f"train-wait_{i:04d}" for i in range(16, 24)])
+    assert [(r.seed, r.density) for r in block[:24]] == [(r.seed, r.density) for r in
+                                                        training_routes(72, seed0=commands.INTERVENTION_SEED0)[48:]]
+    with pytest.raises(CommandError, match="--route-block: must be >= 0, got -1"):
+        commands.collect_command(out=tmp_path / "i", checkpoint=tmp_path, route_block=-1)
+    scenarios = lambda start: {r.scenario for r in training_routes(24, start=start)}   # noqa: E731
+    assert not any(s.startswith("merge") for s in scenarios(0))
+    assert scenarios(0) | scenarios(24) | scenarios(48) == {r.scenario for r in get_suite("sim-short")}
+
+    calls = []
+    monkeypatch.setattr(commands, "collect_command",
+                        lambda **kw: calls.append((kw["out"].name, kw["route_block"], kw["checkpoint"].parent.name)))
+    monkeypatch.setattr(run, "fit", lambda cfg, data, val, out, **kw: None)
+    tunes = round_configs(load_config("sim_demo"), 3, 1, 2, {})
+    last = _train_and_tune(load_config("sim_demo"), tunes, tmp_path / "demo", "torch", 1, 24, 8, rotate_routes=True)
+    assert last == tmp_path / "demo" / "model_tuned_3" / "best"
+    assert calls == [("interventions", 0, "model"), ("interventions_2", 1, "model_tuned"),
+                     ("interventions_3", 2, "model_tuned_2")]
+    calls.clear()
+    _train_and_tune(load_config("sim_demo"), tunes, tmp_path / "demo", "torch", 1, 24, 8)     # the default
+    assert [block for _, block, _ in calls] == [0, 0, 0]

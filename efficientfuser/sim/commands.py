@@ -283,7 +283,8 @@ def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, worker
 
 def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waiting_episodes: int = 32,
                     config: str = "sim_demo", noise_fraction: float = 0.5, seed: int = 0,
-                    workers: int = 2, checkpoint: Optional[Path] = None, backend: Optional[str] = None) -> int:
+                    workers: int = 2, checkpoint: Optional[Path] = None, backend: Optional[str] = None,
+                    route_block: int = 0) -> int:
     """Collect expert demonstrations in TCP layout (training seeds, disjoint from the suites).
 
     --waiting-episodes adds drives in dense traffic with a timed challenger at the junction,
@@ -293,13 +294,19 @@ def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waitin
     --checkpoint CKPT collects interventions instead (HG-DAgger): the model drives other
     training routes, and each stretch where the expert had to take over becomes an episode
     labelled with the expert's actions (the sim settings come from the checkpoint's config);
-    --backend onnx drives it with the checkpoint folder's model.onnx."""
+    --backend onnx drives it with the checkpoint folder's model.onnx. --route-block K drives
+    the K-th block of training routes instead of the first (routes K x --episodes onwards,
+    and K x --waiting-episodes onwards of the waiting ones): other traffic, and over the
+    blocks every scenario of sim-short (the first 24 routes hold no merge)."""
     t0 = time.time()
     if checkpoint is not None:
         from efficientfuser.sim.interventions import describe
 
-        routes = training_routes(episodes, seed0=INTERVENTION_SEED0) + training_routes(
-            waiting_episodes, seed0=INTERVENTION_SEED0 + 40_000, waiting=True)
+        if route_block < 0:
+            from efficientfuser.cli import CommandError
+            raise CommandError(f"--route-block: must be >= 0, got {route_block}")
+        routes = training_routes(episodes, seed0=INTERVENTION_SEED0, start=route_block * episodes) + training_routes(
+            waiting_episodes, seed0=INTERVENTION_SEED0 + 40_000, waiting=True, start=route_block * waiting_episodes)
         stats = intervention_routes(routes, out, checkpoint, workers, backend=backend)
         print(f"{describe(stats)}; in {out} ({time.time() - t0:.1f} s)")
         return 0

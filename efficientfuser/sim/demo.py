@@ -23,8 +23,8 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
                  waiting_episodes: int = 16, workers: int = 2, repetitions: int = 2,
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
                  finetune_epochs: int = 1, intervention_rounds: int = 3, intervention_weight: float = 3.0,
-                 expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 2,
-                 finetune_freeze: int = 0) -> int:
+                 expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 3,
+                 finetune_freeze: int = 0, rotate_routes: bool = False) -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
 
     --backend onnx: every checkpoint the demo drives is exported beside its weights
@@ -43,8 +43,10 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     first N stages fixed while fine-tuning (``train.freeze_image_stages``: both views' patch
     embedding, stages 0..N-1 and the fusion after each): with 1, the fine-tuning steps skip the
     backward pass of the costliest part at 128x128, but over five seeds the DS spread widened
-    (81.9-93.8, mean 89.4) and the default stays 0. docs/sim_demo.md has the runs behind each
-    default."""
+    (81.9-93.8, mean 89.4) and the default stays 0. Every round drives the same training
+    routes; --rotate-routes drives the next block each round (other traffic, and over three
+    rounds every scenario of sim-short), which lost 3 points on the seed tried. docs/sim_demo.md
+    has the runs behind each default."""
     from efficientfuser.cli import CommandError
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
@@ -69,7 +71,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     weights = {"expert/*": expert_weight, "interventions*": intervention_weight}
     tunes = round_configs(cfg, rounds, finetune_epochs, last_finetune_epochs, weights, finetune_freeze)
     checkpoint = _train_and_tune(cfg, tunes, out, backend, workers, intervention_episodes,
-                                 intervention_waiting)
+                                 intervention_waiting, rotate_routes)
     print("[4/4] driving sim-short: model, expert, blind baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
@@ -93,8 +95,9 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
 
 
 def _train_and_tune(cfg: Config, tunes: list[Config], out: Path, backend: str, workers: int,
-                    intervention_episodes: int, intervention_waiting: int) -> Path:
+                    intervention_episodes: int, intervention_waiting: int, rotate_routes: bool = False) -> Path:
     """Train ``cfg`` on ``out/data/expert``, then one intervention round per entry of ``tunes``,
+    all driving the same training routes (round r the r-th block: ``rotate_routes``),
     each fine-tuning with its config on all of ``out/data``; the checkpoint to drive."""
     from efficientfuser.sim.commands import collect_command
     from efficientfuser.train.run import fit
@@ -112,7 +115,7 @@ def _train_and_tune(cfg: Config, tunes: list[Config], out: Path, backend: str, w
               f"weights {tune.data.weights})")
         collect_command(out=data / f"interventions{suffix}", episodes=intervention_episodes,
                         waiting_episodes=intervention_waiting, workers=workers, checkpoint=checkpoint,
-                        backend=backend)
+                        backend=backend, route_block=r - 1 if rotate_routes else 0)
         tuned = out / f"model_tuned{suffix}"
         if not (tuned / "best" / "model.safetensors").exists():
             fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint)

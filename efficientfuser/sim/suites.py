@@ -120,14 +120,15 @@ def get_suite(name: str) -> list[Route]:
     return SUITES[name]()
 
 
-def training_routes(n: int, seed0: int = 50_000, waiting: bool = False) -> list[Route]:
-    """Routes for data collection on seeds disjoint from the suites' (1000+, 2000+). The same
-    scenario and traffic mix as sim-short: the first 32 take its routes with their densities,
-    each further lap moves every route to the next density. ``waiting=True`` gives dense
-    traffic with a timed challenger at the junction, i.e. more scenes where the expert yields."""
+def training_routes(n: int, seed0: int = 50_000, waiting: bool = False, start: int = 0) -> list[Route]:
+    """Routes ``start`` .. ``start + n - 1`` for data collection, on seeds disjoint from the
+    suites' (1000+, 2000+). The same scenario and traffic mix as sim-short: the first 32 take
+    its routes with their densities, each further lap moves every route to the next density.
+    ``waiting=True`` gives dense traffic with a timed challenger at the junction, i.e. more
+    scenes where the expert yields."""
     base = _short_routes()
     out = []
-    for i in range(n):
+    for i in range(start, start + n):
         r = base[i % len(base)]
         lap = i // len(base)
         density = "high" if waiting else _DENS[(_DENS.index(r.density) + lap) % 3]
