@@ -222,7 +222,6 @@ def test_onnx_and_expert_workers_import_no_torch():
 def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_path, monkeypatch):
     # round r drives the r-th block: other traffic each round, and over three rounds of 24 every
     # scenario of sim-short (the first 24 routes are intersections and roundabouts, no merge)
-    from efficientfuser.cli import CommandError
     from efficientfuser.sim import commands
     from efficientfuser.sim.demo import _train_and_tune, round_configs
     from efficientfuser.sim.interventions import InterventionStats
@@ -238,8 +237,11 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
                                            + [f"train-wait_{i:04d}" for i in range(16, 24)])
     assert [(r.seed, r.density) for r in block[:24]] == [(r.seed, r.density) for r in
                                                         training_routes(72, seed0=commands.INTERVENTION_SEED0)[48:]]
-    with pytest.raises(CommandError, match="--route-block: must be >= 0, got -1"):
+    with pytest.raises(ConfigError, match="--route-block: must be >= 0 .*, got -1$"):
         commands.collect_command(out=tmp_path / "i", checkpoint=tmp_path, route_block=-1)
+    with pytest.raises(ConfigError, match="--route-block: .* got 1 without --checkpoint"):
+        commands.collect_command(out=tmp_path / "i", route_block=1)     # refused before collecting
+    assert not (tmp_path / "i").exists()
     scenarios = lambda start: {r.scenario for r in training_routes(24, start=start)}   # noqa: E731
     assert not any(s.startswith("merge") for s in scenarios(0))
     assert scenarios(0) | scenarios(24) | scenarios(48) == {r.scenario for r in get_suite("sim-short")}

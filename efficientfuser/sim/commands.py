@@ -298,13 +298,13 @@ def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waitin
     the K-th block of training routes instead of the first (routes K x --episodes onwards,
     and K x --waiting-episodes onwards of the waiting ones): other traffic, and over the
     blocks every scenario of sim-short (the first 24 routes hold no merge)."""
+    if route_block < 0 or (route_block and checkpoint is None):
+        raise ConfigError(f"--route-block: must be >= 0 and is for interventions (--checkpoint), got {route_block}"
+                          + ("" if checkpoint is not None else " without --checkpoint"))
     t0 = time.time()
     if checkpoint is not None:
         from efficientfuser.sim.interventions import describe
 
-        if route_block < 0:
-            from efficientfuser.cli import CommandError
-            raise CommandError(f"--route-block: must be >= 0, got {route_block}")
         routes = training_routes(episodes, seed0=INTERVENTION_SEED0, start=route_block * episodes) + training_routes(
             waiting_episodes, seed0=INTERVENTION_SEED0 + 40_000, waiting=True, start=route_block * waiting_episodes)
         stats = intervention_routes(routes, out, checkpoint, workers, backend=backend)

@@ -20,10 +20,10 @@ from efficientfuser.config import BACKENDS, IMAGE_STAGES, Config, load_config
 
 
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", episodes: int = 32,
-                 waiting_episodes: int = 16, workers: int = 2, repetitions: int = 2,
+                 waiting_episodes: int = 16, workers: int = 2, repetitions: int = 4,
                  epochs: int = 0, intervention_episodes: int = 24, intervention_waiting: int = 8,
                  finetune_epochs: int = 1, intervention_rounds: int = 3, intervention_weight: float = 3.0,
-                 expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 3,
+                 expert_weight: float = 0.5, backend: str = "onnx", last_finetune_epochs: int = 2,
                  finetune_freeze: int = 0, rotate_routes: bool = False) -> int:
     """The whole loop on the embedded simulator; --epochs 0 keeps the recipe's.
 
@@ -31,7 +31,8 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     (model.onnx) and driven on onnxruntime, ~6 ms a step against ~35 ms in eager PyTorch;
     --backend torch drives the weights directly. --repetitions: each policy drives sim-short
     that many times, the traffic reseeded each time; the table gives DS with its standard
-    error (~5 points over one repetition's 32 routes).
+    error (~5 points over one repetition's 32 routes, ~2.2 over the default four: over two,
+    one model's DS moved by up to 10 points with the repetitions drawn).
 
     After the first training the model drives other training routes while the expert watches;
     the stretches where the expert had to take over (interventions, HG-DAgger) join the data and
