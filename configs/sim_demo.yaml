@@ -8,7 +8,7 @@ model:
   decoder_depth: 2
   # stage 0's grid is 8x8 at 128 px: timm's 7x7 windows pad it to 14x14 (four windows, three
   # mostly padding); one 8x8 window attends over the grid itself (stages 1-2, 4x4 and 2x2, are
-  # one window either way). Training steps 7-9 % faster, which pays for the demo's four
+  # one window either way). Training steps 7-9 % faster, which pays for most of the demo's four
   # repetitions of sim-short (docs/sim_demo.md, runs 72-76 and 80-87)
   attention_window: 8
 data:
