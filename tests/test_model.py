@@ -205,3 +205,44 @@ def test_an_attention_window_the_size_of_the_grid_attends_unpadded(monkeypatch):
     with torch.no_grad():
         assert whole(x)[-1].shape == padded(x)[-1].shape == (2, 192, 2, 2)
     assert pads == [(0, 0, 0, 6, 0, 6)]            # only the 7-window stage-0 block padded, 8 -> 14
+
+
+def test_pointwise_convolutions_train_as_matrix_products_equal_to_timms_to_rounding(monkeypatch):
+    """Every 1x1 convolution of the backbone is a PointwiseConv on the same parameter: training
+    on the CPU channels-last it runs ``linear`` (evaluating, never), with outputs equal to timm's
+    convolutions to float rounding, and so are the gradients."""
+    import timm
+
+    from efficientfuser.model import backbone as bb
+
+    torch.manual_seed(0)
+    ref = timm.create_model("efficientvit_m0", pretrained=False, num_classes=0, img_size=(128, 128),
+                            window_size=(8, 8, 8)).train()
+    for p in ref.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    backbone = bb.EfficientVitBackbone("efficientvit_m0", (128, 128), 8).train()
+    convs = [m for m in ref.modules() if isinstance(m, torch.nn.Conv2d)]
+    pointwise = [m for m in backbone.modules() if isinstance(m, bb.PointwiseConv)]
+    assert len(pointwise) == sum(m.kernel_size == (1, 1) and m.groups == 1 for m in convs) > 30
+    backbone.load_state_dict({k: v for k, v in ref.state_dict().items() if not k.startswith("head.")})
+    ref.to(memory_format=torch.channels_last)
+    backbone.to(memory_format=torch.channels_last)
+    calls, linear = [], bb.F.linear
+    monkeypatch.setattr(bb.F, "linear", lambda *a: calls.append(1) or linear(*a))
+    channels_last = []                             # the convolutions given a unit channel stride
+    for m in pointwise:
+        m.register_forward_pre_hook(lambda m, inp: channels_last.append(inp[0].stride(1) == 1))
+    x = torch.rand(4, 3, 128, 128).contiguous(memory_format=torch.channels_last)
+    ours, theirs = backbone(x)[-1], ref.forward_features(x)
+    assert len(channels_last) == len(pointwise) and len(calls) == sum(channels_last) > len(pointwise) / 2
+    assert torch.allclose(ours, theirs, rtol=1e-5, atol=1e-5)
+    ours.square().sum().backward()
+    theirs.square().sum().backward()
+    grads = dict(ref.named_parameters())
+    ours_g = torch.cat([p.grad.flatten() for _, p in backbone.named_parameters()])
+    theirs_g = torch.cat([grads[name].grad.flatten() for name, _ in backbone.named_parameters()])
+    assert (ours_g - theirs_g).norm() <= 1e-4 * theirs_g.norm()   # ~1e-5 measured
+    calls.clear()
+    with torch.no_grad():
+        backbone.eval()(x)                         # evaluation (and export): the convolution itself
+    assert calls == []

@@ -8,7 +8,9 @@ it has at ImageNet's 224, so the ImageNet weights load strictly at 256x256 and a
 
 Each block's window attention runs through :class:`WindowAttention`: timm's parameters and
 arithmetic, with the windows reassembled by two transposes that onnxruntime runs ~4x faster
-than the single six-dimensional one timm's reverse becomes after graph optimisation.
+than the single six-dimensional one timm's reverse becomes after graph optimisation. Each 1x1
+convolution is a :class:`PointwiseConv`: the same parameter, trained on the CPU as a matrix
+product over the pixels (mkldnn's 1x1 backward on the 2x2 and 4x4 maps costs twice that).
 """
 from __future__ import annotations
 
@@ -57,6 +59,41 @@ class WindowAttention(nn.Module):
         return x.reshape(b, c, nh * ws, nw * ws)[:, :, :h, :w].contiguous()  # (B, C, H, W)
 
 
+class PointwiseConv(nn.Conv2d):
+    """A 1x1 convolution (stride 1, no groups, no padding) that, training on the CPU with a
+    channels-last input (unit channel stride, as in a channel slice of one), runs as ``linear``
+    over the (B, H, W, C) pixels: the same sums, in another order (outputs and gradients equal
+    to float rounding). mkldnn's 1x1 backward costs ~2x the matrix product on the
+    2x2 and 4x4 maps of stages 1-2 (32 x 192 x 2 x 2 -> 384: 2.4 against 1.0 ms forward +
+    backward, 2 threads): ~7 % of a sim_demo training step. Evaluation and export run the
+    convolution itself."""
+
+    @classmethod
+    def from_conv(cls, conv: nn.Conv2d) -> "PointwiseConv":
+        new = cls(conv.in_channels, conv.out_channels, 1, bias=conv.bias is not None,
+                  device=conv.weight.device, dtype=conv.weight.dtype)
+        new.weight, new.bias = conv.weight, conv.bias      # the same Parameters
+        return new
+
+    @staticmethod
+    def applies(conv: nn.Module) -> bool:
+        return (type(conv) is nn.Conv2d and conv.kernel_size == (1, 1) and conv.stride == (1, 1)
+                and conv.padding == (0, 0) and conv.dilation == (1, 1) and conv.groups == 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (self.training and x.device.type == "cpu" and x.stride(1) == 1):
+            return super().forward(x)
+        y = F.linear(x.permute(0, 2, 3, 1), self.weight.flatten(1), self.bias)   # (B, H, W, O)
+        return y.permute(0, 3, 1, 2)                                               # (B, O, H, W), channels-last
+
+
+def _use_pointwise_products(net: nn.Module) -> None:
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if PointwiseConv.applies(child):
+                setattr(parent, name, PointwiseConv.from_conv(child))
+
+
 def _use_window_attention(net: nn.Module) -> None:
     for block in list(net.modules()):              # a list: the loop replaces modules
         mixer = getattr(block, "mixer", None)
@@ -74,6 +111,7 @@ class EfficientVitBackbone(nn.Module):
         net = timm.create_model(name, pretrained=False, num_classes=0, img_size=tuple(img_size),
                                 window_size=(window,) * IMAGE_STAGES)
         _use_window_attention(net)
+        _use_pointwise_products(net)
         self.name = name
         self.patch_embed = net.patch_embed                  # (B,3,H,W) -> (B,C0,H/16,W/16)
         self.stages = net.stages                            # three stages, strides 1, 2, 2
