@@ -67,6 +67,26 @@ def test_plan_commands_follow_the_turn():
         assert cmd in cmds and set(cmds) == {LANEFOLLOW, cmd}
 
 
+def test_plan_has_a_point_at_every_arm_of_a_roundabout_ring():
+    """CARLA's roundabouts have a junction at each arm, so the leaderboard's plan has a point
+    there; the sim's ring is one junction, and ``junction_lanes`` adds those points (an
+    intersection turn, one lane, is unchanged)."""
+    import numpy as np
+
+    by = {r.scenario: r.path() for r in SHORT}
+    gaps = lambda plan: [float(np.hypot(*np.subtract(a[0], b[0]))) for a, b in zip(plan, plan[1:])]
+    for scenario in ("intersection-left", "intersection-straight", "intersection-right"):
+        assert by[scenario].global_plan(50.0, True) == by[scenario].global_plan(50.0)
+    for scenario, n_old, n_new in (("roundabout-exit2", 5, 8), ("roundabout-exit3", 5, 10)):
+        old, new = by[scenario].global_plan(50.0), by[scenario].global_plan(50.0, True)
+        assert (len(old), len(new)) == (n_old, n_new)
+        assert old[:2] == new[:2] and old[-2:] == new[-2:]       # the same up to the ring and after it
+        assert {c for _, c in new} == {c for _, c in old}
+        assert max(gaps(old)[1:-2]) > 35 and max(gaps(new)[1:-2]) < 16              # inside the ring
+    assert len(by["roundabout-exit1"].global_plan(50.0, True)) == len(by["roundabout-exit1"].global_plan(50.0)) + 2
+    assert SimConfig().plan_ring_points
+
+
 def test_sim_config_validates_with_dotted_names():
     with pytest.raises(ConfigError, match=r"sim\.main_size"):
         SimConfig(main_size=(8, 8))

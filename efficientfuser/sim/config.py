@@ -42,6 +42,8 @@ class SimConfig:
     max_speed: float = 15.0              # the ego's speed is clipped to [0, max_speed]
     # --- route plan given to the driver (like the leaderboard's global plan)
     plan_spacing_m: float = 50.0         # dense route downsampled to this, keeping command changes
+    plan_ring_points: bool = True        # and a point at every arm of a roundabout's ring, as
+                                         # CARLA's roundabouts (a junction at each arm) give one
     planner_min_distance: float = 4.0    # the driver's target is the next plan point beyond this
     planner_max_distance: float = 50.0
     # --- episode rules (leaderboard-like)

@@ -6,6 +6,10 @@ junction LEFT / RIGHT / STRAIGHT from the heading change between the junction's 
 (|change| < 30 deg: STRAIGHT; highway-env headings grow clockwise, so a positive change is a
 right turn). ``global_plan`` downsamples it the way the leaderboard downsamples its global plan:
 keep every point where the option changes and otherwise one point every ``spacing`` metres.
+A sim roundabout is one junction, where CARLA's (Town03's) has a junction at every arm with
+road between them, so its plan has a point at each arm of the ring; here that is the
+``junction_lanes`` option: a point at every lane boundary inside a junction (the ring's arcs
+from arm to arm; an intersection turn is one lane and gains none).
 """
 from __future__ import annotations
 
@@ -139,15 +143,19 @@ class RoutePath:
     def command_at(self, s: float) -> int:
         return int(self.command[self.index_at(s)])
 
-    def global_plan(self, spacing: float = 50.0) -> list[tuple[tuple[float, float], int]]:
-        """[((north, east), RoadOption), ...] downsampled like the leaderboard's global plan."""
+    def global_plan(self, spacing: float = 50.0, junction_lanes: bool = False
+                    ) -> list[tuple[tuple[float, float], int]]:
+        """[((north, east), RoadOption), ...] downsampled like the leaderboard's global plan;
+        ``junction_lanes``: also the first point of each further lane inside a junction."""
         keep, prev, dist = [], None, 0.0
         last = len(self.xy) - 1
         for i in range(len(self.xy)):
             opt = int(self.command[i])
             if i > 0:
                 dist += float(self.s[i] - self.s[i - 1])
-            if i == 0 or opt != prev or dist > spacing or i == last:
+            ring = (junction_lanes and i > 0 and self.lane_id[i] != self.lane_id[i - 1]
+                    and opt != LANEFOLLOW and int(self.command[i - 1]) != LANEFOLLOW)
+            if i == 0 or opt != prev or dist > spacing or i == last or ring:
                 keep.append(i)
                 dist = 0.0
             prev = opt

@@ -612,7 +612,7 @@ class SimWorld:
         self.env.configure({"route": route})
         self.env.reset(seed=int(route.seed))
         self.path = self.env.path
-        self.plan = self.path.global_plan(self.cfg.plan_spacing_m)
+        self.plan = self.path.global_plan(self.cfg.plan_spacing_m, self.cfg.plan_ring_points)
         self.planner = RoutePlanner(self.plan, self.cfg.planner_min_distance,
                                     self.cfg.planner_max_distance)
         self.monitor = InfractionMonitor(self.path, self.cfg)
