@@ -71,8 +71,6 @@ def test_plan_has_a_point_at_every_arm_of_a_roundabout_ring():
     """CARLA's roundabouts have a junction at each arm, so the leaderboard's plan has a point
     there; the sim's ring is one junction, and ``junction_lanes`` adds those points (an
     intersection turn, one lane, is unchanged)."""
-    import numpy as np
-
     by = {r.scenario: r.path() for r in SHORT}
     gaps = lambda plan: [float(np.hypot(*np.subtract(a[0], b[0]))) for a, b in zip(plan, plan[1:])]
     for scenario in ("intersection-left", "intersection-straight", "intersection-right"):
