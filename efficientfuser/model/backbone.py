@@ -73,7 +73,8 @@ class PointwiseConv(nn.Conv2d):
         new = cls(conv.in_channels, conv.out_channels, 1, bias=conv.bias is not None,
                   device=conv.weight.device, dtype=conv.weight.dtype)
         new.weight, new.bias = conv.weight, conv.bias      # the same Parameters
-        return new      # (the discarded init drew from the RNG; seeded runs 89-91 depend on it)
+        # the discarded init drew from the RNG: every seeded run since run 89 depends on that draw
+        return new
 
     @staticmethod
     def applies(conv: nn.Module) -> bool:
