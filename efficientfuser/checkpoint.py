@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from efficientfuser.atomic import write_bytes
 from efficientfuser.config import Config, load_config
 from efficientfuser.weights import WeightsError, load_strict, read_state_dict
 
@@ -24,13 +25,15 @@ class CheckpointError(WeightsError):
 
 
 def save_checkpoint(directory: str | Path, model: EfficientFuser, cfg: Config) -> Path:
-    from safetensors.torch import save_file
+    """Write ``model.safetensors`` and ``config.yaml`` into ``directory``, each atomically:
+    a kill at any moment leaves the folder's previous checkpoint or the new one (the config is
+    written first; within one run it is the same for every checkpoint)."""
+    from safetensors.torch import save
 
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(directory / WEIGHTS_FILE))
     cfg.save(directory / CONFIG_FILE)
+    write_bytes(directory / WEIGHTS_FILE, save(state))
     return directory
 
 

@@ -16,6 +16,8 @@ import typing
 from pathlib import Path
 from typing import Any, Callable
 
+from efficientfuser.errors import FILE_ERRORS, USER_ERROR_STATUS, UserError, one_line
+
 # name -> "module:function". A space in the name makes a command group ("data check").
 COMMANDS: dict[str, str] = {
     "profile": "efficientfuser.deploy.profile:profile_command",
@@ -32,10 +34,6 @@ COMMANDS: dict[str, str] = {
     "evaluate": "efficientfuser.sim.commands:evaluate_command",
     "demo": "efficientfuser.sim.demo:demo_command",
 }
-
-
-class CommandError(RuntimeError):
-    """An error meant for the user: printed without a traceback, exit status 2."""
 
 
 def _load(target: str) -> Callable[..., Any]:
@@ -116,18 +114,16 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     kwargs = {k: v for k, v in vars(ns).items() if k not in ("_func", "command", "subcommand")}
-    from efficientfuser.config import ConfigError
-
+    # the one error path: a bad input is one line naming its file or field, exit status 2; any
+    # other exception is a bug and keeps its traceback
     try:
         result = func(**kwargs)
-    except (CommandError, ConfigError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except Exception as exc:  # errors of ours that carry a user-facing message
-        if getattr(exc, "user_facing", False):
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        raise
+    except (UserError, *FILE_ERRORS) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        return USER_ERROR_STATUS
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
     return int(result) if isinstance(result, int) and not isinstance(result, bool) else 0
 
 

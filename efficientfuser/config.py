@@ -10,6 +10,7 @@ dotted path (``model.decoder_depth``), which is also the spelling ``--set`` take
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import types
 import typing
@@ -19,17 +20,47 @@ from typing import Any, ClassVar, Optional
 
 import yaml
 
+from efficientfuser.atomic import write_text
+from efficientfuser.errors import UserError
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RECIPES_DIR = REPO_ROOT / "configs"
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A configuration value is wrong; the message names the dotted field."""
 
 
 def _check(ok: bool, section: str, name: str, message: str) -> None:
     if not ok:
         raise ConfigError(f"{section}.{name}: {message}")
+
+
+def _non_finite(value: Any) -> bool:
+    if isinstance(value, float):
+        return not math.isfinite(value)
+    if isinstance(value, (tuple, list)):
+        return any(_non_finite(v) for v in value)
+    if isinstance(value, dict):
+        return any(_non_finite(v) for v in value.values())
+    return False
+
+
+class ConfigSection:
+    """A config section: every number finite (an ``inf`` learning rate or speed scale would
+    train NaN weights without a word), then the section's own :meth:`validate`. Both run in
+    ``__post_init__``, so a section built in code is checked as one read from YAML."""
+
+    _section: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            _check(not _non_finite(value), self._section, f.name, f"must be finite, got {value!r}")
+        self.validate()
+
+    def validate(self) -> None:
+        """Range checks of the section's fields, each naming its dotted field."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -42,7 +73,7 @@ IMAGENET_WINDOW = 7
 
 
 @dataclass
-class ModelConfig:
+class ModelConfig(ConfigSection):
     """The network (paper section 2). Sizes are (height, width) in pixels."""
 
     _section: ClassVar[str] = "model"
@@ -72,7 +103,7 @@ class ModelConfig:
     focus_pretrained: Optional[str] = None   # same, for the focus backbone (None: as `pretrained`
                                              # when that is "timm-hub", else none)
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         s = self._section
         for name in ("main_size", "focus_size"):
             size = tuple(int(v) for v in getattr(self, name))
@@ -89,6 +120,8 @@ class ModelConfig:
         _check(0 <= self.future_steps <= self.num_waypoints, s, "future_steps",
                f"must be in [0, num_waypoints={self.num_waypoints}]")
         _check(self.cross_attention_pool0 >= 1, s, "cross_attention_pool0", "must be >= 1")
+        for name in ("cross_attention_heads", "gru_hidden", "head_hidden", "feature_dim"):
+            _check(getattr(self, name) >= 1, s, name, f"must be >= 1, got {getattr(self, name)}")
         _check(self.attention_window >= 1, s, "attention_window", f"must be >= 1, got {self.attention_window}")
         _check(self.attention_window == IMAGENET_WINDOW or not (self.pretrained or self.focus_pretrained),
                s, "attention_window", f"ImageNet weights hold {IMAGENET_WINDOW}x{IMAGENET_WINDOW} attention-bias "
@@ -100,7 +133,7 @@ class ModelConfig:
 
 
 @dataclass
-class DataConfig:
+class DataConfig(ConfigSection):
     """How camera images and measurements become model inputs (shared by dataset and agents)."""
 
     _section: ClassVar[str] = "data"
@@ -121,7 +154,7 @@ class DataConfig:
     weights: dict[str, float] = field(default_factory=dict)
     gps_scale: tuple[float, float] = (111324.60662786, 111319.490945)  # deg -> m (lat, lon)
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         s = self._section
         self.camera_size = tuple(int(v) for v in self.camera_size)
         self.gps_scale = tuple(float(v) for v in self.gps_scale)
@@ -129,6 +162,7 @@ class DataConfig:
                f"must be [height, width] >= 32, got {list(self.camera_size)}")
         _check(0.1 <= self.focus_crop <= 1.0, s, "focus_crop", f"must be in [0.1, 1], got {self.focus_crop}")
         _check(self.speed_scale > 0, s, "speed_scale", "must be > 0")
+        _check(all(v > 0 for v in self.gps_scale), s, "gps_scale", f"must be > 0, got {list(self.gps_scale)}")
         _check(self.waypoint_stride >= 1, s, "waypoint_stride", f"must be >= 1, got {self.waypoint_stride}")
         _check(0.0 < self.stationary_keep <= 1.0, s, "stationary_keep",
                f"must be in (0, 1], got {self.stationary_keep}")
@@ -143,7 +177,7 @@ class DataConfig:
 
 
 @dataclass
-class LossConfig:
+class LossConfig(ConfigSection):
     """Loss weights (TCP's, and the loss estimator's), and the control target of samples
     without Beta targets."""
 
@@ -159,13 +193,18 @@ class LossConfig:
     # with targets, against Beta(1 + k m, 1 + k (1 - m)) whose mode m is the expert's action
     action_concentration: float = 0.0
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         for f in dataclasses.fields(self):
             _check(getattr(self, f.name) >= 0, self._section, f.name, "must be >= 0")
 
 
+# Lightning's precision names (lightning.fabric.connector), listed here so that reading a
+# config does not import Lightning
+PRECISIONS = ("32-true", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true")
+
+
 @dataclass
-class TrainConfig:
+class TrainConfig(ConfigSection):
     """The paper's recipe by default: Adam, wd 1e-7, 5e-4 for 60 epochs then 1e-4, halved every 30."""
 
     _section: ClassVar[str] = "train"
@@ -188,13 +227,29 @@ class TrainConfig:
     freeze_image_stages: int = 0           # fine-tuning: hold the image path's first N stages
                                            # fixed (both views' patch embedding, stages 0..N-1 and
                                            # the fusion after each; eval-mode BatchNorm); 0: none
+    checkpoint_every_epochs: int = 1       # checkpoints/last.ckpt (the state --resume continues)
+                                           # after every N-th epoch ...
+    checkpoint_every_steps: int = 0        # ... and every N optimizer steps within one (long
+                                           # epochs); 0: at epoch ends only
     loss: LossConfig = field(default_factory=LossConfig)
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         s = self._section
         _check(self.epochs >= 1, s, "epochs", "must be >= 1")
-        _check(self.lr > 0 and self.lr_second_phase > 0, s, "lr", "learning rates must be > 0")
+        _check(self.lr > 0, s, "lr", f"must be > 0, got {self.lr}")
+        _check(self.lr_second_phase > 0, s, "lr_second_phase", f"must be > 0, got {self.lr_second_phase}")
+        _check(self.second_phase_epoch >= 0, s, "second_phase_epoch", f"must be >= 0, got {self.second_phase_epoch}")
         _check(self.halve_every >= 1, s, "halve_every", "must be >= 1")
+        _check(0 <= self.seed < 2 ** 32, s, "seed", f"must be in [0, 2^32), got {self.seed}")
+        _check(self.val_every >= 1, s, "val_every", f"must be >= 1 (validate every N epochs), got {self.val_every}")
+        _check(self.max_steps == -1 or self.max_steps >= 1, s, "max_steps",
+               f"must be -1 (all epochs) or >= 1, got {self.max_steps}")
+        _check(self.precision in PRECISIONS, s, "precision",
+               f"must be one of {list(PRECISIONS)}, got {self.precision!r}")
+        _check(self.checkpoint_every_epochs >= 1, s, "checkpoint_every_epochs",
+               f"must be >= 1, got {self.checkpoint_every_epochs}")
+        _check(self.checkpoint_every_steps >= 0, s, "checkpoint_every_steps",
+               f"must be >= 0 (0: at epoch ends only), got {self.checkpoint_every_steps}")
         _check(self.batch_size >= 1, s, "batch_size", "must be >= 1")
         if self.micro_batch_size is not None:
             _check(1 <= self.micro_batch_size <= self.batch_size
@@ -214,7 +269,7 @@ BETA_DECODES = ("tcp", "mean", "mean_steer")   # control.beta_decode: control.mi
 
 
 @dataclass
-class ControlConfig:
+class ControlConfig(ConfigSection):
     """From network outputs to throttle/steer/brake: TCP's tracker, and the mixing rule."""
 
     _section: ClassVar[str] = "control"
@@ -242,11 +297,17 @@ class ControlConfig:
     max_throttle: float = 0.75
     waypoint_dt: float = 0.5          # seconds between waypoints
     stale_after: float = 0.5          # a sensor reading older than this (s) is stale: full brake
+    future_tolerance: float = 0.1     # a reading stamped more than this (s) after the tick's time
+                                      # is a clock fault: full brake (CARLA's frame clock may place
+                                      # a reading up to one 20 Hz frame ahead)
+    min_speed: float = -1.0           # m/s: a speed reading outside [min_speed, max_speed] is a
+    max_speed: float = 70.0           # sensor fault: full brake (the speedometer is signed: a car
+                                      # rolling back on a slope reads a little below 0)
     creep_after_s: float = 0.0        # standing this long (s): creep (control/creep.py); 0: off
     creep_for_s: float = 1.5          # ... for this long (s)
     creep_throttle: float = 0.4       # ... with at least this throttle and no brake
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         s = self._section
         _check(self.mixing in ("dynamic", "tcp"), s, "mixing", f"must be 'dynamic' or 'tcp', got {self.mixing!r}")
         _check(self.backend in BACKENDS, s, "backend", f"must be one of {BACKENDS}, got {self.backend!r}")
@@ -255,6 +316,16 @@ class ControlConfig:
         _check(0.0 <= self.tcp_alpha <= 1.0, s, "tcp_alpha", "must be in [0, 1]")
         _check(0.0 < self.max_throttle <= 1.0, s, "max_throttle", "must be in (0, 1]")
         _check(self.stale_after > 0, s, "stale_after", "must be > 0")
+        _check(self.future_tolerance >= 0, s, "future_tolerance", f"must be >= 0, got {self.future_tolerance}")
+        _check(self.min_speed <= 0 < self.max_speed, s, "min_speed",
+               f"must be <= 0 < control.max_speed, got [{self.min_speed}, {self.max_speed}]")
+        for name in ("turn_kp", "turn_ki", "turn_kd", "speed_kp", "speed_ki", "speed_kd", "angle_thresh",
+                     "dist_thresh", "brake_speed"):
+            _check(getattr(self, name) >= 0, s, name, f"must be >= 0, got {getattr(self, name)}")
+        for name in ("aim_dist", "brake_ratio", "clip_delta", "waypoint_dt"):
+            _check(getattr(self, name) > 0, s, name, f"must be > 0, got {getattr(self, name)}")
+        for name in ("turn_window", "speed_window"):
+            _check(getattr(self, name) >= 1, s, name, f"must be >= 1, got {getattr(self, name)}")
         _check(self.creep_after_s >= 0, s, "creep_after_s", f"must be >= 0 (0: off), got {self.creep_after_s}")
         _check(self.creep_for_s > 0, s, "creep_for_s", f"must be > 0, got {self.creep_for_s}")
         _check(0.0 < self.creep_throttle <= self.max_throttle, s, "creep_throttle",
@@ -262,7 +333,7 @@ class ControlConfig:
 
 
 @dataclass
-class AgentConfig:
+class AgentConfig(ConfigSection):
     """The camera rig and route planner of the closed-loop agents (CARLA and embedded sim)."""
 
     _section: ClassVar[str] = "agent"
@@ -275,7 +346,7 @@ class AgentConfig:
     planner_min_distance: float = 4.0   # route targets are skipped once closer than this (m)
     planner_max_distance: float = 50.0  # ... and the target is at most this far ahead (m)
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         s = self._section
         _check(0 < self.camera_fov < 180, s, "camera_fov", "must be in (0, 180)")
         _check(0 < self.focus_fov < 180, s, "focus_fov", "must be in (0, 180)")
@@ -300,10 +371,8 @@ class Config:
         return _to_plain(self)
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
-        return path
+        """Write the configuration as YAML, atomically (:mod:`efficientfuser.atomic`)."""
+        return write_text(path, yaml.safe_dump(self.to_dict(), sort_keys=False))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -334,7 +403,11 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: must be a list, got {value!r}")
-        return tuple(value) if origin is tuple else list(value)
+        if origin is list or not args:
+            return list(value) if origin is list else tuple(value)
+        if len(value) != len(args):    # a fixed-length tuple: [height, width], [lat, lon]
+            raise ConfigError(f"{where}: must be a list of {len(args)} values, got {list(value)!r}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
     if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: must be true or false, got {value!r}")
@@ -386,9 +459,15 @@ def _set_dotted(data: dict, dotted: str, value: Any) -> None:
 
 
 def resolve_recipe(name_or_path: str | Path) -> Path:
-    """A recipe name (``paper``) or a path to a YAML file."""
+    """A recipe name (``paper``), a path to a YAML file, or a run or checkpoint folder (its
+    ``config.yaml``)."""
     path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") and path.exists():
+    if path.is_dir():
+        if (path / "config.yaml").is_file():
+            return path / "config.yaml"
+        raise ConfigError(f"--config {path}: a folder without a config.yaml (give a recipe name, "
+                          "a YAML file, or a run or checkpoint folder)")
+    if path.suffix in (".yaml", ".yml") and path.is_file():
         return path
     candidate = RECIPES_DIR / f"{name_or_path}.yaml"
     if candidate.exists():
@@ -404,10 +483,16 @@ def recipe_names() -> list[str]:
 _FLOAT = re.compile(r"^\s*[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+\s*$")
 
 
-def _override_value(raw: str):
+def _override_value(item: str, raw: str):
     """A ``--set`` value as YAML reads it, except that ``1e-4`` is a number (YAML 1.1, which
     PyYAML follows, wants ``1.0e-4``)."""
-    return float(raw) if _FLOAT.match(raw) else yaml.safe_load(raw)
+    if _FLOAT.match(raw):
+        return float(raw)
+    try:
+        return yaml.safe_load(raw)
+    except yaml.YAMLError as exc:
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"--set {item!r}: the value is not valid YAML ({problem})") from None
 
 
 def load_config(name_or_path: str | Path, overrides: list[str] | None = None) -> Config:
@@ -415,8 +500,10 @@ def load_config(name_or_path: str | Path, overrides: list[str] | None = None) ->
     path = resolve_recipe(name_or_path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot be read as text ({exc})") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: must hold a mapping of sections")
     data.setdefault("name", path.stem if path.name != "config.yaml" else path.parent.name)
@@ -424,7 +511,7 @@ def load_config(name_or_path: str | Path, overrides: list[str] | None = None) ->
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected dotted.key=value")
         key, raw = item.split("=", 1)
-        _set_dotted(data, key.strip(), _override_value(raw))
+        _set_dotted(data, key.strip(), _override_value(item, raw))
     try:
         return config_from_dict(data)
     except ConfigError as exc:

@@ -2,14 +2,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Type
+from typing import TYPE_CHECKING, Optional, Type
+
+from efficientfuser.errors import UserError
 
 if TYPE_CHECKING:   # torch is imported where tensors are read: the ONNX path runs without it
     import torch
 
 
-class WeightsError(RuntimeError):
-    user_facing = True
+class WeightsError(UserError, RuntimeError):
+    """A weights file that cannot be read, or does not fit the network; names the file."""
 
 
 def read_state_dict(path: str | Path, error: Type[Exception] = WeightsError) -> dict[str, torch.Tensor]:
@@ -20,9 +22,13 @@ def read_state_dict(path: str | Path, error: Type[Exception] = WeightsError) -> 
     if not path.exists():
         raise error(f"{path}: no such weights file")
     if path.suffix == ".safetensors":
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
-        return load_file(str(path))
+        try:
+            return load_file(str(path))
+        except (SafetensorError, OSError, ValueError) as exc:   # truncated, or not safetensors
+            raise error(f"{path}: not a readable safetensors file ({exc})") from None
     import torch
 
     try:
@@ -38,16 +44,24 @@ def read_state_dict(path: str | Path, error: Type[Exception] = WeightsError) -> 
     return state
 
 
-def load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], source: str | Path,
-                error: Type[Exception] = WeightsError) -> None:
-    """``module.load_state_dict(state, strict=True)``, failing with every missing, unexpected
-    and mismatched key named (the first 10 of each)."""
-    own = module.state_dict()
+def state_mismatch(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor]) -> Optional[str]:
+    """None when ``state`` has exactly the names and shapes of ``own``; else the missing,
+    unexpected and mismatched keys (the first 10 of each)."""
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
     mismatched = sorted(f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
                         for k in set(own) & set(state) if state[k].shape != own[k].shape)
-    if missing or unexpected or mismatched:
-        raise error(f"{source}: weights do not fit the network; missing keys: {missing[:10]}; "
-                    f"unexpected keys: {unexpected[:10]}; mismatched shapes: {mismatched[:10]}")
+    if not (missing or unexpected or mismatched):
+        return None
+    return (f"missing keys: {missing[:10]}; unexpected keys: {unexpected[:10]}; "
+            f"mismatched shapes: {mismatched[:10]}")
+
+
+def load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], source: str | Path,
+                error: Type[Exception] = WeightsError) -> None:
+    """``module.load_state_dict(state, strict=True)``, failing with every missing, unexpected
+    and mismatched key named (the first 10 of each)."""
+    problem = state_mismatch(module.state_dict(), state)
+    if problem is not None:
+        raise error(f"{source}: weights do not fit the network; {problem}")
     module.load_state_dict(state, strict=True)

@@ -74,7 +74,8 @@ def test_policy_drives_the_same_on_torch_and_onnx(tiny_export):
     h, w = cfg.data.camera_size
     rgb = (np.random.default_rng(0).random((h, w, 3)) * 255).astype(np.uint8)
     readings = SensorReadings(front_rgb=rgb, focus_rgb=None, speed=3.0, gps=None, position=(0.0, 0.0),
-                              compass=0.0, timestamp=1.0, stamps={})
+                              compass=0.0, timestamp=1.0,
+                              stamps=dict.fromkeys(("front_rgb", "speed", "position", "compass"), 1.0))
     route = [((0.0, 0.0), 4), ((20.0, 0.0), 4), ((40.0, 5.0), 1)]
     results = {}
     for backend in ("torch", "onnx"):

@@ -41,9 +41,15 @@ class FakeModel:
         return {k: v for k, v in self.outputs.items() if v is not None}
 
 
+def stamps_at(t: float, **override) -> dict[str, float]:
+    """Every reading stamped at ``t`` (the speed one frame earlier), but for ``override``."""
+    return {"front_rgb": t, "focus_rgb": t, "speed": t - 0.05, "position": t, "gps": t, "compass": t, **override}
+
+
 def readings(**override) -> SensorReadings:
+    t = override.get("timestamp", 10.0)
     base = dict(front_rgb=np.full((*CAMERA, 3), 100, np.uint8), speed=3.0, position=(0.0, 0.0),
-                compass=0.0, timestamp=10.0, stamps={"front_rgb": 10.0, "speed": 9.95})
+                compass=0.0, timestamp=t, stamps=stamps_at(t))
     base.update(override)
     return SensorReadings(**base)
 
@@ -132,8 +138,8 @@ def test_gps_position():
     (dict(speed=None), "missing speed"),
     (dict(speed=float("nan")), "speed is not finite"),
     (dict(speed=float("inf")), "speed is not finite"),
-    (dict(stamps={"front_rgb": 10.0, "speed": 9.0}), "stale speed"),
-    (dict(stamps={"front_rgb": 9.2}), "stale front_rgb"),
+    (dict(stamps=stamps_at(10.0, speed=9.0)), "stale speed"),
+    (dict(stamps=stamps_at(10.0, front_rgb=9.2)), "stale front_rgb"),
     (dict(front_rgb=np.zeros((*CAMERA, 4), np.uint8)), "malformed front_rgb"),
     (dict(front_rgb=np.zeros(CAMERA, np.uint8)), "malformed front_rgb"),
     (dict(front_rgb=np.zeros((*CAMERA, 3), np.float32)), "malformed front_rgb"),
@@ -282,7 +288,7 @@ def test_creep_in_policy_after_standing():
     cfg.control = ControlConfig(creep_after_s=2.0, creep_for_s=0.5, creep_throttle=0.3)
     p = DrivingPolicy(braking, cfg)
     p.set_route(ROUTE)
-    out = [p.step(readings(speed=0.0, timestamp=t, stamps={}))
+    out = [p.step(readings(speed=0.0, timestamp=t))
            for t in np.arange(0.0, 3.0, 0.2)]
     branches = [d["branch"] for _, d in out]
     first = branches.index("creep")
@@ -295,7 +301,7 @@ def test_creep_in_policy_after_standing():
         else:
             assert c.throttle == 0.0 and c.brake > 0
     # off by default; bad settings are refused with the field named
-    assert "creep" not in [policy(braking).step(readings(speed=0.0, timestamp=t, stamps={}))[1]["branch"]
+    assert "creep" not in [policy(braking).step(readings(speed=0.0, timestamp=t))[1]["branch"]
                            for t in np.arange(0.0, 30.0, 1.0)]
     with pytest.raises(ValueError, match="control.creep_throttle"):
         ControlConfig(creep_throttle=0.9)          # above max_throttle 0.75

@@ -229,7 +229,7 @@ def test_truncated_and_foreign_files(tmp_path):
     other = _write(tmp_path / "other.json", {"records": []})
     with pytest.raises(R.ResultsError, match="other.json: _checkpoint: missing"):
         R.read_results(other)
-    with pytest.raises(FileNotFoundError, match="nope.json"):
+    with pytest.raises(R.ResultsError, match="nope.json: no such results file"):
         R.read_results(tmp_path / "nope.json")
 
 

@@ -113,7 +113,7 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
     import os
 
     from efficientfuser.checkpoint import save_checkpoint
-    from efficientfuser.cli import CommandError
+    from efficientfuser.errors import CommandError
     from efficientfuser.model import build_model
     from efficientfuser.sim.demo import _prepare, demo_command
 
@@ -181,7 +181,7 @@ def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
 
 
 def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
-    from efficientfuser.cli import CommandError
+    from efficientfuser.errors import CommandError
     from efficientfuser.sim.demo import demo_command, round_configs
 
     cfg = load_config("sim_demo")

@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -307,6 +308,73 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_data, tmp_pa
     live = torch.load(straight / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
     moved = [k for k in a if not torch.equal(a[k], live[f"model.{k}"])]
     assert bool(moved) == (ema > 0), moved[:3]                # exported: the average, not the live weights
+
+
+@pytest.mark.slow
+def test_a_training_killed_mid_epoch_resumes_to_the_uninterrupted_weights(tmp_path):
+    # 2 epochs of 6 steps, a resume point every 2 steps; EMA and augmentation on, so the
+    # point must restore the average and the loader's position within the epoch to match
+    settings = TINY + ["model.main_backbone=efficientvit_m0", "train.batch_size=2", "train.epochs=2",
+                       "data.augment=true", "train.ema_decay=0.5", "train.checkpoint_every_steps=2"]
+    cfg = load_config("cpu_tiny", settings)
+    data = tmp_path / "data"
+    make_synthetic_dataset(data, routes=2, frames=10, cfg=cfg, seed=4)     # 2 x (10 - 4) = 12 samples
+    straight = fit(cfg, str(data), None, tmp_path / "straight", accelerator="cpu", progress=False)
+    out = tmp_path / "killed"
+    point = out / "checkpoints" / "last.ckpt"
+    child = subprocess.Popen([sys.executable, "-m", "efficientfuser.cli", "train", "--config", "cpu_tiny",
+                              "--data", str(data), "--accelerator", "cpu", "--out", str(out),
+                              "--set", *settings], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    while not point.exists():                 # kill -9 as soon as the first point is there
+        assert child.poll() is None, child.stderr.read().decode()[-2000:]
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    child.kill()
+    child.wait()
+    child.stderr.close()
+    step = torch.load(point, weights_only=True)["global_step"]
+    assert 0 < step < 12 and step % 6, step                     # killed mid-epoch, mid-run
+    fit(cfg, str(data), None, out, accelerator="cpu", progress=False, resume=point)
+    a, b = _weights(straight / "last"), _weights(out / "last")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
+
+
+def test_a_resume_point_carries_the_rng_states(tmp_path):
+    import random
+
+    from efficientfuser.train.resume import ResumePoints
+
+    torch.manual_seed(1), np.random.seed(2), random.seed(3)
+    saved = ResumePoints(tmp_path).state_dict()
+    expected = (torch.rand(3), np.random.rand(3), random.random())
+    torch.manual_seed(9), np.random.seed(9), random.seed(9)
+    restored = ResumePoints(tmp_path)
+    restored.load_state_dict(saved)
+    restored.on_train_start(None, None)
+    again = (torch.rand(3), np.random.rand(3), random.random())
+    torch.testing.assert_close(again[0], expected[0])
+    assert again[1].tolist() == expected[1].tolist() and again[2] == expected[2]
+
+
+def test_the_loader_resumes_at_the_batch_after_the_last_trained(tiny_data):
+    from efficientfuser.train.module import ResumableLoader
+
+    cfg = load_config("cpu_tiny", TINY)
+    ds = DrivingDataset(tiny_data, cfg, train=True)
+    trained = {"n": 3}
+    loader = ResumableLoader(ds, EpochSampler(ds, 0, True), 2, trained=lambda: trained["n"])
+    loader.epoch_sampler.set_epoch(1)
+    full = [b["speed"].tolist() for b in loader]
+    state = loader.state_dict()
+    assert state == {"epoch": 1, "batches": 3, "length": 4}
+    again = ResumableLoader(ds, EpochSampler(ds, 0, True), 2, trained=lambda: 0)
+    again.load_state_dict(state)
+    assert [b["speed"].tolist() for b in again] == full[3:]
+    assert len([b for b in again]) == 4                        # the epoch after is whole
+    again.load_state_dict(dict(state, batches=4))              # saved at the epoch's end
+    assert again.epoch_sampler.epoch == 2 and again.epoch_sampler.skip == 0
 
 
 def test_init_starts_from_the_checkpoint_and_refuses_another_shape(tiny_data, tmp_path):

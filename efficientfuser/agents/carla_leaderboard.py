@@ -365,7 +365,10 @@ def _parse_imu(data: Any) -> float:
 def _parse_speed(data: Any) -> float:
     if not isinstance(data, dict):
         raise ValueError(f"speedometer data must be {{'speed': m/s}}, got {type(data).__name__}")
-    return float(data["speed"])
+    speed = data["speed"]
+    if isinstance(speed, (bool, np.bool_)) or not isinstance(speed, (int, float, np.integer, np.floating)):
+        raise ValueError(f"speed must be a real number, got {speed!r}")
+    return float(speed)
 
 
 _PARSERS = {"front_rgb": _parse_image, "focus_rgb": _parse_image, "gps": _parse_gnss,

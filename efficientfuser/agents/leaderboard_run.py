@@ -41,15 +41,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Protocol, Sequence
 
+from efficientfuser.atomic import write_text
+from efficientfuser.errors import UserError
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 AGENT_FILE = Path(__file__).resolve().with_name("carla_leaderboard.py")
 OFFSCREEN_MODES = ("opengl", "render-offscreen", "none")
 
 
-class CarlaEvalError(RuntimeError):
+class CarlaEvalError(UserError, RuntimeError):
     """A problem with the command's inputs; printed without a traceback."""
-
-    user_facing = True
 
 
 # ----------------------------------------------------------------------------------------------
@@ -527,7 +528,7 @@ def score_shards(plan: EvalPlan, states: Sequence[ShardState]) -> dict:
                             "port": st.shard.port, "server_starts": st.server_starts,
                             "problems": st.messages} for st in states])
     write_results(plan.out / "merged_results.json", records, total_routes=max(expected, len(records)))
-    (plan.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+    write_text(plan.out / "summary.json", json.dumps(summary, indent=2, sort_keys=True))
     return summary
 
 
@@ -553,7 +554,7 @@ def _check_plan_file(plan: EvalPlan, resume: bool) -> None:
     if not resume:
         for shard in plan.shards:
             shard.results_file.unlink(missing_ok=True)
-    path.write_text(json.dumps(plan.to_json(), indent=2))
+    write_text(path, json.dumps(plan.to_json(), indent=2))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -29,8 +29,10 @@ class SimAgent:
         self.policy.set_route([(tuple(p), int(c)) for p, c in route_points])
 
     def step(self, obs) -> tuple[float, float, float]:
+        # every reading of a sim observation is taken at the observation's time
+        stamps = {name: obs.timestamp for name in ("front_rgb", "focus_rgb", "speed", "position", "compass")}
         readings = SensorReadings(front_rgb=obs.front_rgb, focus_rgb=obs.focus_rgb, speed=obs.speed,
                                   gps=None, position=tuple(obs.position), compass=obs.compass,
-                                  timestamp=obs.timestamp, stamps={})
+                                  timestamp=obs.timestamp, stamps=stamps)
         controls, self.last_diagnostics = self.policy.step(readings)
         return controls.throttle, controls.steer, controls.brake

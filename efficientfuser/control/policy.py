@@ -10,9 +10,11 @@ given north/east position) -> route planner target and command -> target in the 
 control branch (Beta decoding) and waypoint branch (TCP's tracker) -> mix by
 ``control.mixing`` ("dynamic": Prefer of eq. 4; "tcp": fixed alpha with the turning status).
 
-Safety: a missing or stale reading, NaN/inf in inputs or outputs, a malformed image, a missing
-route, or an exception anywhere (the model included) gives a full brake (throttle 0, steer 0,
-brake 1), with the reason logged and in ``diagnostics["reason"]`` (``branch = "safety"``).
+Safety: a missing or stale reading (one without a time stamp counts as stale), a reading
+stamped in the future, a speed that is not a real number within [``control.min_speed``,
+``control.max_speed``], NaN/inf in inputs or outputs, a malformed image, a missing route, or an
+exception anywhere (the model included) gives a full brake (throttle 0, steer 0, brake 1),
+with the reason logged and in ``diagnostics["reason"]`` (``branch = "safety"``).
 ``step`` never raises and never returns a control out of range. A NaN compass is read as 0
 (CARLA's IMU sends NaN for a few frames at start; TCP does the same); an infinite one brakes.
 """
@@ -51,7 +53,10 @@ SENSOR_NAMES = ("front_rgb", "focus_rgb", "speed", "gps", "position", "compass")
 @dataclass
 class SensorReadings:
     """One tick of raw sensor data. ``stamps`` holds the time each reading was taken (same clock
-    as ``timestamp``); a reading older than ``control.stale_after`` seconds is stale."""
+    as ``timestamp``), by name (``front_rgb``, ``focus_rgb``, ``speed``, ``gps`` or ``position``,
+    ``compass``); a reading the policy uses without a stamp, or older than
+    ``control.stale_after`` seconds, is stale, and one stamped after ``timestamp`` by more than
+    ``control.future_tolerance`` is a clock fault."""
 
     front_rgb: Optional[np.ndarray] = None            # (H, W, 3) uint8 RGB
     focus_rgb: Optional[np.ndarray] = None            # (H, W, 3) uint8 RGB, narrow camera
@@ -101,6 +106,27 @@ def _finite_number(value: Any, name: str) -> float:
     if not math.isfinite(number):
         raise SafetyStop(f"{name} is not finite: {number}")
     return number
+
+
+def _speed(value: Any, low: float, high: float) -> float:
+    """A speed reading: a real number (not a bool, not a string), finite, in [low, high]."""
+    if value is None:
+        raise SafetyStop("missing speed")
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SafetyStop(f"speed is not a real number: {value!r} ({type(value).__name__})")
+    speed = float(value)
+    if not math.isfinite(speed):
+        raise SafetyStop(f"speed is not finite: {speed}")
+    if not low <= speed <= high:
+        raise SafetyStop(f"speed {speed} m/s is outside [control.min_speed, control.max_speed] = [{low}, {high}]")
+    return speed
+
+
+def _is_nan(value: Any) -> bool:
+    try:
+        return math.isnan(float(value))
+    except (TypeError, ValueError):
+        return False
 
 
 def _check_image(image: Any, name: str) -> np.ndarray:
@@ -234,7 +260,8 @@ class DrivingPolicy:
         # the focus camera is read only when the model was trained with one (agent.focus_camera);
         # otherwise the focus view is cut from the front image, as in training
         focus = _check_image(r.focus_rgb, "focus_rgb") if self.cfg.agent.focus_camera else None
-        speed = _finite_number(r.speed, "speed")
+        c = self.cfg.control
+        speed = _speed(r.speed, c.min_speed, c.max_speed)
         if r.gps is not None:
             lat, lon = _point(r.gps, "gps")
             position = gps_to_local(lat, lon, self.cfg.data.gps_scale)
@@ -242,18 +269,29 @@ class DrivingPolicy:
             position = _point(r.position, "position (no gps either)")
         if r.compass is None:
             raise SafetyStop("missing compass")
-        compass = float(r.compass)
-        if math.isnan(compass):
-            compass = 0.0
-        elif not math.isfinite(compass):
-            raise SafetyStop(f"compass is not finite: {compass}")
-        now = _finite_number(r.timestamp, "timestamp")
-        for name, stamp in (r.stamps or {}).items():
-            age = now - _finite_number(stamp, f"stamps[{name!r}]")
-            if age > self.cfg.control.stale_after:
-                raise SafetyStop(f"stale {name}: {age:.3f} s old (control.stale_after = "
-                                 f"{self.cfg.control.stale_after} s)")
+        compass = _finite_number(r.compass if not _is_nan(r.compass) else 0.0, "compass")
+        used = ["front_rgb", *(["focus_rgb"] if focus is not None else []), "speed",
+                "gps" if r.gps is not None else "position", "compass"]
+        self._check_stamps(r, used)
         return front, focus, speed, position, compass
+
+    def _check_stamps(self, r: SensorReadings, used: list[str]) -> None:
+        """Every reading used needs a stamp: one without is as good as stale. A stamp older than
+        ``control.stale_after`` is stale; one later than the tick's time by more than
+        ``control.future_tolerance`` is a clock fault. Both brake."""
+        c = self.cfg.control
+        now = _finite_number(r.timestamp, "timestamp")
+        stamps = r.stamps or {}
+        for name in used:
+            if name not in stamps:
+                raise SafetyStop(f"stale {name}: no time stamp (every reading the policy uses needs one)")
+        for name, stamp in stamps.items():
+            age = now - _finite_number(stamp, f"stamps[{name!r}]")
+            if age > c.stale_after:
+                raise SafetyStop(f"stale {name}: {age:.3f} s old (control.stale_after = {c.stale_after} s)")
+            if age < -c.future_tolerance:
+                raise SafetyStop(f"clock fault: {name} stamped {-age:.3f} s after the tick's time "
+                                 f"(control.future_tolerance = {c.future_tolerance} s)")
 
     def _outputs(self, raw: Any) -> dict[str, np.ndarray]:
         if not isinstance(raw, dict):

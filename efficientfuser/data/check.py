@@ -8,9 +8,9 @@ from typing import Callable
 
 from efficientfuser.config import Config
 
-from .errors import MISSING_FILE, DataError
+from .errors import MISSING_FILE, NO_SAMPLES, DataError
 from .images import read_rgb
-from .sources import FolderSource, PackedSource, open_source
+from .sources import FolderSource, PackedSource, describe_empty, open_source
 from .tcp import (FOCUS_DIR, focus_image_path, image_path, list_frames, measurement_path,
                   read_measurement, read_supervision, supervision_path)
 
@@ -99,4 +99,7 @@ def check_dataset(path: str | Path, cfg: Config, decode_images: bool = True) -> 
     else:
         report = CheckReport(path=str(path), kind="folders")
         _check_folders(src, cfg, report, decode_images)
+    if report.samples == 0:          # nothing to train on is a problem too
+        report.problems.append(DataError(path, None, f"no samples ({describe_empty(src, cfg)})",
+                                         kind=NO_SAMPLES))
     return report

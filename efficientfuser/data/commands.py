@@ -80,11 +80,11 @@ def inspect_command(path: Path, index: int = 0, json: bool = False,
 def measure_throughput(path: Path, cfg: Config, workers: int, batch_size: int, batches: int,
                        train: bool = True) -> dict:
     """Samples/s of a DataLoader alone over ``batches`` batches, worker start-up included."""
-    from torch.utils.data import DataLoader
+    from .loader import CheckedLoader
 
     dataset = DrivingDataset(path, cfg, train=train)
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=workers,
-                        drop_last=len(dataset) >= batch_size)
+    loader = CheckedLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=workers,
+                           drop_last=len(dataset) >= batch_size)
     count, start = 0, time.perf_counter()   # worker start-up included
     it = iter(loader)
     for _ in range(batches):

@@ -9,8 +9,9 @@ from torch.utils.data import Dataset
 from efficientfuser.config import Config
 
 from .augment import draw_jitter
+from .errors import NO_SAMPLES, DataError
 from .sample import SAMPLE_KEYS, sample_arrays, to_tensors
-from .sources import RawSample, open_source, sample_weights, stationary_subsample
+from .sources import RawSample, describe_empty, open_source, sample_weights, stationary_subsample
 
 __all__ = ["DrivingDataset", "SAMPLE_KEYS"]
 
@@ -36,6 +37,9 @@ class DrivingDataset(Dataset):
         self.epoch = 0
         self.source = open_source(self.path, cfg)
         keep = cfg.data.stationary_keep
+        if len(self.source) == 0:
+            raise DataError(self.path, None, f"no samples ({describe_empty(self.source, cfg)})",
+                            kind=NO_SAMPLES)
         self.indices = (stationary_subsample(self.source, keep) if self.train and keep < 1.0
                         else range(len(self.source)))
         self.weights = sample_weights(self.source, self.indices, cfg.data.weights) if self.train else None

@@ -4,25 +4,27 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
+from efficientfuser.errors import UserError
+
 # The kinds of problem ``data check`` counts.
 MISSING_FILE = "missing_file"
 UNREADABLE_FILE = "unreadable_file"
 UNREADABLE_IMAGE = "unreadable_image"
 IMAGE_SIZE = "image_size"
+IMAGE_FORMAT = "image_format"
 MISSING_KEY = "missing_key"
 NON_FINITE = "non_finite"
 BAD_VALUE = "bad_value"
 BAD_COMMAND = "bad_command"
 UNSAFE_PICKLE = "unsafe_pickle"
+NO_SAMPLES = "no_samples"
 
-KINDS = (MISSING_FILE, UNREADABLE_FILE, UNREADABLE_IMAGE, IMAGE_SIZE, MISSING_KEY,
-         NON_FINITE, BAD_VALUE, BAD_COMMAND, UNSAFE_PICKLE)
+KINDS = (MISSING_FILE, UNREADABLE_FILE, UNREADABLE_IMAGE, IMAGE_SIZE, IMAGE_FORMAT, MISSING_KEY,
+         NON_FINITE, BAD_VALUE, BAD_COMMAND, UNSAFE_PICKLE, NO_SAMPLES)
 
 
-class DataError(ValueError):
+class DataError(UserError, ValueError):
     """Bad or missing data. ``str(err)`` reads ``<file>: <field>: <message>``."""
-
-    user_facing = True  # the CLI prints it without a traceback
 
     def __init__(self, path: str | Path | None, field: Optional[str], message: str,
                  kind: str = BAD_VALUE) -> None:
@@ -32,6 +34,9 @@ class DataError(ValueError):
         self.detail = message
         parts = [p for p in (self.path, field, message) if p]
         super().__init__(": ".join(parts))
+
+    def __reduce__(self):  # picklable, so that a loader worker can hand it back whole
+        return (type(self), (self.path, self.field, self.detail, self.kind))
 
     def as_dict(self) -> dict[str, Optional[str]]:
         return {"kind": self.kind, "path": self.path, "field": self.field, "message": self.detail}

@@ -10,27 +10,43 @@ from typing import Optional
 import numpy as np
 from PIL import Image, ImageFile
 
-from .errors import IMAGE_SIZE, MISSING_FILE, UNREADABLE_IMAGE, DataError
+from .errors import IMAGE_FORMAT, IMAGE_SIZE, MISSING_FILE, UNREADABLE_IMAGE, DataError
 
 ImageFile.LOAD_TRUNCATED_IMAGES = False  # a truncated PNG must fail, not come back grey
+
+# 8-bit modes that convert to RGB exactly (CARLA's and TCP's cameras write 8-bit RGB PNGs)
+EIGHT_BIT_MODES = ("RGB", "RGBA", "RGBX", "L", "LA", "P", "PA")
+
+
+def _is_16_bit(img: Image.Image) -> bool:
+    """A 16-bit file: Pillow opens 16-bit RGB as "RGB", keeping the high byte of each sample."""
+    return any(";16" in str(tile[3]) for tile in img.tile)
 
 
 def read_rgb(path: str | Path, expected_hw: Optional[tuple[int, int]] = None,
              field: str = "image") -> np.ndarray:
-    """Decode an image file to (H, W, 3) uint8 RGB; check its size against ``expected_hw``."""
+    """Decode an image file to (H, W, 3) uint8 RGB; check its size against ``expected_hw``
+    (from the header, before decoding: a header may claim any size) and that it is 8-bit."""
     path = Path(path)
     if not path.is_file():
         raise DataError(path, field, "file is missing", kind=MISSING_FILE)
     try:
         with Image.open(path) as img:
+            width, height = img.size
+            if expected_hw is not None and (height, width) != tuple(expected_hw):
+                raise DataError(path, field, f"image is {height}x{width} (HxW), expected "
+                                f"{expected_hw[0]}x{expected_hw[1]} (data.camera_size)", kind=IMAGE_SIZE)
+            if img.mode not in EIGHT_BIT_MODES or _is_16_bit(img):
+                depth = "16-bit " if _is_16_bit(img) else ""
+                raise DataError(path, field, f"{depth}{img.mode} image: expected 8-bit RGB",
+                                kind=IMAGE_FORMAT)
             img.load()
             rgb = np.asarray(img.convert("RGB"))
-    except (OSError, SyntaxError, ValueError) as exc:
+    except DataError:
+        raise
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
         raise DataError(path, field, f"unreadable or truncated image ({exc})",
                         kind=UNREADABLE_IMAGE) from exc
-    if expected_hw is not None and tuple(rgb.shape[:2]) != tuple(expected_hw):
-        raise DataError(path, field, f"image is {rgb.shape[0]}x{rgb.shape[1]} (HxW), expected "
-                        f"{expected_hw[0]}x{expected_hw[1]} (data.camera_size)", kind=IMAGE_SIZE)
     return rgb
 
 

@@ -27,13 +27,40 @@ _NUMPY_GLOBALS = {
     ("numeric", "_frombuffer"),
 }
 _NUMPY_MODULES = ("numpy.core", "numpy._core")
+# NumPy pickles an array as an empty ``_reconstruct(ndarray, (0,), dtype)`` filled from the bytes
+# stored after it, so an honest pickle never asks these constructors for memory it does not carry;
+# a hostile one can ask for any amount (a terabyte) in a few bytes
+MAX_EMPTY_ALLOCATION = 1 << 20
+
+
+def _refuse_allocation(nbytes: int, what: str) -> None:
+    if nbytes > MAX_EMPTY_ALLOCATION:
+        raise pickle.UnpicklingError(f"{what} asks for {nbytes} bytes the file does not hold")
+
+
+def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> Any:
+    try:
+        size = int(np.prod(np.asarray(shape, dtype=np.int64).reshape(-1))) if np.size(shape) else 1
+        itemsize = np.dtype(dtype).itemsize
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise pickle.UnpicklingError(f"_reconstruct with shape {shape!r}: {exc}") from None
+    _refuse_allocation(size * itemsize, f"an array of shape {shape!r}")
+    return _numpy_global("numpy._core.multiarray", "_reconstruct")(subtype, shape, dtype)
+
+
+def _bytearray(*args: Any) -> bytearray:
+    if args and isinstance(args[0], int):          # bytearray(n): n zero bytes
+        _refuse_allocation(args[0], "bytearray")
+    return bytearray(*args)
+
+
 _BUILTINS = {
     ("numpy", "ndarray"): np.ndarray,
     ("numpy", "dtype"): np.dtype,
     ("builtins", "set"): set,
     ("builtins", "frozenset"): frozenset,
     ("builtins", "complex"): complex,
-    ("builtins", "bytearray"): bytearray,
+    ("builtins", "bytearray"): _bytearray,
     ("collections", "OrderedDict"): __import__("collections").OrderedDict,
 }
 
@@ -64,6 +91,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
             return _BUILTINS[(module, name)]
         if (module, name) == ("_codecs", "encode"):
             return _codecs_encode
+        if name == "_reconstruct" and _numpy_global(module, name) is not None:
+            return _reconstruct
         found = _numpy_global(module, name)
         if found is not None:
             return found
@@ -78,9 +107,10 @@ def safe_unpickle(data: bytes | io.BufferedIOBase, path: str | Path) -> Any:
     except pickle.UnpicklingError as exc:
         raise DataError(path, None, f"unsafe or invalid pickle ({exc}); refused",
                         kind=UNSAFE_PICKLE) from exc
-    except (EOFError, ValueError, TypeError, AttributeError, IndexError) as exc:
+    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, OverflowError,
+            MemoryError, RecursionError) as exc:
         raise DataError(path, None, f"unreadable pickle ({type(exc).__name__}: {exc})",
-                        kind=UNREADABLE_FILE) from exc
+                        kind=UNREADABLE_FILE) from None
 
 
 def load_npy(path: str | Path) -> Any:
@@ -97,6 +127,11 @@ def load_npy(path: str | Path) -> Any:
             else:
                 shape, fortran, dtype = npy_format.read_array_header_2_0(f)
             if not dtype.hasobject:
+                claimed = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+                size = path.stat().st_size
+                if claimed > size:
+                    raise DataError(path, None, f"the header claims {claimed} bytes of data, the file "
+                                    f"holds {size}", kind=UNREADABLE_FILE)
                 f.seek(0)
                 return npy_format.read_array(f, allow_pickle=False)
             array = safe_unpickle(f, path)
@@ -104,7 +139,7 @@ def load_npy(path: str | Path) -> Any:
         raise
     except DataError:
         raise
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, MemoryError) as exc:
         raise DataError(path, None, f"not a readable .npy file ({exc})", kind=UNREADABLE_FILE) from exc
     if not isinstance(array, np.ndarray):
         raise DataError(path, None, f"pickle payload is {type(array).__name__}, not an array",

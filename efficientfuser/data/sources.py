@@ -18,7 +18,7 @@ from efficientfuser.config import Config
 
 from .errors import BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINITE, DataError
 from .safe_pickle import load_npy
-from .tcp import (FOCUS_DIR, Measurement, Supervision, find_routes, focus_image_path, image_path,
+from .tcp import (FOCUS_DIR, MEAS_DIR, Measurement, Supervision, find_routes, focus_image_path, image_path,
                   list_frames, measurement_path, parse_measurement, parse_supervision, read_measurement,
                   read_supervision, supervision_path)
 
@@ -123,6 +123,11 @@ _PACKED_SUP = {"action": "action", "action_mu": "action_mu", "action_sigma": "ac
                "features": "feature", "only_ap_brake": "only_ap_brake", "value": "value"}
 
 
+def _is_list(value: Any) -> bool:
+    """A list, tuple or array of at least one dimension (what has an entry per sample or step)."""
+    return isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and value.ndim >= 1)
+
+
 def _first_path(entry: Any) -> str:
     """``front_img`` entries are a path or a list of paths (TCP: a one-element list)."""
     if isinstance(entry, (list, tuple)) and entry:
@@ -150,9 +155,12 @@ class PackedSource:
         for key in PACKED_REQUIRED:
             if key not in data:
                 raise DataError(self.path, key, "missing key", kind=MISSING_KEY)
+            if not _is_list(data[key]):
+                raise DataError(self.path, key, f"must be a list with an entry per sample, got "
+                                f"{type(data[key]).__name__}", kind=BAD_VALUE)
         n = len(data["front_img"])
         for key, values in data.items():
-            if isinstance(values, (list, tuple, np.ndarray)) and len(values) != n:
+            if _is_list(values) and len(values) != n:
                 raise DataError(self.path, key, f"has {len(values)} entries, front_img has {n}")
         self.data = data
         self.n = n
@@ -193,16 +201,25 @@ class PackedSource:
         return parse_measurement(meas, f"{self.path} sample {i}", _PACKED_MEAS_NAMES)
 
     def _image(self, i: int) -> Path:
+        """The image of sample ``i``: a path relative to the dataset root, and inside it (an
+        index that points elsewhere on the machine is refused, not followed)."""
         try:
             rel = Path(_first_path(self.data["front_img"][i]))
         except ValueError as exc:
             raise DataError(self.path, f"front_img[{i}]", str(exc)) from None
-        return rel if rel.is_absolute() else self.base / rel
+        path = self.base / rel
+        if rel.is_absolute() or not path.resolve().is_relative_to(self.base.resolve()):
+            raise DataError(self.path, f"front_img[{i}]", f"{rel} lies outside the dataset root "
+                            f"{self.base} (TCP's index holds paths relative to it)", kind=BAD_VALUE)
+        return path
 
     def _future(self, key: str, i: int, count: int) -> Sequence[Any]:
         """The first ``count`` entries of a future list, every ``data.waypoint_stride``-th."""
         values = self.data[key][i]
         k = self.cfg.data.waypoint_stride
+        if not _is_list(values):
+            raise DataError(self.path, f"{key}[{i}]", f"must be a list of future steps, got "
+                            f"{type(values).__name__}", kind=BAD_VALUE)
         if len(values) < k * count:
             raise DataError(self.path, f"{key}[{i}]", f"has {len(values)} steps, need {k * count}"
                             + (f" (data.waypoint_stride {k})" if k > 1 else ""), kind=BAD_VALUE)
@@ -289,6 +306,17 @@ def sample_weights(source: FolderSource | PackedSource, indices: Sequence[int],
 
 def _where(source: FolderSource | PackedSource) -> Path:
     return source.root if isinstance(source, FolderSource) else source.path
+
+
+def describe_empty(source: FolderSource | PackedSource, cfg: Config) -> str:
+    """Why ``source`` has no samples, for the error that says so."""
+    if isinstance(source, PackedSource):
+        return "the packed index has no entries"
+    if not source.routes:
+        return f"no route folders (folders holding {MEAS_DIR}/) under it"
+    need = needed_future(cfg) + 1
+    return (f"{len(source.routes)} route folder(s), none with more than {need - 1} frames: a sample needs "
+            f"{need - 1} later frames in its route (model.num_waypoints x data.waypoint_stride)")
 
 
 def open_source(path: str | Path, cfg: Config) -> FolderSource | PackedSource:

@@ -208,13 +208,21 @@ def focus_image_path(route: Path, frame: int) -> Optional[Path]:
 def find_routes(root: str | Path) -> list[Path]:
     """Route folders (holding ``measurements/``) at any depth under ``root``, sorted by path.
 
-    Hidden folders (``.partial-*`` among them) are skipped with everything below them.
+    Hidden folders (``.partial-*`` among them) are skipped with everything below them. Links to
+    folders are followed (a dataset assembled from links to route folders elsewhere), each real
+    folder once, so a link cycle ends the walk there.
     """
     root = Path(root)
     if not root.is_dir():
         raise DataError(root, None, "no such folder", kind=MISSING_FILE)
     routes = []
-    for here, dirs, _files in os.walk(root):
+    seen: set[str] = set()
+    for here, dirs, _files in os.walk(root, followlinks=True):
+        real = os.path.realpath(here)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
         if MEAS_DIR in dirs:
             routes.append(Path(here))

@@ -12,6 +12,7 @@ from typing import Optional
 import torch
 import yaml
 
+from efficientfuser.atomic import atomic_path
 from efficientfuser.config import Config, load_config
 from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
 from efficientfuser.model import EfficientFuser, build_model, example_inputs
@@ -37,19 +38,18 @@ def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int 
     import onnx
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     inputs = example_inputs(cfg.model, batch=batch)
-    with warnings.catch_warnings(), torch.no_grad():
+    with warnings.catch_warnings(), torch.no_grad(), atomic_path(out) as tmp:
         warnings.simplefilter("ignore")
         # the wrapper in eval mode too: the TorchScript exporter restores the mode it finds
-        torch.onnx.export(_TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), str(out),
+        torch.onnx.export(_TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), str(tmp),
                           input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
                           verbose=False, dynamo=dynamo, optimize=dynamo)   # optimize: a dynamo pass
-    proto = onnx.load(str(out))
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = CONFIG_METADATA_KEY, yaml.safe_dump(cfg.to_dict(), sort_keys=False)
-    onnx.save(proto, str(out))
+        proto = onnx.load(str(tmp))
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = CONFIG_METADATA_KEY, yaml.safe_dump(cfg.to_dict(), sort_keys=False)
+        onnx.save(proto, str(tmp))
     return out
 
 
@@ -67,7 +67,7 @@ def export_command(onnx: Optional[Path] = None, config: Optional[str] = None,
         cfg = load_config(config or "paper")
         model = build_model(cfg.model, load_pretrained=False)
     if onnx is None and lanes is None:
-        from efficientfuser.cli import CommandError
+        from efficientfuser.errors import CommandError
 
         raise CommandError("give --onnx OUT and/or --lanes DIR")
     if lanes is not None:

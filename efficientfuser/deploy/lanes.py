@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import yaml
 
+from efficientfuser.atomic import atomic_path, write_text
 from efficientfuser.config import Config, config_from_dict
 from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
 from efficientfuser.model import EfficientFuser, example_inputs
@@ -60,9 +61,9 @@ class _Head(torch.nn.Module):
 
 
 def _export(module: torch.nn.Module, args: tuple, names: list[str], out: Path, outputs: list[str]) -> None:
-    with warnings.catch_warnings(), torch.no_grad():
+    with warnings.catch_warnings(), torch.no_grad(), atomic_path(out) as tmp:
         warnings.simplefilter("ignore")
-        torch.onnx.export(module, args, str(out), input_names=names, output_names=outputs,
+        torch.onnx.export(module, args, str(tmp), input_names=names, output_names=outputs,
                           dynamo=True, optimize=True, verbose=False)
 
 
@@ -86,8 +87,9 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path) -> Path
                     folder / f"{v}_{i}.onnx", ["out"])
     _export(_Head(model), (maps["main"][-1], maps["focus"][-1], x["speed"], x["target_point"], x["command"]),
             ["m", "f", "speed", "target_point", "command"], folder / "head.onnx", list(OUTPUT_NAMES))
-    (folder / "lanes.yaml").write_text(yaml.safe_dump({CONFIG_METADATA_KEY: cfg.to_dict(), "stages": STAGES},
-                                                      sort_keys=False))
+    # written last, atomically: a folder without it is not a lanes folder (LaneRuntime says so)
+    write_text(folder / "lanes.yaml", yaml.safe_dump({CONFIG_METADATA_KEY: cfg.to_dict(), "stages": STAGES},
+                                                     sort_keys=False))
     return folder
 
 

@@ -25,6 +25,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 import torch
 
+from efficientfuser.errors import UserError
 from efficientfuser.model.efficientfuser import INPUT_NAMES
 
 GROUP_NAMES = ("prediction", "measurement", "focus", "main")
@@ -32,10 +33,8 @@ PREDICTION_TOKEN_NAMES = ("waypoint token", "control token")
 ROW_MODES = ("mean", "each")
 
 
-class AttentionError(ValueError):
+class AttentionError(UserError, ValueError):
     """A bad request (flag value, missing input); the CLI prints it without a traceback."""
-
-    user_facing = True
 
 
 # ----------------------------------------------------------------------------------- numbers
@@ -254,9 +253,9 @@ def _frame_inputs(frame: Path, focus_frame: Optional[Path], speed: float, target
     focus = None if focus_frame is None else read_rgb(focus_frame, None, field="--focus-frame")
     try:
         return model_inputs(front, speed, np.array([target_x, target_y]), command, cfg, focus_rgb=focus)
+    except UserError:
+        raise
     except ValueError as exc:
-        if getattr(exc, "user_facing", False):
-            raise
         raise AttentionError(str(exc)) from exc
 
 

@@ -24,6 +24,9 @@ import re
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
+from efficientfuser.atomic import write_text
+from efficientfuser.errors import UserError
+
 # ----------------------------------------------------------------------------------------------
 # the leaderboard's vocabulary
 
@@ -89,16 +92,16 @@ STATUS_SIMULATION_CRASHED = "Failed - Simulation crashed"
 STATUS_AGENT_SETUP = "Failed - Agent couldn't be set up"
 
 SCORE_KEYS: tuple[str, ...] = ("score_route", "score_penalty", "score_composed")
+# score_composed = score_route x score_penalty, as written (full floats) or rounded for display
+COMPOSED_RTOL, COMPOSED_ATOL = 1e-6, 1e-3
 META_KEYS: tuple[str, ...] = ("route_length", "duration_game", "duration_system")
 
 # "Agent went outside its route lanes for about 12.5 meters (3.1% of the completed route)"
 _OUTSIDE_PERCENT = re.compile(r"\(\s*([-+0-9.eE]+)\s*% of the completed route\)")
 
 
-class ResultsError(ValueError):
+class ResultsError(UserError, ValueError):
     """A results file or record is malformed; the message names the file, record and field."""
-
-    user_facing = True   # the CLI prints it without a traceback
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,8 +284,7 @@ def write_results(path: str | Path, records: Sequence[dict], total_routes: Optio
                   + [INFRACTION_LABELS[k] for k in INFRACTION_KEYS],
         "values": _values(global_record),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=4, sort_keys=True))
+    write_text(path, json.dumps(data, indent=4, sort_keys=True))
     return path
 
 
@@ -348,6 +350,12 @@ def validate_record(record: Any, source: str, index: int) -> dict:
         raise fail("scores.score_route", f"must be in [0, 100], got {clean_scores['score_route']}")
     if not -1e-6 <= clean_scores["score_penalty"] <= 1.0 + 1e-6:
         raise fail("scores.score_penalty", f"must be in [0, 1], got {clean_scores['score_penalty']}")
+    if not -1e-6 <= clean_scores["score_composed"] <= 100.0 + 1e-6:
+        raise fail("scores.score_composed", f"must be in [0, 100], got {clean_scores['score_composed']}")
+    composed = max(clean_scores["score_route"] * clean_scores["score_penalty"], 0.0)
+    if not math.isclose(clean_scores["score_composed"], composed, rel_tol=COMPOSED_RTOL, abs_tol=COMPOSED_ATOL):
+        raise fail("scores.score_composed", f"{clean_scores['score_composed']} is not score_route x "
+                   f"score_penalty = {clean_scores['score_route']} x {clean_scores['score_penalty']} = {composed:.6g}")
 
     meta = record["meta"]
     if not isinstance(meta, dict):
@@ -372,12 +380,17 @@ def read_checkpoint(path: str | Path) -> dict:
     """The whole results file, with every record checked (see :func:`read_results`)."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such results file")
-    text = path.read_text()
+        raise ResultsError(f"{path}: no such results file")
+    if not path.is_file():
+        raise ResultsError(f"{path}: not a file (give the results JSON files, e.g. {path}/*.json)")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ResultsError(f"{path}: not UTF-8 text, so not a results JSON ({exc.reason} at byte {exc.start})") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ResultsError(f"{path}: not valid JSON (truncated or partial file?): {exc}") from exc
+        raise ResultsError(f"{path}: not valid JSON (truncated or partial file?): {exc}") from None
     if not isinstance(data, dict) or not isinstance(data.get("_checkpoint"), dict):
         raise ResultsError(f"{path}: _checkpoint: missing; not a leaderboard results file")
     checkpoint = data["_checkpoint"]

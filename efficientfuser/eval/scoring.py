@@ -192,6 +192,8 @@ def merge_results(paths: Sequence[str | Path]) -> list[dict]:
             raise ResultsError(f"{p}: given twice; its routes would be counted twice")
         seen.add(resolved)
         records.extend(read_results(p))
+    if not records:
+        raise ResultsError(f"{', '.join(str(p) for p in paths) or 'files'}: no route records to score")
     return records
 
 

@@ -42,6 +42,15 @@ def sim_config_of(cfg: Config) -> SimConfig:
     return sim
 
 
+def check_model(checkpoint: str | Path, backend: Optional[str]) -> None:
+    """Load the checkpoint's policy once here, so that a refused file (truncated weights, a
+    foreign network, a missing ONNX graph) is one named error before any folder is made or any
+    worker starts (a worker that fails to start is restarted by the pool, endlessly)."""
+    from efficientfuser.control.policy import DrivingPolicy
+
+    DrivingPolicy.from_checkpoint(checkpoint, backend=backend)
+
+
 def checkpoint_sim_config(checkpoint: str | Path) -> SimConfig:
     """The simulator settings saved with a checkpoint (its ``config.yaml``)."""
     from efficientfuser.checkpoint import resolve_checkpoint
@@ -146,6 +155,7 @@ def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = No
         if checkpoint is None:
             raise ConfigError("--checkpoint: needed to evaluate the model")
         sim = checkpoint_sim_config(checkpoint)
+        check_model(checkpoint, backend)
     if driver == "tracker":
         sim = sim_config_of(load_config(config))
     sim = sim or SimConfig()
@@ -273,6 +283,7 @@ def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, worker
     from efficientfuser.sim.interventions import InterventionStats
 
     job = _CollectJob(str(out), checkpoint_sim_config(checkpoint).to_dict(), 0.0, 0, str(checkpoint), backend)
+    check_model(checkpoint, backend)
     total = InterventionStats()
     Path(out).mkdir(parents=True, exist_ok=True)
     for stats in _map_routes(_intervene_route, routes, _init_collector, job, workers, "interventions",

@@ -7,9 +7,9 @@ project's other config sections use. It is a plain dataclass so it can be stored
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, ClassVar
 
-from efficientfuser.config import ConfigError
+from efficientfuser.config import ConfigError, ConfigSection
 
 
 def _check(ok: bool, name: str, message: str) -> None:
@@ -18,8 +18,10 @@ def _check(ok: bool, name: str, message: str) -> None:
 
 
 @dataclass
-class SimConfig:
+class SimConfig(ConfigSection):
     """All times in seconds, distances in metres, speeds in m/s, accelerations in m/s^2."""
+
+    _section: ClassVar[str] = "sim"
 
     # --- stepping
     policy_frequency: int = 5            # Hz: one observation/control per 1/policy_frequency s
@@ -59,7 +61,7 @@ class SimConfig:
     max_vehicles: int = 14               # other vehicles alive at once (nearest to the ego kept)
     spawn_radius_m: float = 140.0        # traffic appears/persists only within this of the ego
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         for name in ("main_size", "focus_size"):
             size = tuple(int(v) for v in getattr(self, name))
             _check(len(size) == 2 and min(size) >= 16, name,

@@ -16,6 +16,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from efficientfuser.atomic import write_text
 from efficientfuser.config import BACKENDS, IMAGE_STAGES, Config, load_config
 
 
@@ -48,7 +49,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     routes; --rotate-routes drives the next block each round (other traffic, and over three
     rounds every scenario of sim-short), which lost 3 points on the seed tried. docs/sim_demo.md
     has the runs behind each default."""
-    from efficientfuser.cli import CommandError
+    from efficientfuser.errors import CommandError
     from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
     from efficientfuser.sim.report import score_table, write_report
 
@@ -86,7 +87,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
         summaries["model"]["driving_score"] / max(summaries["expert"]["driving_score"], 1e-6), 3)
     summary["model"]["checkpoint"] = str(checkpoint)
     summary["wall_s"] = round(time.time() - t0, 1)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_text(out / "summary.json", json.dumps(summary, indent=2))
     write_report(out, summaries, "sim-short", gif_driver=("model", str(checkpoint)))
     print(score_table(summaries))
     # one decimal: 89.7 % must not print as the bar's 90 %

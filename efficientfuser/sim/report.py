@@ -6,6 +6,8 @@ from typing import Optional
 
 import numpy as np
 
+from efficientfuser.atomic import write_text
+
 
 def score_table(summaries: dict[str, dict]) -> str:
     """Markdown table of the summaries; DS with its standard error over the routes driven."""
@@ -57,5 +59,5 @@ def write_report(folder: Path, summaries: dict[str, dict], suite: str,
     if notes:
         parts += [notes, ""]
     path = folder / "report.md"
-    path.write_text("\n".join(parts))
+    write_text(path, "\n".join(parts))
     return path

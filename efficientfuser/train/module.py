@@ -3,18 +3,27 @@ sampler whose order depends only on (seed, epoch, rank), so that a resumed run o
 several processes sees exactly the samples (and augmentations) an uninterrupted one would."""
 from __future__ import annotations
 
+import logging
 import math
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import Sampler
 
 from efficientfuser.config import Config, TrainConfig
 from efficientfuser.data.dataset import DrivingDataset
+from efficientfuser.data.loader import CheckedLoader
+from efficientfuser.errors import UserError
 from efficientfuser.model import INPUT_NAMES, build_model
 from efficientfuser.train.losses import compute_losses, tcp_metric
+
+log = logging.getLogger(__name__)
+
+
+class NonFiniteError(UserError, ArithmeticError):
+    """Training diverged: a loss or a weight is NaN or infinite."""
 
 
 def learning_rate(epoch: int, cfg: TrainConfig) -> float:
@@ -38,14 +47,22 @@ class EpochSampler(Sampler[int]):
     def __init__(self, dataset: DrivingDataset, seed: int, shuffle: bool, rank: int = 0, world: int = 1):
         self.dataset, self.seed, self.shuffle, self.rank, self.world = dataset, seed, shuffle, rank, world
         self.epoch = 0
+        self.skip = 0                 # indices of this epoch already trained (a resumed run)
         self.weights = getattr(dataset, "weights", None)
         self.total = len(dataset) if self.weights is None else max(1, round(float(self.weights.sum())))
         self.per_rank = math.ceil(self.total / world)
 
     def set_epoch(self, epoch: int) -> None:
+        if epoch != self.epoch:
+            self.skip = 0
         self.epoch = epoch
         if hasattr(self.dataset, "set_epoch"):
             self.dataset.set_epoch(epoch)
+
+    def resume_at(self, epoch: int, skip: int) -> None:
+        """The next iteration is epoch ``epoch`` without its first ``skip`` indices."""
+        self.set_epoch(epoch)
+        self.skip = skip
 
     def __len__(self) -> int:
         return self.per_rank
@@ -60,32 +77,63 @@ class EpochSampler(Sampler[int]):
                                len(edges) - 1)                                  # (total,) in order
             order = rng.permutation(picks) if self.shuffle else picks
         order = np.resize(order, self.per_rank * self.world)  # pad by wrapping around
-        return iter(order[self.rank::self.world].tolist())
+        skip, self.skip = self.skip, 0
+        return iter(order[self.rank::self.world][skip:].tolist())
+
+
+class ResumableLoader(CheckedLoader):
+    """The training loader, whose position Lightning saves in a resume point
+    (``state_dict``) and restores before the resumed run's first batch (``load_state_dict``):
+    the epoch, and the batches of it trained so far, which the resumed run skips.
+
+    ``trained`` gives the batches trained in the current epoch (the trainer's count)."""
+
+    def __init__(self, dataset: DrivingDataset, sampler: EpochSampler, batch_size: int,
+                 trained: Callable[[], int], **options):
+        super().__init__(dataset, sampler=sampler, batch_size=batch_size, **options)
+        self.epoch_sampler, self.trained = sampler, trained
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.epoch_sampler.epoch, "batches": int(self.trained()), "length": len(self)}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        epoch, batches = int(state["epoch"]), int(state["batches"])
+        if int(state.get("length", len(self))) != len(self):
+            log.warning("resuming on %d batches an epoch where the checkpoint had %d: the run is not "
+                        "the same as the uninterrupted one", len(self), state["length"])
+        if batches >= len(self):          # saved at the epoch's end: the next one starts whole
+            self.epoch_sampler.resume_at(epoch + 1, 0)
+        else:
+            self.epoch_sampler.resume_at(epoch, batches * self.batch_size)
 
 
 class DrivingDataModule(L.LightningDataModule):
-    def __init__(self, cfg: Config, train_path: str, val_path: Optional[str], per_device_batch: int):
+    """The training and validation sets (opened, and so checked, before the trainer starts)."""
+
+    def __init__(self, cfg: Config, train_set: DrivingDataset, val_set: Optional[DrivingDataset],
+                 per_device_batch: int):
         super().__init__()
-        self.cfg, self.train_path, self.val_path, self.batch = cfg, train_path, val_path, per_device_batch
+        self.cfg, self.train_set, self.val_set, self.batch = cfg, train_set, val_set, per_device_batch
 
-    def setup(self, stage: str) -> None:
-        self.train_set = DrivingDataset(self.train_path, self.cfg, train=True)
-        self.val_set = DrivingDataset(self.val_path, self.cfg, train=False) if self.val_path else None
-
-    def _loader(self, dataset: DrivingDataset, shuffle: bool) -> DataLoader:
+    def _sampler(self, dataset: DrivingDataset, shuffle: bool) -> EpochSampler:
         trainer = self.trainer
         rank, world = (trainer.global_rank, trainer.world_size) if trainer is not None else (0, 1)
-        sampler = EpochSampler(dataset, self.cfg.train.seed, shuffle, rank, world)
-        workers = self.cfg.train.num_workers
-        return DataLoader(dataset, batch_size=self.batch, sampler=sampler, num_workers=workers,
-                          persistent_workers=False, pin_memory=torch.cuda.is_available(),
-                          drop_last=False)
+        return EpochSampler(dataset, self.cfg.train.seed, shuffle, rank, world)
 
-    def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, shuffle=True)
+    def _options(self) -> dict:
+        return dict(num_workers=self.cfg.train.num_workers, persistent_workers=False,
+                    pin_memory=torch.cuda.is_available(), drop_last=False)
 
-    def val_dataloader(self) -> DataLoader | list:
-        return self._loader(self.val_set, shuffle=False) if self.val_set is not None else []
+    def train_dataloader(self) -> ResumableLoader:
+        progress = self.trainer.fit_loop.epoch_loop.batch_progress
+        return ResumableLoader(self.train_set, self._sampler(self.train_set, shuffle=True), self.batch,
+                               trained=lambda: progress.current.processed, **self._options())
+
+    def val_dataloader(self) -> CheckedLoader | list:
+        if self.val_set is None:
+            return []
+        return CheckedLoader(self.val_set, sampler=self._sampler(self.val_set, shuffle=False),
+                             batch_size=self.batch, **self._options())
 
 
 class EfficientFuserModule(L.LightningModule):
@@ -111,9 +159,21 @@ class EfficientFuserModule(L.LightningModule):
         return self.model(**{k: batch[k].contiguous(memory_format=self.memory_format) if batch[k].dim() == 4
                              else batch[k] for k in INPUT_NAMES})
 
+    def _check_finite(self, values: dict[str, torch.Tensor], what: str) -> None:
+        """Stop a diverged run, naming what went NaN or infinite, before the optimizer step."""
+        flags = torch.stack([torch.isfinite(v).all() for v in values.values()])
+        if not bool(flags.all()):
+            bad = [k for k, ok in zip(values, flags.tolist()) if not ok]
+            names = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+            raise NonFiniteError(f"{what}: {names} not finite at epoch {self.current_epoch}, step "
+                                 f"{self.global_step}: training stopped before the optimizer step, no "
+                                 "weights written for this epoch (lower train.lr?)")
+
     def _step(self, batch: dict[str, torch.Tensor], stage: str) -> torch.Tensor:
         out = self(batch)
+        self._check_finite(out, f"{stage} outputs")           # the losses' Beta needs finite ones
         losses = compute_losses(out, batch, self.cfg.train.loss)
+        self._check_finite(losses, f"{stage} loss")
         if stage == "val":
             losses.update(tcp_metric(out, batch, self.cfg.control.beta_decode))
         n = batch["main"].shape[0]

@@ -6,8 +6,16 @@ Output folder layout (``--out``, default ``runs/<config name>``)::
     last/                   model.safetensors + config.yaml after the latest epoch
     best/                   the same for the best val/tcp_metric (or the latest without --val)
                             (with train.ema_decay > 0 both hold the weights' moving average)
-    checkpoints/last.ckpt   Lightning's full state (optimizer, schedule, loop) for --resume
+    checkpoints/last.ckpt   the whole training state for --resume (train/resume.py), written
+                            every train.checkpoint_every_epochs epochs and, with
+                            train.checkpoint_every_steps, within them
     tb/, csv/               TensorBoard and CSV logs
+
+Every file is written atomically, so a kill at any moment leaves each one whole. Before anything
+is written, the data is opened (a dataset without samples is refused), the ``--resume`` or
+``--init`` file is checked against the network, and the configuration has been validated; a
+loss that turns NaN or infinite stops the run before the optimizer step, and no weights that
+are not finite are ever written.
 """
 from __future__ import annotations
 
@@ -22,7 +30,10 @@ import torch
 
 from efficientfuser.checkpoint import load_weights, save_checkpoint
 from efficientfuser.config import Config, ConfigError, load_config
-from efficientfuser.train.module import DrivingDataModule, EfficientFuserModule
+from efficientfuser.data.dataset import DrivingDataset
+from efficientfuser.errors import CommandError
+from efficientfuser.train.module import DrivingDataModule, EfficientFuserModule, NonFiniteError
+from efficientfuser.train.resume import RESUME_FILE, AtomicCheckpointIO, ResumePoints, check_resume_point
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +120,7 @@ class ExportWeights(L.Callback):
         improved = value <= self.best
         self.best = min(self.best, value)
         with self.average.applied(module) if self.average is not None else nullcontext():
+            check_finite_weights(module.model, trainer.current_epoch)
             save_checkpoint(self.out / "last", module.model, self.cfg)
             if improved:
                 save_checkpoint(self.out / "best", module.model, self.cfg)
@@ -120,6 +132,16 @@ class ExportWeights(L.Callback):
         self.best = float(state.get("best", float("inf")))
 
 
+def check_finite_weights(model: torch.nn.Module, epoch: int) -> None:
+    """Refuse to write weights that are NaN or infinite (checked in one pass per epoch)."""
+    values = [t for t in model.state_dict().values() if t.is_floating_point()]
+    largest = torch.stack(torch._foreach_norm(values, float("inf")))   # NaN stays NaN
+    if not bool(torch.isfinite(largest).all()):
+        names = [k for k, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+        raise NonFiniteError(f"weights: {len(names)} tensors not finite after epoch {epoch} ({', '.join(names[:3])}"
+                             f"{', ...' if len(names) > 3 else ''}): training stopped, none written")
+
+
 def batch_plan(cfg: Config, world: int) -> tuple[int, int]:
     """(per-device batch, gradient accumulation) giving the effective ``train.batch_size``."""
     t = cfg.train
@@ -129,6 +151,11 @@ def batch_plan(cfg: Config, world: int) -> tuple[int, int]:
         raise ConfigError(f"train.batch_size={t.batch_size} is not a multiple of "
                           f"micro_batch_size x devices = {per_device} x {world}")
     return per_device, accumulate
+
+
+def open_data(cfg: Config, data: str, val: Optional[str]) -> tuple[DrivingDataset, Optional[DrivingDataset]]:
+    """The training and validation sets; a missing path or one without samples is refused."""
+    return DrivingDataset(data, cfg, train=True), (DrivingDataset(val, cfg, train=False) if val else None)
 
 
 def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] = None,
@@ -145,11 +172,15 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
         torch.set_num_threads(max(1, cores // devices - cfg.train.num_workers))
     world = devices * num_nodes
     per_device, accumulate = batch_plan(cfg, world)
-    cfg.save(out / "config.yaml")
+    # everything that can be refused is checked before anything is written to `out`
+    train_set, val_set = open_data(cfg, data, val)
     module = EfficientFuserModule(cfg, load_pretrained=load_pretrained and init is None)
     if init is not None:
         load_weights(module.model, init)
-    datamodule = DrivingDataModule(cfg, data, val, per_device)
+    if resume is not None:
+        check_resume_point(resume, module.model)
+    cfg.save(out / "config.yaml")
+    datamodule = DrivingDataModule(cfg, train_set, val_set, per_device)
     average = WeightAverage(cfg.train.ema_decay) if cfg.train.ema_decay > 0 else None
     trainer = L.Trainer(
         default_root_dir=str(out),
@@ -165,16 +196,24 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
         use_distributed_sampler=False,           # EpochSampler shards by rank itself
         logger=[L.pytorch.loggers.TensorBoardLogger(str(out), name="tb"),
                 L.pytorch.loggers.CSVLogger(str(out), name="csv")],
-        callbacks=[L.pytorch.callbacks.ModelCheckpoint(dirpath=str(out / "checkpoints"), save_last=True,
-                                                       save_top_k=0, every_n_epochs=1),
-                   *([average] if average is not None else []), ExportWeights(out, cfg, average)],
+        # ExportWeights before ResumePoints: the point holds the epoch's best metric
+        callbacks=[*([average] if average is not None else []), ExportWeights(out, cfg, average),
+                   ResumePoints(out, cfg.train.checkpoint_every_epochs, cfg.train.checkpoint_every_steps)],
+        enable_checkpointing=False,              # ResumePoints writes them
+        plugins=[AtomicCheckpointIO()],
         enable_progress_bar=progress,
         enable_model_summary=False,
         log_every_n_steps=10,
         num_sanity_val_steps=0,
         deterministic=False,
     )
-    trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
+    try:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None,
+                    weights_only=True)
+    except SystemExit:                           # Ctrl-C: Lightning stops and exits with 1
+        if trainer.interrupted and (out / RESUME_FILE).exists():
+            log.info("interrupted; continue with --resume %s", out / RESUME_FILE)
+        raise
     return out
 
 
@@ -186,16 +225,18 @@ def train_command(*, data: str, config: str = "paper", val: Optional[str] = None
 
     --set dotted.key=value overrides the recipe, e.g. --set train.micro_batch_size=32
     (gradient accumulation up to train.batch_size) or --set train.precision=bf16-mixed.
-    --init CKPT starts from a trained checkpoint's weights (fine-tuning; --resume continues a
-    run with its optimizer state).
+    --init CKPT starts from a trained checkpoint's weights (fine-tuning); --resume
+    RUN/checkpoints/last.ckpt continues a run, stopped or killed, from its last resume point
+    (written every train.checkpoint_every_epochs epochs and train.checkpoint_every_steps steps).
     """
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    cfg = load_config(config, set or [])
-    if resume is not None and not Path(resume).exists():
-        raise FileNotFoundError(f"--resume {resume}: no such checkpoint")
-    torch.set_float32_matmul_precision("high")
+    # force: a handler on the stderr of this call, not on one a previous call in this process had
+    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
     if init is not None and resume is not None:
-        raise ConfigError("--init and --resume: give one (--resume already restores the weights)")
+        raise CommandError("--init and --resume: give one (--resume already restores the weights)")
+    cfg = load_config(config, set or [])
+    torch.set_float32_matmul_precision("high")
     folder = fit(cfg, data, val, out, devices, num_nodes, accelerator, resume, init=init)
-    print(f"trained weights: {folder / 'best'} and {folder / 'last'}")
+    written = [str(folder / name) for name in ("best", "last") if (folder / name / "model.safetensors").exists()]
+    print(f"trained weights: {' and '.join(written)}" if written else
+          f"no weights written to {folder} (the run ended before its first epoch did)")
     return 0

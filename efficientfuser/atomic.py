@@ -1,0 +1,51 @@
+"""Atomic file writes: a reader, or a kill at any moment, sees the old file or the new one, whole.
+
+Every file the project writes for later use (checkpoints, ``config.yaml``, results, ONNX graphs)
+goes through :func:`atomic_path`: the content is written to a hidden temporary file beside the
+target, flushed to disk (``fsync``), renamed over the target (``os.replace``, atomic on POSIX
+within one file system) and the folder's entry flushed too. A crash before the rename leaves the
+target as it was, and at worst a hidden ``.<stem>.<pid>.<tag>.tmp<suffix>`` beside it (the
+suffix kept for writers that go by it).
+"""
+from __future__ import annotations
+
+import os
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path for the ``with`` block to write ``path``'s new content to; published
+    over ``path`` when the block ends without an exception, removed when it raises."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    try:
+        yield tmp
+        _fsync(tmp)
+        os.replace(tmp, path)
+        _fsync(path.parent)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_bytes(path: str | Path, data: bytes) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    return write_bytes(path, text.encode("utf-8"))
