@@ -291,9 +291,12 @@ def test_ema_decay_must_be_below_one():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("ema", [0.0, 0.5])
-def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_data, tmp_path, ema):
-    common = TINY + ["train.batch_size=4", "data.augment=true", f"train.ema_decay={ema}"]
+@pytest.mark.parametrize("ema, workers", [(0.0, 0), (0.5, 1)])
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_data, tmp_path, ema, workers):
+    # with a loader worker the resumed epoch's order and augmentation are drawn in the worker,
+    # from the epoch the loader was restored to before its first iterator was made
+    common = TINY + ["train.batch_size=4", "data.augment=true", f"train.ema_decay={ema}",
+                     f"train.num_workers={workers}"]
     cfg = load_config("cpu_tiny", common + ["train.epochs=2"])
     straight = fit(cfg, str(tiny_data), None, tmp_path / "straight", accelerator="cpu", progress=False,
                    load_pretrained=False)
