@@ -17,21 +17,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-ROAD_OPTIONS = {-1: "VOID", 1: "LEFT", 2: "RIGHT", 3: "STRAIGHT", 4: "LANEFOLLOW",
-                5: "CHANGELANELEFT", 6: "CHANGELANERIGHT"}
+from efficientfuser.road_option import road_option
 
 
 def gps_to_local(lat: float, lon: float, gps_scale: Sequence[float]) -> np.ndarray:
     """(lat, lon) degrees -> (north, east) metres."""
     return np.array([float(lat) * gps_scale[0], float(lon) * gps_scale[1]], dtype=np.float64)
-
-
-def command_value(command: Any) -> int:
-    """A RoadOption as its int (accepts ints and enum members with ``.value``)."""
-    value = int(getattr(command, "value", command))
-    if value not in ROAD_OPTIONS:
-        raise ValueError(f"unknown RoadOption command {command!r} (known: {sorted(ROAD_OPTIONS)})")
-    return value
 
 
 class RoutePlanner:
@@ -54,7 +45,7 @@ class RoutePlanner:
                 raise ValueError(f"route point {i}: must be 2 finite numbers, got {point!r}")
             if gps:
                 p = gps_to_local(p[0], p[1], self.gps_scale)
-            self.route.append((p, command_value(command)))
+            self.route.append((p, road_option(command)))
 
     def __len__(self) -> int:
         return len(self.route)

@@ -13,13 +13,13 @@ from typing import Optional
 import numpy as np
 
 from efficientfuser.config import Config
+from efficientfuser.road_option import LANEFOLLOW, NAMES, VOID
 
 from .images import centre_crop, cover, resize
 
-# CARLA RoadOption values and TCP's one-hot order (RoadOption value - 1, VOID -> LANEFOLLOW).
-VOID, LEFT, RIGHT, STRAIGHT, LANEFOLLOW, CHANGELANELEFT, CHANGELANERIGHT = -1, 1, 2, 3, 4, 5, 6
-COMMAND_NAMES = ("LEFT", "RIGHT", "STRAIGHT", "LANEFOLLOW", "CHANGELANELEFT", "CHANGELANERIGHT")
-VALID_COMMANDS = (VOID, LEFT, RIGHT, STRAIGHT, LANEFOLLOW, CHANGELANELEFT, CHANGELANERIGHT)
+# TCP's one-hot order of the commands: RoadOption value - 1, VOID taken as LANEFOLLOW
+VALID_COMMANDS = tuple(NAMES)
+COMMAND_NAMES = tuple(NAMES[v] for v in sorted(NAMES) if v != VOID)
 INPUT_KEYS = ("main", "focus", "speed", "target_point", "command")
 
 

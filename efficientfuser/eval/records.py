@@ -413,11 +413,3 @@ def read_results(path: str | Path) -> list[dict]:
     status; the message names the file, the record index and route id, and the field.
     """
     return read_checkpoint(path)["_checkpoint"]["records"]
-
-
-def progress_of(path: str | Path) -> tuple[int, int]:
-    """``(done, total)`` routes as the file's ``progress`` says (``(n, n)`` when absent)."""
-    data = read_checkpoint(path)
-    records = data["_checkpoint"]["records"]
-    progress = data["_checkpoint"].get("progress") or [len(records), len(records)]
-    return int(progress[0]), int(progress[1])

@@ -27,9 +27,10 @@ import numpy as np
 
 from efficientfuser.control.pid import WaypointTracker
 from efficientfuser.data.features import global_to_ego
+from efficientfuser.eval.records import COLLISIONS_VEHICLE
 from efficientfuser.sim.config import SimConfig
 from efficientfuser.sim.routes import world_to_ne, wrap
-from efficientfuser.sim.world import COLLISIONS_VEHICLE, Observation, SimWorld
+from efficientfuser.sim.world import Observation, SimWorld
 
 
 @dataclass

@@ -18,10 +18,11 @@ from typing import Iterable, Optional
 
 import numpy as np
 
+from efficientfuser.eval.records import COLLISIONS_VEHICLE
 from efficientfuser.sim.config import SimConfig
 from efficientfuser.sim.expert import Expert, measurements_of
 from efficientfuser.sim.routes import wrap
-from efficientfuser.sim.world import COLLISIONS_VEHICLE, Observation, SimWorld
+from efficientfuser.sim.world import Observation, SimWorld
 
 STALL, LATERAL, HEADING, NO_YIELD = "stall", "lateral", "heading", "no_yield"
 

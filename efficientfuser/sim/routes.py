@@ -17,10 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from efficientfuser.road_option import LANEFOLLOW, LEFT, RIGHT, STRAIGHT
 from efficientfuser.sim.maps import LaneIndex, RoadMap
-
-LEFT, RIGHT, STRAIGHT, LANEFOLLOW = 1, 2, 3, 4
-COMMAND_NAMES = {LEFT: "LEFT", RIGHT: "RIGHT", STRAIGHT: "STRAIGHT", LANEFOLLOW: "LANEFOLLOW"}
 
 
 def wrap(angle):
@@ -31,11 +29,6 @@ def world_to_ne(xy) -> np.ndarray:
     """highway-env (x right, y down) -> (north, east) metres: north = -y, east = x."""
     xy = np.asarray(xy, dtype=float)
     return np.stack([-xy[..., 1], xy[..., 0]], axis=-1)
-
-
-def ne_to_world(ne) -> np.ndarray:
-    ne = np.asarray(ne, dtype=float)
-    return np.stack([ne[..., 1], -ne[..., 0]], axis=-1)
 
 
 def heading_to_compass(heading: float) -> float:
@@ -161,31 +154,3 @@ class RoutePath:
             prev = opt
         ne = world_to_ne(self.xy[keep])
         return [((float(n), float(e)), int(self.command[i])) for (n, e), i in zip(ne, keep)]
-
-
-class RoutePlanner:
-    """The driver-side target selection of TCP / the leaderboard agents, in (north, east):
-    drop plan points once closer than ``min_distance``; the target is the next point."""
-
-    def __init__(self, plan: list[tuple[tuple[float, float], int]], min_distance: float = 4.0,
-                 max_distance: float = 50.0) -> None:
-        self.route = list(plan)
-        self.min_distance = min_distance
-        self.max_distance = max_distance
-
-    def run_step(self, ne) -> tuple[tuple[float, float], int]:
-        ne = np.asarray(ne, dtype=float)
-        if len(self.route) == 1:
-            return self.route[0]
-        to_pop, farthest, cumulative = 0, -np.inf, 0.0
-        for i in range(1, len(self.route)):
-            if cumulative > self.max_distance:
-                break
-            cumulative += float(np.linalg.norm(np.subtract(self.route[i][0], self.route[i - 1][0])))
-            d = float(np.linalg.norm(np.subtract(self.route[i][0], ne)))
-            if d <= self.min_distance and d > farthest:
-                farthest, to_pop = d, i
-        for _ in range(to_pop):
-            if len(self.route) > 2:
-                self.route.pop(0)
-        return self.route[1]

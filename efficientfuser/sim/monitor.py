@@ -1,0 +1,122 @@
+"""Leaderboard-like bookkeeping of one route in the embedded simulator.
+
+``InfractionMonitor`` records, with the leaderboard's keys and messages
+(``efficientfuser.eval.records``): collisions_vehicle (ends the route by default: a crashed
+highway-env car cannot drive on), collisions_layout (each time the ego leaves the tarmac),
+outside_route_lanes (distance with the ego's centre outside the planned lanes, as a percentage
+of the route), route_dev (farther than ``sim.route_dev_m`` from the planned lanes: ends),
+route_timeout (ends) and vehicle_blocked (slow for ``sim.blocked_s`` with no vehicle ahead:
+ends). Route completion is the distance along the planned lanes.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+from highway_env.vehicle.kinematics import Vehicle
+
+from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, INFRACTION_KEYS, ROUTE_DEV,
+                                         ROUTE_TIMEOUT, VEHICLE_BLOCKED)
+from efficientfuser.sim.config import SimConfig
+from efficientfuser.sim.routes import RoutePath, world_to_ne
+
+
+class InfractionMonitor:
+    """Leaderboard-like bookkeeping of one route (see the module docstring)."""
+
+    OFFROAD_MARGIN = 1.0     # m beyond a lane's edge before the centre counts as off the road
+
+    def __init__(self, path: RoutePath, cfg: SimConfig) -> None:
+        self.path, self.cfg = path, cfg
+        self.infractions: dict[str, list[str]] = {k: [] for k in INFRACTION_KEYS}
+        self.hint = 0
+        self.best_s = 0.0
+        self.outside_m = 0.0
+        self.driven_m = 0.0
+        self.offroad = False
+        self.slow_for = 0.0
+        self.timeout = cfg.timeout_base_s + cfg.timeout_per_m_s * path.length
+        self.done = False
+        self.completed = False
+        self.crashed = False
+        self.last_pos: Optional[np.ndarray] = None
+
+    @staticmethod
+    def _where(pos) -> str:
+        n, e = world_to_ne(pos)
+        return f"(x={e:.3f}, y={-n:.3f}, z=0.000)"
+
+    def update(self, ego: Vehicle, road, t: float) -> None:
+        if self.done:
+            return
+        pos = np.array(ego.position, dtype=float)
+        step = 0.0 if self.last_pos is None else float(np.linalg.norm(pos - self.last_pos))
+        self.last_pos = pos
+        self.driven_m += step
+        proj = self.path.project(pos, self.hint)
+        self.hint = proj.index
+        far = abs(proj.lateral) > self.cfg.route_dev_m or \
+            float(np.linalg.norm(pos - self.path.xy[proj.index])) > self.cfg.route_dev_m + 3.0
+        if not far:
+            self.best_s = max(self.best_s, proj.s)
+        half = self.path.width[proj.index] / 2
+        if abs(proj.lateral) > half:
+            self.outside_m += step
+        # off the tarmac: far from every lane (the closest one is highway-env's ego.lane)
+        lane = road.network.get_lane(ego.lane_index)
+        ls, ll = lane.local_coordinates(pos)
+        off = abs(ll) > lane.width_at(ls) / 2 + self.OFFROAD_MARGIN or ls < -3 or ls > lane.length + 3
+        if off and not self.offroad:
+            self.infractions[COLLISIONS_LAYOUT].append(
+                f"Agent collided against object with type=static.offroad and id=0 at {self._where(pos)}")
+        self.offroad = off
+        if ego.crashed and not self.crashed:
+            self.crashed = True
+            other = next((v for v in road.vehicles if v is not ego and v.crashed), None)
+            oid = road.vehicles.index(other) if other is not None else 0   # deterministic
+            self.infractions[COLLISIONS_VEHICLE].append(
+                f"Agent collided against object with type=vehicle.highway_env and id={oid} "
+                f"at {self._where(pos)}")
+            if self.cfg.stop_on_collision:
+                self.done = True
+        if self.best_s >= self.path.length - self.cfg.arrive_tolerance_m:
+            self.completed = True
+            self.done = True
+            return
+        if far:
+            self.infractions[ROUTE_DEV].append(f"Agent deviated from the route at {self._where(pos)}")
+            self.done = True
+            return
+        if ego.speed < self.cfg.blocked_speed and not self._something_ahead(ego, road):
+            self.slow_for += self.cfg.dt
+        else:
+            self.slow_for = 0.0
+        if self.slow_for >= self.cfg.blocked_s:
+            self.infractions[VEHICLE_BLOCKED].append(f"Agent got blocked at {self._where(pos)}")
+            self.done = True
+            return
+        if t >= self.timeout:
+            self.infractions[ROUTE_TIMEOUT].append("Route timeout.")
+            self.done = True
+
+    def _something_ahead(self, ego: Vehicle, road) -> bool:
+        h = ego.heading
+        fwd = np.array([np.cos(h), np.sin(h)])
+        for v in road.vehicles:
+            if v is ego:
+                continue
+            d = v.position - ego.position
+            dist = float(np.linalg.norm(d))
+            if dist < self.cfg.blocked_clear_m and float(d @ fwd) > -1.0:
+                return True
+        return False
+
+    @property
+    def route_completion(self) -> float:
+        if self.completed:
+            return 100.0
+        return float(np.clip(100.0 * self.best_s / max(self.path.length, 1e-6), 0.0, 100.0))
+
+    @property
+    def outside_percent(self) -> float:
+        return float(np.clip(100.0 * self.outside_m / max(self.path.length, 1e-6), 0.0, 100.0))
