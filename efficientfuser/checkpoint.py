@@ -57,9 +57,10 @@ def load_weights(model: EfficientFuser, path: str | Path) -> Path:
     return weights
 
 
-def load_checkpoint(path: str | Path) -> tuple[EfficientFuser, Config]:
-    """The network and the configuration it was trained with, in eval mode."""
-    cfg = load_config(resolve_checkpoint(path)[1])
+def load_checkpoint(path: str | Path, cfg: Config | None = None) -> tuple[EfficientFuser, Config]:
+    """The network and the configuration it was trained with (``cfg``: that configuration,
+    already read from the checkpoint's ``config.yaml``), in eval mode."""
+    cfg = cfg or load_config(resolve_checkpoint(path)[1])
     from efficientfuser.model import build_model
 
     model = build_model(cfg.model, load_pretrained=False)

@@ -219,6 +219,16 @@ def test_controls_stay_in_range_over_random_outputs(mixing):
             assert controls.throttle == 0.0
 
 
+def test_to_moves_a_torch_network_and_leaves_any_other_as_it_is():
+    import torch
+
+    module = torch.nn.Linear(2, 2)
+    p = DrivingPolicy(TorchModel(module), small_config())
+    assert p.to("cpu") is p and p.model.device == "cpu" and module.weight.device.type == "cpu"
+    fake = FakeModel()
+    assert DrivingPolicy(fake, small_config()).to("cpu").model is fake     # not a torch network
+
+
 def test_torch_model_adapter():
     torch = pytest.importorskip("torch")
 

@@ -228,7 +228,7 @@ class _AgentMixin:
         self.checkpoint = Path(options.checkpoint)
         self.policy = DrivingPolicy.from_checkpoint(self.checkpoint, backend=options.backend)
         self.cfg = self.policy.cfg
-        _place_model(self.policy, options.device)
+        self.policy.to(options.device)
         self.run_every = max(1, int(options.run_every))
         self.clock = FrameClock(FRAME_RATE)
         self.step_count = 0
@@ -373,20 +373,6 @@ def _parse_speed(data: Any) -> float:
 
 _PARSERS = {"front_rgb": _parse_image, "focus_rgb": _parse_image, "gps": _parse_gnss,
             "compass": _parse_imu, "speed": _parse_speed}
-
-
-def _place_model(policy: DrivingPolicy, device: Optional[str]) -> None:
-    """Move a torch model to ``device`` (default: cuda when available)."""
-    from efficientfuser.control.policy import TorchModel
-
-    if not isinstance(policy.model, TorchModel):
-        return
-    import torch
-
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    if device != policy.model.device:
-        policy.model.module.to(device)
-        policy.model.device = device
 
 
 # ----------------------------------------------------------------------------------------------

@@ -80,6 +80,16 @@ class TorchModel:
         self.module = module.eval() if hasattr(module, "eval") else module
         self.device = device
 
+    def to(self, device: Optional[str] = None) -> "TorchModel":
+        """Move the module to ``device`` (default: cuda when available)."""
+        import torch
+
+        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        if device != self.device:
+            self.module.to(device)
+            self.device = device
+        return self
+
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         import torch
 
@@ -196,15 +206,20 @@ class DrivingPolicy:
 
             if threads:
                 torch.set_num_threads(threads)
-            module, cfg_loaded = load_checkpoint(path)
-            cfg_loaded.control.backend = backend
-            return cls(TorchModel(module), cfg_loaded)
+            return cls(TorchModel(load_checkpoint(path, cfg)[0]), cfg)
         from efficientfuser.deploy.runtime import open_onnx
 
         onnx_path = Path(cfg.control.onnx_path) if cfg.control.onnx_path else Path("model.onnx")
         if not onnx_path.is_absolute():
             onnx_path = weights.parent / onnx_path
         return cls(open_onnx(onnx_path, threads), cfg)
+
+    def to(self, device: Optional[str] = None) -> "DrivingPolicy":
+        """Run the network on the torch ``device`` (default: cuda when available); an ONNX
+        backend runs where its session was opened and is left as it is."""
+        if isinstance(self.model, TorchModel):
+            self.model.to(device)
+        return self
 
     def set_route(self, route: list[tuple[tuple[float, float], int]], gps: bool = False) -> None:
         """Route points in (north, east) metres, or (lat, lon) degrees with ``gps``, each with

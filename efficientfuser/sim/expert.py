@@ -354,35 +354,13 @@ def measurements_of(obs: Observation) -> dict:
     }
 
 
-BETA_TARGET_K = 0.0    # concentration of the Beta targets written by ``collect`` (0: none;
-                       # k = 20 made the model never start, docs/sim_demo.md)
-
-
-def beta_targets(action, k: float = BETA_TARGET_K) -> tuple[np.ndarray, np.ndarray]:
-    """Beta(alpha, beta) over [acc, steer] whose mode is the expert's action: with
-    m = (acc + 1) / 2 resp. (steer + 1) / 2 (acc = throttle - brake), alpha = 1 + k m and
-    beta = 1 + k (1 - m); TCP's ``action_mu`` / ``action_sigma``. The same targets training
-    builds for data without them (:func:`efficientfuser.train.losses.action_beta_targets`)."""
-    import torch
-
-    from efficientfuser.train.losses import action_beta_targets
-
-    alpha, beta = action_beta_targets(torch.as_tensor(action, dtype=torch.float64), float(k))
-    return alpha.numpy().astype(np.float32), beta.numpy().astype(np.float32)
-
-
 RUN_ON_CONTROL = (0.0, 0.0, 0.0)   # past the route's end: coast straight on
 
 
-def _supervision(action, waiting: bool, beta_k: float, ap_brake_target: bool) -> dict:
+def _supervision(action, waiting: bool) -> dict:
     """One frame's labels as :func:`collect` writes them (see there)."""
-    sup = {"action": np.array(action, dtype=np.float32),
-           "only_ap_brake": np.array(float(waiting), dtype=np.float32)}
-    if beta_k > 0:
-        sup["action_mu"], sup["action_sigma"] = beta_targets(action, beta_k)
-        if not ap_brake_target:   # keep the target at the expert's action
-            sup["only_ap_brake"] = np.array(0.0, dtype=np.float32)
-    return sup
+    return {"action": np.array(action, dtype=np.float32),
+            "only_ap_brake": np.array(float(waiting), dtype=np.float32)}
 
 
 @dataclass
@@ -397,8 +375,7 @@ class CollectStats:
 def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_fraction: float = 0.5,
             noise_std: tuple[float, float] = (0.25, 0.15), save_every: int = 1,
             include_focus: bool = True, params: ExpertParams | None = None,
-            seed: int = 0, log=None, beta_k: float = BETA_TARGET_K,
-            ap_brake_target: bool = False, run_on: int = 0) -> CollectStats:
+            seed: int = 0, log=None, run_on: int = 0) -> CollectStats:
     """Drive ``routes`` (``Route`` objects, e.g. ``suites.training_routes(n)`` or a suite)
     with the expert and write one TCP-layout episode per route under ``out_dir``.
 
@@ -408,14 +385,9 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
     shows recoveries. Episodes in which the ego crashed are dropped entirely. Every
     ``save_every``-th step is written (5 Hz policy: 1 = 5 Hz, like TCP's 2 Hz at 2-3).
     Supervision holds ``action`` = [throttle, steer, brake] and ``only_ap_brake`` (1 when the
-    expert brakes because it yields to traffic, TCP's flag). With ``beta_k`` > 0 it also holds
-    Beta targets concentrated at the expert's action (:func:`beta_targets`: ``action_mu`` /
-    ``action_sigma`` = alpha / beta over [acc, steer]), so training uses TCP's KL control loss
-    (and, on ``only_ap_brake`` frames, TCP's braking target) instead of the L1 on the action,
-    which regresses the sparse braking labels to the median. ``only_ap_brake`` is then written
-    as 0 unless ``ap_brake_target``: with it the dataset replaces the acc target of every
-    yielding frame by TCP's full-brake Beta(0.8, 5.5), and the model learned never to start
-    (docs/sim_demo.md).
+    expert brakes because it yields to traffic, TCP's flag). No Beta targets are written (the
+    expert has no distribution): training builds them from the action where it is asked to
+    (``train.loss.action_concentration``).
 
     ``run_on``: after arriving, the car coasts straight on (control 0, 0, 0) for this many
     more steps, recorded with that control as label, so that the last frames before the route's
@@ -445,8 +417,7 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
             step, waits = 0, 0
 
             def record(action, waiting: bool) -> None:
-                writer.add(obs.front_rgb, measurements_of(obs),
-                           _supervision(action, waiting, beta_k, ap_brake_target),
+                writer.add(obs.front_rgb, measurements_of(obs), _supervision(action, waiting),
                            focus_rgb=obs.focus_rgb if include_focus else None)
 
             try:
