@@ -32,7 +32,7 @@ COMMANDS: dict[str, str] = {
     "carla-eval": "efficientfuser.agents.leaderboard_run:carla_eval_command",
     "collect": "efficientfuser.sim.commands:collect_command",
     "evaluate": "efficientfuser.sim.commands:evaluate_command",
-    "demo": "efficientfuser.sim.demo:demo_command",
+    "demo": "efficientfuser.demo:demo_command",
 }
 
 

@@ -82,5 +82,5 @@ def test_warm_bytecode_caches_what_the_project_imports(tmp_path):
     assert "byte-compiled the imports of" in done.stdout
     cached = {p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*.pyc")}
     for module in ("torch/__init__", "onnxruntime/__init__", "highway_env/__init__", "lightning/__init__",
-                   "efficientfuser/cli", "efficientfuser/sim/demo"):
+                   "efficientfuser/cli", "efficientfuser/demo"):
         assert any(f"/{module}." in "/" + path for path in cached), module

@@ -115,7 +115,7 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
     from efficientfuser.checkpoint import save_checkpoint
     from efficientfuser.errors import CommandError
     from efficientfuser.model import build_model
-    from efficientfuser.sim.demo import _prepare, demo_command
+    from efficientfuser.demo import _prepare, demo_command
 
     cfg = load_config("sim_demo", ["model.decoder_depth=1", "extra.sim.timeout_base_s=3",
                                    "extra.sim.timeout_per_m_s=0.02"])
@@ -166,7 +166,7 @@ def test_evaluate_rejects_bad_arguments(tmp_path):
 
 
 def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
-    from efficientfuser.sim.demo import finetune_config
+    from efficientfuser.demo import finetune_config
     from efficientfuser.train.module import learning_rate
 
     cfg = load_config("sim_demo")
@@ -182,7 +182,7 @@ def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
 
 def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
     from efficientfuser.errors import CommandError
-    from efficientfuser.sim.demo import demo_command, round_configs
+    from efficientfuser.demo import demo_command, round_configs
 
     cfg = load_config("sim_demo")
     weights = {"interventions*": 3.0}
@@ -223,7 +223,7 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     # round r drives the r-th block: other traffic each round, and over three rounds of 24 every
     # scenario of sim-short (the first 24 routes are intersections and roundabouts, no merge)
     from efficientfuser.sim import commands
-    from efficientfuser.sim.demo import _train_and_tune, round_configs
+    from efficientfuser.demo import _train_and_tune, round_configs
     from efficientfuser.sim.interventions import InterventionStats
     from efficientfuser.train import run
 
