@@ -6,16 +6,19 @@ import json
 import numpy as np
 import pytest
 
+from highway_env.vehicle.kinematics import Vehicle
+
 from efficientfuser.config import ConfigError
-from efficientfuser.sim import render
-from efficientfuser.sim.config import SimConfig
-from efficientfuser.sim.expert import BlindDriver, Expert, ScriptedDriver, collect
 from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, OUTSIDE_ROUTE_LANES, ROUTE_DEV,
                                          ROUTE_TIMEOUT, VEHICLE_BLOCKED)
 from efficientfuser.road_option import LANEFOLLOW, LEFT, RIGHT, STRAIGHT
+from efficientfuser.sim import render
+from efficientfuser.sim.collect import collect
+from efficientfuser.sim.config import SimConfig
+from efficientfuser.sim.drivers import BlindDriver, Expert
 from efficientfuser.sim.suites import Route, Traffic, get_suite, training_routes
 from efficientfuser.sim.world import SimWorld, run_episode
-from highway_env.vehicle.kinematics import Vehicle
+from tests.sim_drivers import ScriptedDriver
 
 SHORT = get_suite("sim-short")
 

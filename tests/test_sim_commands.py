@@ -211,7 +211,7 @@ def test_onnx_and_expert_workers_import_no_torch():
     import sys
 
     code = ("import sys\n"
-            "import efficientfuser.sim.commands, efficientfuser.sim.expert, efficientfuser.sim.interventions\n"
+            "import efficientfuser.sim.commands, efficientfuser.sim.drivers, efficientfuser.sim.collect\n"
             "import efficientfuser.agents.sim_agent, efficientfuser.deploy.runtime, efficientfuser.checkpoint\n"
             "print(sorted(m for m in ('torch', 'timm', 'lightning') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -224,7 +224,7 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     # scenario of sim-short (the first 24 routes are intersections and roundabouts, no merge)
     from efficientfuser.sim import commands
     from efficientfuser.demo import _train_and_tune, round_configs
-    from efficientfuser.sim.interventions import InterventionStats
+    from efficientfuser.sim.collect import InterventionStats
     from efficientfuser.train import run
 
     driven = []

@@ -11,12 +11,12 @@ import pytest
 from efficientfuser.config import load_config
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.data.sources import needed_future
+from efficientfuser.sim.collect import (HEADING, LATERAL, NO_YIELD, STALL, TakeoverRule, collect_interventions,
+                                        takeover_reason)
 from efficientfuser.sim.commands import intervention_routes, sim_config_of
-from efficientfuser.sim.expert import ScriptedDriver
-from efficientfuser.sim.interventions import (HEADING, LATERAL, NO_YIELD, STALL, TakeoverRule,
-                                              collect_interventions, takeover_reason)
 from efficientfuser.sim.routes import Projection
 from efficientfuser.sim.suites import training_routes
+from tests.sim_drivers import ScriptedDriver
 
 
 def _obs(lateral=0.0, heading=0.0):

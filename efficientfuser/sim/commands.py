@@ -82,7 +82,7 @@ _worker_state: dict = {}
 
 
 def _make_driver(job: _Job):
-    from efficientfuser.sim.expert import BlindDriver, Expert
+    from efficientfuser.sim.drivers import BlindDriver, Expert
 
     if job.driver == "model":
         from efficientfuser.agents.sim_agent import SimAgent
@@ -91,7 +91,7 @@ def _make_driver(job: _Job):
     if job.driver == "expert":
         return Expert(SimConfig.from_dict(job.sim))
     if job.driver == "tracker":
-        from efficientfuser.sim.expert import PlanTracker
+        from efficientfuser.sim.drivers import PlanTracker
 
         cfg = load_config(job.config)
         return PlanTracker(SimConfig.from_dict(job.sim), cfg.control, cfg.model.num_waypoints)
@@ -238,7 +238,7 @@ def _collect_route(route: Route) -> dict:
     """One route's expert episode (on a worker): its CollectStats as a dict."""
     from dataclasses import asdict
 
-    from efficientfuser.sim.expert import collect
+    from efficientfuser.sim.collect import collect
 
     job: _CollectJob = _collect_job["job"]
     stats = collect([route], Path(job.out), SimConfig.from_dict(job.sim), noise_fraction=job.noise_fraction,
@@ -249,7 +249,7 @@ def _collect_route(route: Route) -> dict:
 def _intervene_route(route: Route):
     """One route driven by the model with the expert's takeovers (on a worker)."""
     from efficientfuser.data.sources import needed_future
-    from efficientfuser.sim.interventions import collect_interventions
+    from efficientfuser.sim.collect import collect_interventions
 
     job: _CollectJob = _collect_job["job"]
     agent = _collect_job["agent"]
@@ -260,10 +260,10 @@ def _intervene_route(route: Route):
 def collect_routes(routes: list[Route], out: Path, sim: SimConfig, noise_fraction: float = 0.5,
                    seed: int = 0, workers: int = 2, progress: bool = True, run_on: int = 0):
     """Expert episodes of ``routes`` written under ``out`` by ``workers`` processes; the summed
-    :class:`~efficientfuser.sim.expert.CollectStats`. Each episode's noise is seeded by
+    :class:`~efficientfuser.sim.collect.CollectStats`. Each episode's noise is seeded by
     :func:`episode_seed`, so the data is the same for any number of workers. ``run_on``: see
-    :func:`~efficientfuser.sim.expert.collect`."""
-    from efficientfuser.sim.expert import CollectStats
+    :func:`~efficientfuser.sim.collect.collect`."""
+    from efficientfuser.sim.collect import CollectStats
 
     job = _CollectJob(str(out), sim.to_dict(), float(noise_fraction), int(seed), run_on=int(run_on))
     total = CollectStats()
@@ -278,9 +278,9 @@ def collect_routes(routes: list[Route], out: Path, sim: SimConfig, noise_fractio
 def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, workers: int = 2,
                         progress: bool = True, backend: Optional[str] = None):
     """The model of ``checkpoint`` drives ``routes`` and the expert's takeovers are written under
-    ``out`` (:mod:`efficientfuser.sim.interventions`); the summed InterventionStats. Every
+    ``out`` (:func:`efficientfuser.sim.collect.collect_interventions`); the summed InterventionStats. Every
     route is seeded on its own, so the data does not depend on ``workers``."""
-    from efficientfuser.sim.interventions import InterventionStats
+    from efficientfuser.sim.collect import InterventionStats
 
     job = _CollectJob(str(out), checkpoint_sim_config(checkpoint).to_dict(), 0.0, 0, str(checkpoint), backend)
     check_model(checkpoint, backend)
@@ -314,7 +314,7 @@ def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waitin
                           + ("" if checkpoint is not None else " without --checkpoint"))
     t0 = time.time()
     if checkpoint is not None:
-        from efficientfuser.sim.interventions import describe
+        from efficientfuser.sim.collect import describe
 
         routes = training_routes(episodes, seed0=INTERVENTION_SEED0, start=route_block * episodes) + training_routes(
             waiting_episodes, seed0=INTERVENTION_SEED0 + 40_000, waiting=True, start=route_block * waiting_episodes)

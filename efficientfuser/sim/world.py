@@ -236,14 +236,21 @@ class EpisodeResult:
         return make_record(infractions=infractions, **kw)
 
 
+RUN_ON_CONTROL = (0.0, 0.0, 0.0)   # past the route's end: coast straight on
+
+
 def run_episode(route: Route, driver, sim_cfg: SimConfig | None = None, record_frames: bool = False,
                 on_step: Optional[Callable] = None, world: Optional[SimWorld] = None,
-                views: Optional[bool] = None) -> EpisodeResult:
+                views: Optional[bool] = None, run_on: int = 0) -> EpisodeResult:
     """Drive ``route`` with ``driver`` (``reset()``, ``set_route(plan)``, ``step(obs) ->
-    (throttle, steer, brake)``) until the route ends. ``on_step(obs, control, world)`` is
-    called after each control; pass ``world`` to reuse one simulator across routes. ``views``:
-    draw the images (default: unless the driver's ``uses_views`` is False, as the expert's and
-    the baselines' are, and no frames are recorded); the episode is the same either way."""
+    (throttle, steer, brake)``) until the route ends: the one episode loop of evaluation and
+    data collection. ``on_step(obs, control, world)`` is called after each control, before the
+    world steps (the recorders of ``sim.collect`` write there); pass ``world`` to reuse one
+    simulator across routes. ``views``: draw the images (default: unless the driver's
+    ``uses_views`` is False, as the expert's and the baselines' are, and no frames are
+    recorded); the episode is the same either way. ``run_on``: after a completed route, up to
+    this many more steps coasting on with :data:`RUN_ON_CONTROL` (stopped by a crash), each
+    also passed to ``on_step`` (``world.done`` is then True); the result does not count them."""
     own = world is None
     world = world or SimWorld(sim_cfg)
     if views is None:
@@ -264,6 +271,12 @@ def run_episode(route: Route, driver, sim_cfg: SimConfig | None = None, record_f
             obs = world.step(control)
         result = world.result()
         result.frames, result.controls = frames, controls
+        for _ in range(run_on if world.monitor.completed else 0):
+            if world.ego.crashed:
+                break
+            if on_step is not None:
+                on_step(obs, RUN_ON_CONTROL, world)
+            obs = world.step(RUN_ON_CONTROL)
         return result
     finally:
         world.draw_views = True

@@ -1,4 +1,4 @@
-"""The privileged expert of the embedded simulator, a blind baseline, and data collection.
+"""The simulator's drivers: the privileged expert, the blind baseline and the plan tracker.
 
 ``Expert`` reads ``Observation.privileged`` (road graph, planned lanes, every vehicle):
 
@@ -12,25 +12,25 @@
   junction's entry when the overlap is inside a junction the ego has not entered yet), unless it
   cannot stop in time and standing still would itself be hit, in which case it goes on.
 
-``collect`` drives routes with the expert (optionally with action noise on some episodes,
-labels staying the expert's clean action) and writes TCP-layout episodes through
-``efficientfuser.data.writer.EpisodeWriter``; crashed episodes are dropped.
+``BlindDriver`` is the blind baseline (constant throttle, no steering); ``PlanTracker`` drives
+the expert's plan through the policy's waypoint tracker, to measure the tracker alone. Each
+driver has ``reset()``, ``set_route(plan)`` and ``step(observation) -> (throttle, steer,
+brake)``; ``uses_views = False`` tells :func:`~efficientfuser.sim.world.run_episode` that it
+reads no image.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Iterable, Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
 from efficientfuser.control.pid import WaypointTracker
 from efficientfuser.data.features import global_to_ego
-from efficientfuser.eval.records import COLLISIONS_VEHICLE
 from efficientfuser.sim.config import SimConfig
 from efficientfuser.sim.routes import world_to_ne, wrap
-from efficientfuser.sim.world import Observation, SimWorld
+from efficientfuser.sim.world import Observation
 
 
 @dataclass
@@ -320,145 +320,3 @@ class PlanTracker:
         target = global_to_ego(np.asarray(obs.target_point, dtype=float), ego, obs.compass)
         throttle, steer, brake, _ = self.tracker.step(waypoints, obs.speed, target)
         return throttle, steer, brake
-
-
-class ScriptedDriver:
-    """Replays a fixed list of controls (then holds the last one); for tests and probes."""
-
-    def __init__(self, controls: Sequence[Sequence[float]]) -> None:
-        self.controls = [tuple(float(v) for v in c) for c in controls]
-        self.i = 0
-
-    def reset(self) -> None:
-        self.i = 0
-
-    def set_route(self, route_points) -> None:
-        pass
-
-    def step(self, obs):
-        c = self.controls[min(self.i, len(self.controls) - 1)]
-        self.i += 1
-        return c
-
-
-# ----------------------------------------------------------------------------------------------
-# data collection
-
-def measurements_of(obs: Observation) -> dict:
-    """TCP's measurement keys: x/y = north/east metres, theta = compass, target and commands."""
-    return {
-        "x": obs.position[0], "y": obs.position[1], "theta": obs.compass, "speed": obs.speed,
-        "x_target": obs.target_point[0], "y_target": obs.target_point[1],
-        "target_command": int(obs.command), "command": int(obs.command),
-        "timestamp": obs.timestamp,
-    }
-
-
-RUN_ON_CONTROL = (0.0, 0.0, 0.0)   # past the route's end: coast straight on
-
-
-def _supervision(action, waiting: bool) -> dict:
-    """One frame's labels as :func:`collect` writes them (see there)."""
-    return {"action": np.array(action, dtype=np.float32),
-            "only_ap_brake": np.array(float(waiting), dtype=np.float32)}
-
-
-@dataclass
-class CollectStats:
-    episodes: int = 0
-    kept: int = 0
-    crashed: int = 0
-    frames: int = 0
-    waiting_frames: int = 0
-
-
-def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_fraction: float = 0.5,
-            noise_std: tuple[float, float] = (0.25, 0.15), save_every: int = 1,
-            include_focus: bool = True, params: ExpertParams | None = None,
-            seed: int = 0, log=None, run_on: int = 0) -> CollectStats:
-    """Drive ``routes`` (``Route`` objects, e.g. ``suites.training_routes(n)`` or a suite)
-    with the expert and write one TCP-layout episode per route under ``out_dir``.
-
-    A fraction ``noise_fraction`` of the episodes is driven with Gaussian noise on the
-    (acceleration, steer) the car receives (std ``noise_std``, in units of the control range,
-    held for 1-3 steps), while the written label stays the expert's clean action, so the data
-    shows recoveries. Episodes in which the ego crashed are dropped entirely. Every
-    ``save_every``-th step is written (5 Hz policy: 1 = 5 Hz, like TCP's 2 Hz at 2-3).
-    Supervision holds ``action`` = [throttle, steer, brake] and ``only_ap_brake`` (1 when the
-    expert brakes because it yields to traffic, TCP's flag). No Beta targets are written (the
-    expert has no distribution): training builds them from the action where it is asked to
-    (``train.loss.action_concentration``).
-
-    ``run_on``: after arriving, the car coasts straight on (control 0, 0, 0) for this many
-    more steps, recorded with that control as label, so that the last frames before the route's
-    end have the later frames their waypoints need (``data.sources.needed_future``) and become
-    samples; the routes end 30 m before their spur does."""
-    from efficientfuser.data.writer import EpisodeWriter
-
-    cfg = sim_cfg or SimConfig()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    world = SimWorld(cfg)
-    expert = Expert(cfg, params)
-    rng = np.random.default_rng(seed)
-    stats = CollectStats()
-    try:
-        for route in routes:
-            noisy = bool(rng.uniform() < noise_fraction)
-            name = f"{route.route_id}{'_noise' if noisy else ''}"
-            if (out_dir / name).exists():
-                continue
-            stats.episodes += 1
-            writer = EpisodeWriter(out_dir, name)
-            obs = world.reset(route)
-            expert.reset()
-            expert.set_route(world.plan)
-            hold, offset = 0, np.zeros(2)
-            step, waits = 0, 0
-
-            def record(action, waiting: bool) -> None:
-                writer.add(obs.front_rgb, measurements_of(obs), _supervision(action, waiting),
-                           focus_rgb=obs.focus_rgb if include_focus else None)
-
-            try:
-                while not world.done:
-                    clean = expert.step(obs)
-                    if step % save_every == 0:
-                        record(clean, expert.waiting)
-                        waits += int(expert.waiting)
-                    control = clean
-                    if noisy:
-                        if hold <= 0:
-                            offset = rng.normal(0.0, noise_std)
-                            hold = int(rng.integers(1, 4))
-                        hold -= 1
-                        acc = clean[0] - clean[2] + offset[0]
-                        control = (max(acc, 0.0), float(np.clip(clean[1] + offset[1], -1, 1)),
-                                   max(-acc, 0.0))
-                    obs = world.step(control)
-                    step += 1
-                for _ in range(run_on if world.monitor.completed else 0):
-                    if world.ego.crashed:
-                        break
-                    if step % save_every == 0:
-                        record(RUN_ON_CONTROL, False)
-                    obs = world.step(RUN_ON_CONTROL)
-                    step += 1
-            except BaseException:
-                writer.abort()
-                raise
-            crashed = bool(world.monitor.infractions[COLLISIONS_VEHICLE])
-            if crashed or writer.count == 0:
-                writer.abort()
-                stats.crashed += int(crashed)
-            else:
-                writer.close()
-                stats.kept += 1
-                stats.frames += writer.count
-                stats.waiting_frames += waits
-            if log is not None:
-                log(f"{name}: {'crashed, dropped' if crashed else f'{writer.count} frames'} "
-                    f"RC={world.monitor.route_completion:.0f}")
-    finally:
-        world.close()
-    return stats
