@@ -51,12 +51,11 @@ train:
                          # threads: 1.91-1.95 it/s against 1.61-1.63 with one loader worker
   ema_decay: 0.98        # export an average of the last ~50 steps: the fine-tuning ends at a flat lr
   channels_last: true
-extra:
-  sim:
-    main_size: [128, 128]
-    main_range_m: 96.0   # 0.75 m/px: 97 % of the cars the expert yields to are in view (64 m: 80 %)
-    focus_size: [128, 128] # 32 m, 0.25 m/px: the lanes near the car
-    # the other cars' last 0.6 s drawn behind them (3 boxes, darker): one frame shows who moves
-    # and how fast, as Roach's BEV does for TCP's expert. Five seeds, four repetitions: DS
-    # 92.0 against 89.6 without, every seed over 90 % of the expert (docs/sim_demo.md, runs 92-101)
-    trail_s: 0.6
+sim:
+  main_size: [128, 128]
+  main_range_m: 96.0     # 0.75 m/px: 97 % of the cars the expert yields to are in view (64 m: 80 %)
+  focus_size: [128, 128] # 32 m, 0.25 m/px: the lanes near the car
+  # the other cars' last 0.6 s drawn behind them (3 boxes, darker): one frame shows who moves
+  # and how fast, as Roach's BEV does for TCP's expert. Five seeds, four repetitions: DS
+  # 92.0 against 89.6 without, every seed over 90 % of the expert (docs/sim_demo.md, runs 92-101)
+  trail_s: 0.6

@@ -50,7 +50,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     rounds every scenario of sim-short), which lost 3 points on the seed tried. docs/sim_demo.md
     has the runs behind each default."""
     from efficientfuser.errors import CommandError
-    from efficientfuser.sim.commands import collect_command, evaluate, sim_config_of
+    from efficientfuser.sim.commands import collect_command, evaluate
     from efficientfuser.sim.report import score_table, write_report
 
     if backend not in BACKENDS:
@@ -79,7 +79,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", epi
     for driver in ("model", "expert", "baseline"):
         summaries[driver] = evaluate("blind" if driver == "baseline" else driver, "sim-short",
                                      out / driver / "results.json", checkpoint, workers, repetitions,
-                                     backend=backend, sim=sim_config_of(cfg))
+                                     backend=backend, cfg=cfg)
     keys = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes")
     summary = {name: {k: s[k] for k in keys} | {"collisions_vehicle": s["infraction_counts"].get("collisions_vehicle", 0)}
                for name, s in summaries.items()}

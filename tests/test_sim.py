@@ -8,13 +8,13 @@ import pytest
 
 from highway_env.vehicle.kinematics import Vehicle
 
-from efficientfuser.config import ConfigError
+from efficientfuser.config import Config, ConfigError, config_from_dict
 from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, OUTSIDE_ROUTE_LANES, ROUTE_DEV,
                                          ROUTE_TIMEOUT, VEHICLE_BLOCKED)
 from efficientfuser.road_option import LANEFOLLOW, LEFT, RIGHT, STRAIGHT
 from efficientfuser.sim import render
 from efficientfuser.sim.collect import collect
-from efficientfuser.sim.config import SimConfig
+from efficientfuser.config import SimConfig
 from efficientfuser.sim.drivers import BlindDriver, Expert
 from efficientfuser.sim.suites import Route, Traffic, get_suite, training_routes
 from efficientfuser.sim.world import SimWorld, run_episode
@@ -93,9 +93,25 @@ def test_sim_config_validates_with_dotted_names():
         SimConfig(main_size=(8, 8))
     with pytest.raises(ConfigError, match=r"sim\.simulation_frequency"):
         SimConfig(policy_frequency=4, simulation_frequency=15)
-    with pytest.raises(ConfigError, match=r"sim\.nope"):
-        SimConfig.from_dict({"nope": 1})
-    assert SimConfig.from_dict(SimConfig().to_dict()) == SimConfig()
+    with pytest.raises(ConfigError, match=r"sim\.nope: unknown field"):
+        config_from_dict({"sim": {"nope": 1}})
+    with pytest.raises(ConfigError, match=r"sim\.trail_s: must be a number"):
+        config_from_dict({"sim": {"trail_s": "long"}})
+    assert config_from_dict(Config().to_dict()).sim == SimConfig()
+
+
+def test_a_config_written_with_extra_sim_reads_it_as_the_sim_section():
+    old = {"extra": {"sim": {"trail_s": 0.6, "planner_min_distance": 4.0, "planner_max_distance": 50.0},
+                     "note": "kept"}}
+    cfg = config_from_dict(old)
+    assert cfg.sim.trail_s == 0.6 and cfg.extra == {"note": "kept"}
+    assert config_from_dict(cfg.to_dict()) == cfg                          # saved as the section
+    with pytest.raises(ConfigError, match="extra.sim.planner_min_distance: 6.0 differs from agent"):
+        config_from_dict({"extra": {"sim": {"planner_min_distance": 6.0}}})
+    assert config_from_dict({"agent": {"planner_min_distance": 6.0},
+                             "extra": {"sim": {"planner_min_distance": 6.0}}}).agent.planner_min_distance == 6.0
+    with pytest.raises(ConfigError, match="extra.sim: the simulator's settings are the sim section now"):
+        config_from_dict({"sim": {}, "extra": {"sim": {}}})
 
 
 def test_views_have_configured_shapes_and_offroad_differs():

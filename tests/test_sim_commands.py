@@ -11,7 +11,7 @@ import pytest
 from efficientfuser.config import ConfigError, load_config
 from efficientfuser.sim.commands import (_Job, collect_routes, episode_seed, evaluate, evaluate_routes,
                                          sim_config_of)
-from efficientfuser.sim.config import SimConfig
+from efficientfuser.config import SimConfig
 from efficientfuser.sim.suites import get_suite, training_routes
 
 WALL_CLOCK = ("duration_system",)
@@ -32,7 +32,7 @@ def _tree(folder: Path) -> dict[str, bytes]:
 
 def test_evaluate_workers_match_one_process():
     routes = get_suite("sim-short")[:3]
-    job = _Job("blind", None, SimConfig().to_dict(), None)
+    job = _Job("blind", None, SimConfig(), None)
     one = evaluate_routes(job, routes, workers=1, progress=False)
     two = evaluate_routes(job, routes, workers=2, progress=False)
     assert [r["route_id"] for r in two] == [r.route_id for r in routes]
@@ -44,12 +44,11 @@ def test_collect_is_read_by_dataset_and_independent_of_workers(tmp_path):
     from efficientfuser.data.dataset import DrivingDataset
 
     cfg = load_config("sim_demo")
-    sim = sim_config_of(cfg)
     routes = training_routes(2)
     assert episode_seed(0, routes[0]) != episode_seed(0, routes[1])
     assert episode_seed(0, routes[0]) != episode_seed(1, routes[0])
-    stats1 = collect_routes(routes, tmp_path / "w1", sim, noise_fraction=0.5, seed=3, workers=1, progress=False)
-    stats2 = collect_routes(routes, tmp_path / "w2", sim, noise_fraction=0.5, seed=3, workers=2, progress=False)
+    stats1 = collect_routes(routes, tmp_path / "w1", cfg, noise_fraction=0.5, seed=3, workers=1, progress=False)
+    stats2 = collect_routes(routes, tmp_path / "w2", cfg, noise_fraction=0.5, seed=3, workers=2, progress=False)
     assert stats1 == stats2 and stats1.episodes == 2 and stats1.kept >= 1
     tree1, tree2 = _tree(tmp_path / "w1"), _tree(tmp_path / "w2")
     assert tree1.keys() == tree2.keys() and tree1 == tree2     # same episodes, same bytes
@@ -73,10 +72,10 @@ def test_collect_is_read_by_dataset_and_independent_of_workers(tmp_path):
 
 
 def test_collect_resumes_without_redoing_episodes(tmp_path):
-    sim = sim_config_of(load_config("sim_demo"))
+    cfg = load_config("sim_demo")
     routes = training_routes(1)
-    first = collect_routes(routes, tmp_path, sim, noise_fraction=0.0, workers=1, progress=False)
-    again = collect_routes(routes, tmp_path, sim, noise_fraction=0.0, workers=1, progress=False)
+    first = collect_routes(routes, tmp_path, cfg, noise_fraction=0.0, workers=1, progress=False)
+    again = collect_routes(routes, tmp_path, cfg, noise_fraction=0.0, workers=1, progress=False)
     assert first.episodes == 1 and again.episodes == 0
 
 
@@ -87,8 +86,8 @@ def test_model_checkpoint_evaluates_scores_and_reports(tmp_path):
     from efficientfuser.sim.report import write_report
 
     # a short timeout keeps the untrained model's drive (and its GIF) short
-    cfg = load_config("sim_demo", ["model.decoder_depth=1", "extra.sim.timeout_base_s=3",
-                                   "extra.sim.timeout_per_m_s=0.02"])
+    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=3",
+                                   "sim.timeout_per_m_s=0.02"])
     ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
     out = tmp_path / "eval" / "results.json"
     summary = evaluate("model", "sim-short", out, checkpoint=ckpt, workers=1, progress=False, limit=1)
@@ -117,8 +116,8 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
     from efficientfuser.model import build_model
     from efficientfuser.demo import _prepare, demo_command
 
-    cfg = load_config("sim_demo", ["model.decoder_depth=1", "extra.sim.timeout_base_s=3",
-                                   "extra.sim.timeout_per_m_s=0.02"])
+    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=3",
+                                   "sim.timeout_per_m_s=0.02"])
     folder = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
     _prepare(folder, "onnx")
     graph = folder / "model.onnx"
@@ -142,10 +141,10 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
 
 
 def test_sim_config_of_refuses_mismatched_camera():
-    cfg = load_config("sim_demo", ["extra.sim.main_size=[96,96]"])
+    cfg = load_config("sim_demo", ["sim.main_size=[96,96]"])
     with pytest.raises(ConfigError) as err:
         sim_config_of(cfg)
-    assert "extra.sim.main_size" in str(err.value) and "data.camera_size" in str(err.value)
+    assert "sim.main_size" in str(err.value) and "data.camera_size" in str(err.value)
     assert sim_config_of(load_config("sim_demo")).main_size == (128, 128)
 
 

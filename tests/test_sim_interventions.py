@@ -69,8 +69,8 @@ def test_intervention_collection_is_independent_of_workers(tmp_path):
     from efficientfuser.checkpoint import save_checkpoint
     from efficientfuser.model import build_model
 
-    cfg = load_config("sim_demo", ["model.decoder_depth=1", "extra.sim.timeout_base_s=10",
-                                   "extra.sim.timeout_per_m_s=0.02"])
+    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=10",
+                                   "sim.timeout_per_m_s=0.02"])
     ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
     routes = training_routes(2, seed0=60_000)
     one = intervention_routes(routes, tmp_path / "w1", ckpt, workers=1, progress=False)

@@ -9,14 +9,13 @@ from __future__ import annotations
 import json as jsonlib
 import multiprocessing as mp
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
 from tqdm import tqdm
 
-from efficientfuser.config import Config, ConfigError, load_config
-from efficientfuser.sim.config import SimConfig
+from efficientfuser.config import AgentConfig, Config, ConfigError, SimConfig, load_config
 from efficientfuser.sim.suites import Route, get_suite, training_routes
 
 DRIVERS = ("model", "expert", "blind", "tracker")
@@ -24,12 +23,12 @@ INTERVENTION_SEED0 = 60_000    # training-route seeds of the interventions (expe
 
 
 def sim_config_of(cfg: Config) -> SimConfig:
-    """The simulator settings a model was trained with (``extra.sim`` of its config); the
+    """The simulator settings of ``cfg`` (its ``sim`` section), checked against the rest: the
     simulator's views must be the cameras that ``data.camera_size`` describes, and the
     waypoint interval the step of the collected frames."""
-    sim = SimConfig.from_dict(cfg.extra.get("sim"))
+    sim = cfg.sim
     if tuple(sim.main_size) != tuple(cfg.data.camera_size):
-        raise ConfigError(f"extra.sim.main_size {list(sim.main_size)} must equal data.camera_size "
+        raise ConfigError(f"sim.main_size {list(sim.main_size)} must equal data.camera_size "
                           f"{list(cfg.data.camera_size)}: the sim's main view is the camera")
     # The collector saves every control step, so the waypoints (every data.waypoint_stride-th
     # saved frame) are stride steps apart; the tracker turns their spacing into a desired speed
@@ -37,7 +36,7 @@ def sim_config_of(cfg: Config) -> SimConfig:
     stride = cfg.data.waypoint_stride
     if abs(cfg.control.waypoint_dt - stride * sim.dt) > 1e-9:
         raise ConfigError(f"control.waypoint_dt {cfg.control.waypoint_dt} must equal data.waypoint_stride "
-                          f"{stride} x the sim's step 1 / extra.sim.policy_frequency = {stride * sim.dt:g} s: "
+                          f"{stride} x the sim's step 1 / sim.policy_frequency = {stride * sim.dt:g} s: "
                           "the collected waypoints are that far apart")
     return sim
 
@@ -51,11 +50,14 @@ def check_model(checkpoint: str | Path, backend: Optional[str]) -> None:
     DrivingPolicy.from_checkpoint(checkpoint, backend=backend)
 
 
-def checkpoint_sim_config(checkpoint: str | Path) -> SimConfig:
-    """The simulator settings saved with a checkpoint (its ``config.yaml``)."""
+def checkpoint_config(checkpoint: str | Path) -> Config:
+    """The configuration saved with a checkpoint (its ``config.yaml``), its simulator settings
+    checked (:func:`sim_config_of`)."""
     from efficientfuser.checkpoint import resolve_checkpoint
 
-    return sim_config_of(load_config(resolve_checkpoint(checkpoint)[1]))
+    cfg = load_config(resolve_checkpoint(checkpoint)[1])
+    sim_config_of(cfg)
+    return cfg
 
 
 def repeated(routes: list[Route], repetitions: int) -> list[Route]:
@@ -73,9 +75,10 @@ def repeated(routes: list[Route], repetitions: int) -> list[Route]:
 class _Job:
     driver: str
     checkpoint: Optional[str]
-    sim: dict
+    sim: SimConfig
     backend: Optional[str]
     config: Optional[str] = None      # the recipe whose control settings the "tracker" driver uses
+    agent: AgentConfig = field(default_factory=AgentConfig)   # the route planner's distances
 
 
 _worker_state: dict = {}
@@ -89,12 +92,12 @@ def _make_driver(job: _Job):
 
         return SimAgent.from_checkpoint(job.checkpoint, backend=job.backend, threads=1)
     if job.driver == "expert":
-        return Expert(SimConfig.from_dict(job.sim))
+        return Expert(job.sim)
     if job.driver == "tracker":
         from efficientfuser.sim.drivers import PlanTracker
 
         cfg = load_config(job.config)
-        return PlanTracker(SimConfig.from_dict(job.sim), cfg.control, cfg.model.num_waypoints)
+        return PlanTracker(job.sim, cfg.control, cfg.model.num_waypoints)
     return BlindDriver()
 
 
@@ -104,7 +107,7 @@ def _init_worker(job: _Job) -> None:
     from efficientfuser.sim.world import SimWorld
 
     _worker_state["driver"] = _make_driver(job)
-    _worker_state["world"] = SimWorld(SimConfig.from_dict(job.sim))
+    _worker_state["world"] = SimWorld(job.sim, job.agent)
 
 
 def _run_route(route: Route) -> dict:
@@ -142,10 +145,12 @@ def evaluate_routes(job: _Job, routes: list[Route], workers: int = 1, progress: 
 
 
 def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = None, workers: int = 1,
-             repetitions: int = 1, backend: Optional[str] = None, sim: Optional[SimConfig] = None,
+             repetitions: int = 1, backend: Optional[str] = None, cfg: Optional[Config] = None,
              progress: bool = True, limit: int = 0, config: str = "sim_demo") -> dict:
     """Drive ``suite`` (its first ``limit`` routes when > 0) with ``driver``; writes ``out``
-    (leaderboard results) and returns the summary of :func:`efficientfuser.eval.scoring.summarize`."""
+    (leaderboard results) and returns the summary of :func:`efficientfuser.eval.scoring.summarize`.
+    The simulator and the route planner are the checkpoint's (``model``), ``config``'s
+    (``tracker``), else ``cfg``'s (default: the defaults)."""
     from efficientfuser.eval.records import write_results
     from efficientfuser.eval.scoring import summarize
 
@@ -154,15 +159,16 @@ def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = No
     if driver == "model":
         if checkpoint is None:
             raise ConfigError("--checkpoint: needed to evaluate the model")
-        sim = checkpoint_sim_config(checkpoint)
+        cfg = checkpoint_config(checkpoint)
         check_model(checkpoint, backend)
     if driver == "tracker":
-        sim = sim_config_of(load_config(config))
-    sim = sim or SimConfig()
+        cfg = load_config(config)
+    cfg = cfg or Config()
+    sim = sim_config_of(cfg) if driver in ("model", "tracker") else cfg.sim
     if limit < 0:
         raise ConfigError(f"--limit: must be >= 0 (0 = the whole suite), got {limit}")
     routes = repeated(get_suite(suite)[:limit or None], repetitions)
-    job = _Job(driver, str(checkpoint) if checkpoint else None, sim.to_dict(), backend, config)
+    job = _Job(driver, str(checkpoint) if checkpoint else None, sim, backend, config, cfg.agent)
     t0 = time.time()
     records = evaluate_routes(job, routes, workers, progress)
     write_results(out, records, total_routes=len(routes))
@@ -215,12 +221,13 @@ def episode_seed(seed: int, route: Route) -> int:
 @dataclass
 class _CollectJob:
     out: str
-    sim: dict
+    sim: SimConfig
     noise_fraction: float
     seed: int
     checkpoint: Optional[str] = None     # set: the model drives, the expert takes over
     backend: Optional[str] = None        # the model's ("torch" / "onnx"; default: its config's)
     run_on: int = 0                      # expert episodes: steps recorded past the route's end
+    agent: AgentConfig = field(default_factory=AgentConfig)   # the route planner's distances
 
 
 _collect_job: dict = {}
@@ -241,8 +248,8 @@ def _collect_route(route: Route) -> dict:
     from efficientfuser.sim.collect import collect
 
     job: _CollectJob = _collect_job["job"]
-    stats = collect([route], Path(job.out), SimConfig.from_dict(job.sim), noise_fraction=job.noise_fraction,
-                    seed=episode_seed(job.seed, route), run_on=job.run_on)
+    stats = collect([route], Path(job.out), job.sim, noise_fraction=job.noise_fraction,
+                    seed=episode_seed(job.seed, route), run_on=job.run_on, agent_cfg=job.agent)
     return asdict(stats)
 
 
@@ -253,19 +260,21 @@ def _intervene_route(route: Route):
 
     job: _CollectJob = _collect_job["job"]
     agent = _collect_job["agent"]
-    return collect_interventions([route], Path(job.out), agent, SimConfig.from_dict(job.sim),
+    return collect_interventions([route], Path(job.out), agent, job.sim, agent_cfg=job.agent,
                                  min_frames=needed_future(agent.policy.cfg) + 1)
 
 
-def collect_routes(routes: list[Route], out: Path, sim: SimConfig, noise_fraction: float = 0.5,
+def collect_routes(routes: list[Route], out: Path, cfg: Config, noise_fraction: float = 0.5,
                    seed: int = 0, workers: int = 2, progress: bool = True, run_on: int = 0):
-    """Expert episodes of ``routes`` written under ``out`` by ``workers`` processes; the summed
+    """Expert episodes of ``routes`` (in ``cfg``'s simulator, with its route planner) written
+    under ``out`` by ``workers`` processes; the summed
     :class:`~efficientfuser.sim.collect.CollectStats`. Each episode's noise is seeded by
     :func:`episode_seed`, so the data is the same for any number of workers. ``run_on``: see
     :func:`~efficientfuser.sim.collect.collect`."""
     from efficientfuser.sim.collect import CollectStats
 
-    job = _CollectJob(str(out), sim.to_dict(), float(noise_fraction), int(seed), run_on=int(run_on))
+    job = _CollectJob(str(out), sim_config_of(cfg), float(noise_fraction), int(seed), run_on=int(run_on),
+                      agent=cfg.agent)
     total = CollectStats()
     Path(out).mkdir(parents=True, exist_ok=True)
     for d in _map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress,
@@ -282,7 +291,8 @@ def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, worker
     route is seeded on its own, so the data does not depend on ``workers``."""
     from efficientfuser.sim.collect import InterventionStats
 
-    job = _CollectJob(str(out), checkpoint_sim_config(checkpoint).to_dict(), 0.0, 0, str(checkpoint), backend)
+    cfg = checkpoint_config(checkpoint)
+    job = _CollectJob(str(out), cfg.sim, 0.0, 0, str(checkpoint), backend, agent=cfg.agent)
     check_model(checkpoint, backend)
     total = InterventionStats()
     Path(out).mkdir(parents=True, exist_ok=True)
@@ -324,11 +334,10 @@ def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waitin
     from efficientfuser.data.sources import needed_future
 
     cfg = load_config(config)
-    sim = sim_config_of(cfg)
     routes = training_routes(episodes) + training_routes(waiting_episodes, seed0=90_000, waiting=True)
     # past the route's end, the frames the last samples' waypoints need (the route's last 1.6 s
     # were never samples, and a network trained without them stopped short of the end)
-    stats = collect_routes(routes, out, sim, noise_fraction, seed, workers, run_on=needed_future(cfg))
+    stats = collect_routes(routes, out, cfg, noise_fraction, seed, workers, run_on=needed_future(cfg))
     print(f"{stats.kept}/{stats.episodes} episodes kept ({stats.crashed} crashed, dropped), "
           f"{stats.frames} frames, {stats.waiting_frames} of them yielding; in {out} "
           f"({time.time() - t0:.1f} s)")

@@ -28,7 +28,7 @@ import numpy as np
 
 from efficientfuser.control.pid import WaypointTracker
 from efficientfuser.data.features import global_to_ego
-from efficientfuser.sim.config import SimConfig
+from efficientfuser.config import SimConfig
 from efficientfuser.sim.routes import world_to_ne, wrap
 from efficientfuser.sim.world import Observation
 

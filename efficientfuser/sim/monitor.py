@@ -17,7 +17,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, INFRACTION_KEYS, ROUTE_DEV,
                                          ROUTE_TIMEOUT, VEHICLE_BLOCKED)
-from efficientfuser.sim.config import SimConfig
+from efficientfuser.config import SimConfig
 from efficientfuser.sim.routes import RoutePath, world_to_ne
 
 

@@ -26,14 +26,18 @@ def route_gif(driver: str, checkpoint: Optional[str], out: Path, suite: str, rou
     """Drive one route of ``suite`` and save its main and focus views side by side as a GIF."""
     import imageio.v2 as imageio
 
-    from efficientfuser.sim.commands import _Job, _make_driver, checkpoint_sim_config
-    from efficientfuser.sim.config import SimConfig
+    from efficientfuser.config import Config
+    from efficientfuser.sim.commands import _Job, _make_driver, checkpoint_config
     from efficientfuser.sim.suites import get_suite
-    from efficientfuser.sim.world import run_episode
+    from efficientfuser.sim.world import SimWorld, run_episode
 
-    sim = checkpoint_sim_config(checkpoint) if checkpoint else SimConfig()
-    job = _Job(driver, checkpoint, sim.to_dict(), None)
-    result = run_episode(get_suite(suite)[route_index], _make_driver(job), sim, record_frames=True)
+    cfg = checkpoint_config(checkpoint) if checkpoint else Config()
+    job = _Job(driver, checkpoint, cfg.sim, None, agent=cfg.agent)
+    world = SimWorld(cfg.sim, cfg.agent)
+    try:
+        result = run_episode(get_suite(suite)[route_index], _make_driver(job), world=world, record_frames=True)
+    finally:
+        world.close()
     frames = []
     for front, focus in result.frames[::2]:
         h = max(front.shape[0], focus.shape[0])

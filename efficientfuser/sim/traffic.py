@@ -23,7 +23,7 @@ from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
-from efficientfuser.sim.config import SimConfig
+from efficientfuser.config import SimConfig
 from efficientfuser.sim.maps import RoadMap, get_map
 from efficientfuser.sim.suites import Route, get_suite
 

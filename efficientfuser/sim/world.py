@@ -36,7 +36,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from efficientfuser.control.planner import RoutePlanner
 from efficientfuser.eval.records import OUTSIDE_ROUTE_LANES
 from efficientfuser.sim import render
-from efficientfuser.sim.config import SimConfig
+from efficientfuser.config import AgentConfig, SimConfig
 from efficientfuser.sim.maps import RoadMap
 from efficientfuser.sim.monitor import InfractionMonitor
 from efficientfuser.sim.routes import RoutePath, heading_to_compass, world_to_ne
@@ -80,10 +80,13 @@ def control_to_action(control, cfg: SimConfig) -> np.ndarray:
 
 class SimWorld:
     """One reusable simulator: ``reset(route)`` -> Observation, ``step(control)`` ->
-    Observation; ``done``, ``monitor`` and ``result()`` report the route."""
+    Observation; ``done``, ``monitor`` and ``result()`` report the route. ``agent``: the route
+    planner's distances that pick each observation's target point (the agent's, so that the
+    collected data's targets are the ones the agent will pick when it drives)."""
 
-    def __init__(self, cfg: SimConfig | None = None) -> None:
+    def __init__(self, cfg: SimConfig | None = None, agent: AgentConfig | None = None) -> None:
         self.cfg = cfg or SimConfig()
+        self.agent = agent or AgentConfig()
         a_lim = max(self.cfg.max_accel, self.cfg.max_brake)
         self.env = RouteEnv(config={
             "sim": self.cfg,
@@ -113,7 +116,7 @@ class SimWorld:
         self.env.reset(seed=int(route.seed))
         self.path = self.env.path
         self.plan = self.path.global_plan(self.cfg.plan_spacing_m, self.cfg.plan_ring_points)
-        self.planner = RoutePlanner(self.cfg.planner_min_distance, self.cfg.planner_max_distance)
+        self.planner = RoutePlanner(self.agent.planner_min_distance, self.agent.planner_max_distance)
         self.planner.set_route(self.plan)
         self.monitor = InfractionMonitor(self.path, self.cfg)
         self.t = 0.0

@@ -1,20 +1,18 @@
-"""Settings of the embedded simulator (highway-env): views, control mapping, infraction rules.
-
-``SimConfig`` validates itself and names a wrong field as ``sim.<field>``, the spelling the
-project's other config sections use. It is a plain dataclass so it can be stored in
-``Config.extra["sim"]`` (``dataclasses.asdict``) and rebuilt with ``SimConfig(**d)``.
-"""
+"""The embedded simulator's section (``sim``): stepping, views, control mapping, the plan, the
+episode rules and the traffic. Saved in ``config.yaml`` with the rest, so a checkpoint drives
+in the simulator it was trained in; the route planner's distances are the agent's
+(``agent.planner_min_distance`` / ``planner_max_distance``), one pair for the CARLA agent and the
+simulator alike."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import ClassVar
 
-from efficientfuser.config import ConfigError, ConfigSection
+from efficientfuser.config.section import ConfigSection, _check
 
 
-def _check(ok: bool, name: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"sim.{name}: {message}")
+def _sim_check(ok: bool, name: str, message: str) -> None:
+    _check(ok, "sim", name, message)
 
 
 @dataclass
@@ -46,8 +44,6 @@ class SimConfig(ConfigSection):
     plan_spacing_m: float = 50.0         # dense route downsampled to this, keeping command changes
     plan_ring_points: bool = True        # and a point at every arm of a roundabout's ring, as
                                          # CARLA's roundabouts (a junction at each arm) give one
-    planner_min_distance: float = 4.0    # the driver's target is the next plan point beyond this
-    planner_max_distance: float = 50.0
     # --- episode rules (leaderboard-like)
     timeout_base_s: float = 15.0         # route timeout = base + length * per_m
     timeout_per_m_s: float = 0.4
@@ -64,29 +60,27 @@ class SimConfig(ConfigSection):
     def validate(self) -> None:
         for name in ("main_size", "focus_size"):
             size = tuple(int(v) for v in getattr(self, name))
-            _check(len(size) == 2 and min(size) >= 16, name,
+            _sim_check(len(size) == 2 and min(size) >= 16, name,
                    f"must be [height, width] >= 16, got {list(size)}")
             setattr(self, name, size)
-        _check(self.policy_frequency >= 1, "policy_frequency", "must be >= 1")
-        _check(self.simulation_frequency >= self.policy_frequency
+        _sim_check(self.policy_frequency >= 1, "policy_frequency", "must be >= 1")
+        _sim_check(self.simulation_frequency >= self.policy_frequency
                and self.simulation_frequency % self.policy_frequency == 0,
                "simulation_frequency",
                f"must be a multiple of sim.policy_frequency={self.policy_frequency}")
         for name in ("main_range_m", "focus_range_m", "max_accel", "max_brake", "max_steer_rad",
-                     "max_speed", "plan_spacing_m", "planner_min_distance", "route_dev_m",
+                     "max_speed", "plan_spacing_m", "route_dev_m",
                      "blocked_s", "blocked_clear_m", "spawn_radius_m"):
-            _check(float(getattr(self, name)) > 0, name, f"must be > 0, got {getattr(self, name)}")
-        _check(self.max_steer_rad < 1.5, "max_steer_rad", "must be < 1.5 rad")
-        _check(self.planner_min_distance < self.planner_max_distance, "planner_min_distance",
-               "must be < sim.planner_max_distance")
-        _check(self.timeout_base_s >= 0, "timeout_base_s", "must be >= 0")
-        _check(self.timeout_per_m_s >= 0, "timeout_per_m_s", "must be >= 0")
-        _check(self.timeout_base_s + self.timeout_per_m_s > 0, "timeout_base_s",
+            _sim_check(float(getattr(self, name)) > 0, name, f"must be > 0, got {getattr(self, name)}")
+        _sim_check(self.max_steer_rad < 1.5, "max_steer_rad", "must be < 1.5 rad")
+        _sim_check(self.timeout_base_s >= 0, "timeout_base_s", "must be >= 0")
+        _sim_check(self.timeout_per_m_s >= 0, "timeout_per_m_s", "must be >= 0")
+        _sim_check(self.timeout_base_s + self.timeout_per_m_s > 0, "timeout_base_s",
                "sim.timeout_base_s and sim.timeout_per_m_s cannot both be 0")
-        _check(self.blocked_speed >= 0, "blocked_speed", "must be >= 0")
-        _check(self.trail_s >= 0, "trail_s", f"must be >= 0, got {self.trail_s}")
-        _check(self.arrive_tolerance_m >= 0, "arrive_tolerance_m", "must be >= 0")
-        _check(self.max_vehicles >= 0, "max_vehicles", "must be >= 0")
+        _sim_check(self.blocked_speed >= 0, "blocked_speed", "must be >= 0")
+        _sim_check(self.trail_s >= 0, "trail_s", f"must be >= 0, got {self.trail_s}")
+        _sim_check(self.arrive_tolerance_m >= 0, "arrive_tolerance_m", "must be >= 0")
+        _sim_check(self.max_vehicles >= 0, "max_vehicles", "must be >= 0")
 
     @property
     def dt(self) -> float:
@@ -97,18 +91,3 @@ class SimConfig(ConfigSection):
     def trail_steps(self) -> int:
         """Past policy steps drawn behind each other vehicle (``trail_s`` / ``dt``)."""
         return int(round(self.trail_s * self.policy_frequency))
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        for name in ("main_size", "focus_size"):
-            d[name] = list(d[name])
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "SimConfig":
-        data = dict(data or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"sim.{unknown[0]}: unknown field (known: {', '.join(sorted(known))})")
-        return cls(**data)

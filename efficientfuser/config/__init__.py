@@ -1,0 +1,24 @@
+"""Configuration: one small dataclass per concern, YAML in and out.
+
+A recipe under ``configs/`` names only what differs from the defaults; the resolved
+configuration (every field) is written beside each checkpoint as ``config.yaml`` and read back
+from there at inference time, so a trained model never depends on today's defaults.
+
+Every section validates itself in ``__post_init__`` and names the offending field with its
+dotted path (``model.decoder_depth``), which is also the spelling ``--set`` takes on the CLI.
+
+``section`` (the base and its checks), ``sections`` (model, data, train, control, agent),
+``sim`` (the embedded simulator), ``loading`` (``Config``, recipes, overrides, ``config.yaml``).
+"""
+from efficientfuser.config.loading import (RECIPES_DIR, REPO_ROOT, Config, config_from_dict, load_config,
+                                           recipe_names, resolve_recipe)
+from efficientfuser.config.section import ConfigError, ConfigSection
+from efficientfuser.config.sections import (BACKENDS, BETA_DECODES, IMAGE_STAGES, IMAGENET_WINDOW, PRECISIONS,
+                                            AgentConfig, ControlConfig, DataConfig, LossConfig, ModelConfig,
+                                            TrainConfig)
+from efficientfuser.config.sim import SimConfig
+
+__all__ = ["BACKENDS", "BETA_DECODES", "IMAGE_STAGES", "IMAGENET_WINDOW", "PRECISIONS", "RECIPES_DIR", "REPO_ROOT",
+           "AgentConfig", "Config", "ConfigError", "ConfigSection", "ControlConfig", "DataConfig", "LossConfig",
+           "ModelConfig", "SimConfig", "TrainConfig", "config_from_dict", "load_config", "recipe_names",
+           "resolve_recipe"]
