@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "attention": "efficientfuser.eval.attention:attention_command",
     "carla-eval": "efficientfuser.agents.leaderboard_run:carla_eval_command",
     "collect": "efficientfuser.sim.commands:collect_command",
+    "interventions": "efficientfuser.sim.commands:interventions_command",
     "evaluate": "efficientfuser.sim.commands:evaluate_command",
     "demo": "efficientfuser.demo:demo_command",
 }

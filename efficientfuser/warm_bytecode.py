@@ -5,9 +5,8 @@ of the dependencies' ~12,700 Python files, though the demo and the tests import 
 modules. This imports those with bytecode writing switched on
 (``sys.dont_write_bytecode``, which the machine's PYTHONDONTWRITEBYTECODE sets), so that each
 later process reads the cached bytecode instead of compiling what it imports. A module left
-out here still works: a process that imports it compiles it in memory. Measured on a new venv:
-82 s for the install with pip's compilation, 71 s this way, and the same import times after
-(docs/sim_demo.md, runs 72-79).
+out here still works: a process that imports it compiles it in memory. The install is faster
+this way, and the imports after it as fast.
 
     python -m efficientfuser.warm_bytecode
 """

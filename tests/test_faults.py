@@ -416,6 +416,6 @@ def test_collect_with_a_refused_checkpoint_makes_no_folder(tmp_path, capsys, che
     weights = bad / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:500])
     out = tmp_path / "interventions"
-    refused(capsys, ["collect", "--checkpoint", bad, "--out", out, "--episodes", "1", "--waiting-episodes", "0"],
+    refused(capsys, ["interventions", "--checkpoint", bad, "--out", out, "--episodes", "1", "--waiting-episodes", "0"],
             weights)
     assert not out.exists()

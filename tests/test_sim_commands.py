@@ -112,7 +112,6 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
     import os
 
     from efficientfuser.checkpoint import save_checkpoint
-    from efficientfuser.errors import CommandError
     from efficientfuser.model import build_model
     from efficientfuser.demo import _prepare, demo_command
 
@@ -128,10 +127,10 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
     os.utime(weights, ns=(stamp + 10**9, stamp + 10**9))       # newer weights: exported again
     _prepare(folder, "onnx")
     assert graph.stat().st_mtime_ns > stamp
-    with pytest.raises(CommandError, match="--backend"):
-        demo_command(out=tmp_path / "demo", backend="tensorrt")     # refused before any work
-    with pytest.raises(CommandError, match="--intervention-weight: must be >= 0, got -1"):
-        demo_command(out=tmp_path / "demo", intervention_weight=-1)
+    with pytest.raises(ConfigError, match="demo.backend"):
+        demo_command(out=tmp_path / "demo", set=["demo.backend=tensorrt"])     # refused before any work
+    with pytest.raises(ConfigError, match="demo.intervention_weight: must be >= 0, got -1"):
+        demo_command(out=tmp_path / "demo", set=["demo.intervention_weight=-1"])
     assert not (tmp_path / "demo").exists()
 
     runs = {b: evaluate("model", "sim-short", tmp_path / b / "r.json", checkpoint=folder, workers=1,
@@ -180,7 +179,6 @@ def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
 
 
 def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
-    from efficientfuser.errors import CommandError
     from efficientfuser.demo import demo_command, round_configs
 
     cfg = load_config("sim_demo")
@@ -190,11 +188,11 @@ def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
     assert all(t.data.weights == weights for t in tunes)
     assert [t.train.epochs for t in round_configs(cfg, 2, 1, 0, weights)] == [1, 1]   # 0: as the others
     assert round_configs(cfg, 0, 1, 2, weights) == []
-    with pytest.raises(CommandError, match="--last-finetune-epochs: must be >= 0, got -1"):
-        demo_command(out=Path("/nonexistent/demo"), last_finetune_epochs=-1)
+    with pytest.raises(ConfigError, match="demo.last_finetune_epochs: must be >= 0, got -1"):
+        demo_command(out=Path("/nonexistent/demo"), set=["demo.last_finetune_epochs=-1"])
     assert [t.train.freeze_image_stages for t in round_configs(cfg, 2, 1, 2, weights, freeze=1)] == [1, 1]
-    with pytest.raises(CommandError, match="--finetune-freeze: 0 to 3"):
-        demo_command(out=Path("/nonexistent/demo"), finetune_freeze=4)
+    with pytest.raises(ConfigError, match="demo.finetune_freeze: must be 0 to 3"):
+        demo_command(out=Path("/nonexistent/demo"), set=["demo.finetune_freeze=4"])
 
 
 def test_tracker_driver_follows_the_experts_plan_with_the_recipes_tracker(tmp_path):
@@ -229,31 +227,30 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     driven = []
     monkeypatch.setattr(commands, "intervention_routes",
                         lambda routes, out, *a, **kw: driven.append(routes) or InterventionStats())
-    commands.collect_command(out=tmp_path / "i", episodes=24, waiting_episodes=8, checkpoint=tmp_path,
-                             route_block=2)
+    commands.interventions_command(checkpoint=tmp_path, out=tmp_path / "i", episodes=24, waiting_episodes=8,
+                                   route_block=2)
     (block,) = driven
     assert [r.route_id for r in block] == ([f"train_{i:04d}" for i in range(48, 72)]
                                            + [f"train-wait_{i:04d}" for i in range(16, 24)])
     assert [(r.seed, r.density) for r in block[:24]] == [(r.seed, r.density) for r in
                                                         training_routes(72, seed0=commands.INTERVENTION_SEED0)[48:]]
-    with pytest.raises(ConfigError, match="--route-block: must be >= 0 .*, got -1$"):
-        commands.collect_command(out=tmp_path / "i", checkpoint=tmp_path, route_block=-1)
-    with pytest.raises(ConfigError, match="--route-block: .* got 1 without --checkpoint"):
-        commands.collect_command(out=tmp_path / "i", route_block=1)     # refused before collecting
+    with pytest.raises(ConfigError, match="--route-block: must be >= 0, got -1$"):
+        commands.interventions_command(checkpoint=tmp_path, out=tmp_path / "i", route_block=-1)
     assert not (tmp_path / "i").exists()
     scenarios = lambda start: {r.scenario for r in training_routes(24, start=start)}   # noqa: E731
     assert not any(s.startswith("merge") for s in scenarios(0))
     assert scenarios(0) | scenarios(24) | scenarios(48) == {r.scenario for r in get_suite("sim-short")}
 
     calls = []
-    monkeypatch.setattr(commands, "collect_command",
+    monkeypatch.setattr(commands, "interventions_command",
                         lambda **kw: calls.append((kw["out"].name, kw["route_block"], kw["checkpoint"].parent.name)))
     monkeypatch.setattr(run, "fit", lambda cfg, data, val, out, **kw: None)
     tunes = round_configs(load_config("sim_demo"), 3, 1, 2, {})
-    last = _train_and_tune(load_config("sim_demo"), tunes, tmp_path / "demo", "torch", 1, 24, 8, rotate_routes=True)
+    demo = ["demo.backend=torch", "demo.workers=1"]
+    last = _train_and_tune(load_config("sim_demo", demo + ["demo.rotate_routes=true"]), tunes, tmp_path / "demo")
     assert last == tmp_path / "demo" / "model_tuned_3" / "best"
     assert calls == [("interventions", 0, "model"), ("interventions_2", 1, "model_tuned"),
                      ("interventions_3", 2, "model_tuned_2")]
     calls.clear()
-    _train_and_tune(load_config("sim_demo"), tunes, tmp_path / "demo", "torch", 1, 24, 8)     # the default
+    _train_and_tune(load_config("sim_demo", demo), tunes, tmp_path / "demo")     # the default
     assert [block for _, block, _ in calls] == [0, 0, 0]

@@ -8,8 +8,9 @@ Every section validates itself in ``__post_init__`` and names the offending fiel
 dotted path (``model.decoder_depth``), which is also the spelling ``--set`` takes on the CLI.
 
 ``section`` (the base and its checks), ``sections`` (model, data, train, control, agent),
-``sim`` (the embedded simulator), ``loading`` (``Config``, recipes, overrides, ``config.yaml``).
+``sim`` (the embedded simulator), ``demo`` (what ``make demo`` runs), ``loading`` (``Config``, recipes, overrides, ``config.yaml``).
 """
+from efficientfuser.config.demo import DemoConfig
 from efficientfuser.config.loading import (RECIPES_DIR, REPO_ROOT, Config, config_from_dict, load_config,
                                            recipe_names, resolve_recipe)
 from efficientfuser.config.section import ConfigError, ConfigSection
@@ -19,6 +20,6 @@ from efficientfuser.config.sections import (BACKENDS, BETA_DECODES, IMAGE_STAGES
 from efficientfuser.config.sim import SimConfig
 
 __all__ = ["BACKENDS", "BETA_DECODES", "IMAGE_STAGES", "IMAGENET_WINDOW", "PRECISIONS", "RECIPES_DIR", "REPO_ROOT",
-           "AgentConfig", "Config", "ConfigError", "ConfigSection", "ControlConfig", "DataConfig", "LossConfig",
+           "AgentConfig", "Config", "ConfigError", "ConfigSection", "ControlConfig", "DataConfig", "DemoConfig", "LossConfig",
            "ModelConfig", "SimConfig", "TrainConfig", "config_from_dict", "load_config", "recipe_names",
            "resolve_recipe"]

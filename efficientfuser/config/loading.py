@@ -14,6 +14,7 @@ from typing import Any, ClassVar
 import yaml
 
 from efficientfuser.atomic import write_text
+from efficientfuser.config.demo import DemoConfig
 from efficientfuser.config.section import ConfigError
 from efficientfuser.config.sections import AgentConfig, ControlConfig, DataConfig, ModelConfig, TrainConfig
 from efficientfuser.config.sim import SimConfig
@@ -34,6 +35,7 @@ class Config:
     control: ControlConfig = field(default_factory=ControlConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    demo: DemoConfig = field(default_factory=DemoConfig)
     extra: dict = field(default_factory=dict)   # free-form notes, kept as they are
 
     def to_dict(self) -> dict[str, Any]:

@@ -73,7 +73,7 @@ class PointwiseConv(nn.Conv2d):
         new = cls(conv.in_channels, conv.out_channels, 1, bias=conv.bias is not None,
                   device=conv.weight.device, dtype=conv.weight.dtype)
         new.weight, new.bias = conv.weight, conv.bias      # the same Parameters
-        # the discarded init drew from the RNG: every seeded run since run 89 depends on that draw
+        # the discarded init drew from the RNG, so a seeded run's later draws depend on it
         return new
 
     @staticmethod

@@ -304,36 +304,17 @@ def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, worker
 
 def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waiting_episodes: int = 32,
                     config: str = "sim_demo", noise_fraction: float = 0.5, seed: int = 0,
-                    workers: int = 2, checkpoint: Optional[Path] = None, backend: Optional[str] = None,
-                    route_block: int = 0) -> int:
-    """Collect expert demonstrations in TCP layout (training seeds, disjoint from the suites).
+                    workers: int = 2, set: Optional[list[str]] = None) -> int:
+    """Collect expert drives in TCP layout (training seeds, disjoint from the suites), in the
+    simulator of --config (with --set overrides, e.g. --set sim.trail_s=0).
 
     --waiting-episodes adds drives in dense traffic with a timed challenger at the junction,
     where the expert has to yield. --workers spreads the routes over processes; the data does
-    not depend on it (each episode's noise is seeded by --seed and its route).
-
-    --checkpoint CKPT collects interventions instead (HG-DAgger): the model drives other
-    training routes, and each stretch where the expert had to take over becomes an episode
-    labelled with the expert's actions (the sim settings come from the checkpoint's config);
-    --backend onnx drives it with the checkpoint folder's model.onnx. --route-block K drives
-    the K-th block of training routes instead of the first (routes K x --episodes onwards,
-    and K x --waiting-episodes onwards of the waiting ones): other traffic, and over the
-    blocks every scenario of sim-short (the first 24 routes hold no merge)."""
-    if route_block < 0 or (route_block and checkpoint is None):
-        raise ConfigError(f"--route-block: must be >= 0 and is for interventions (--checkpoint), got {route_block}"
-                          + ("" if checkpoint is not None else " without --checkpoint"))
-    t0 = time.time()
-    if checkpoint is not None:
-        from efficientfuser.sim.collect import describe
-
-        routes = training_routes(episodes, seed0=INTERVENTION_SEED0, start=route_block * episodes) + training_routes(
-            waiting_episodes, seed0=INTERVENTION_SEED0 + 40_000, waiting=True, start=route_block * waiting_episodes)
-        stats = intervention_routes(routes, out, checkpoint, workers, backend=backend)
-        print(f"{describe(stats)}; in {out} ({time.time() - t0:.1f} s)")
-        return 0
+    not depend on it (each episode's noise is seeded by --seed and its route)."""
     from efficientfuser.data.sources import needed_future
 
-    cfg = load_config(config)
+    t0 = time.time()
+    cfg = load_config(config, set or [])
     routes = training_routes(episodes) + training_routes(waiting_episodes, seed0=90_000, waiting=True)
     # past the route's end, the frames the last samples' waypoints need (the route's last 1.6 s
     # were never samples, and a network trained without them stopped short of the end)
@@ -341,4 +322,28 @@ def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waitin
     print(f"{stats.kept}/{stats.episodes} episodes kept ({stats.crashed} crashed, dropped), "
           f"{stats.frames} frames, {stats.waiting_frames} of them yielding; in {out} "
           f"({time.time() - t0:.1f} s)")
+    return 0
+
+
+def interventions_command(*, checkpoint: Path, out: Path = Path("outputs/data/interventions"),
+                          episodes: int = 24, waiting_episodes: int = 8, workers: int = 2,
+                          backend: Optional[str] = None, route_block: int = 0) -> int:
+    """Collect the expert's takeovers of a model's drives (HG-DAgger) in TCP layout.
+
+    The model of --checkpoint drives other training routes than the expert drives, and each
+    stretch where the expert had to take over becomes an episode labelled with the expert's
+    actions (the simulator's settings come from the checkpoint's config); --backend onnx drives
+    it with the checkpoint folder's model.onnx. --route-block K drives the K-th block of
+    training routes instead of the first (routes K x --episodes onwards, and K x
+    --waiting-episodes onwards of the waiting ones): other traffic, and over the blocks every
+    scenario of sim-short."""
+    from efficientfuser.sim.collect import describe
+
+    if route_block < 0:
+        raise ConfigError(f"--route-block: must be >= 0, got {route_block}")
+    t0 = time.time()
+    routes = training_routes(episodes, seed0=INTERVENTION_SEED0, start=route_block * episodes) + training_routes(
+        waiting_episodes, seed0=INTERVENTION_SEED0 + 40_000, waiting=True, start=route_block * waiting_episodes)
+    stats = intervention_routes(routes, out, checkpoint, workers, backend=backend)
+    print(f"{describe(stats)}; in {out} ({time.time() - t0:.1f} s)")
     return 0

@@ -288,7 +288,7 @@ class PlanTracker:
     of this step, laid along the planned lanes as ``num_waypoints`` waypoints ``waypoint_dt``
     apart (what a perfect network would predict), steered and throttled by
     :class:`~efficientfuser.control.pid.WaypointTracker` with ``control``. It measures the
-    tracker alone (docs/sim_demo.md: TCP's gains scored DS 66, the sim recipe's 100)."""
+    tracker alone, and so the tracker's gains."""
 
     uses_views = False
 
