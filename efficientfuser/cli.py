@@ -2,16 +2,19 @@
 
 The parser for a subcommand is built from its function's signature: a parameter without a
 default is positional (keyword-only: a required ``--flag``), one with a default is ``--flag`` (underscores become dashes), ``bool``
-defaults give ``--flag/--no-flag``, ``list[str]`` takes several values. The function's
+defaults give ``--flag/--no-flag``, ``list[str]`` takes several values, and a parameter typed
+with a dataclass of options gives one ``--flag`` a field, gathered into it. The function's
 docstring is the help text. Modules are imported only when their command runs, so
 ``efficientfuser --help`` stays fast.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import inspect
 import sys
+import types
 import typing
 from pathlib import Path
 from typing import Any, Callable
@@ -72,10 +75,43 @@ def _add_parameter(parser: argparse.ArgumentParser, param: inspect.Parameter, hi
                             dest=param.name)
 
 
+def _options_class(hint: Any) -> Any:
+    """The dataclass of a parameter annotated with one (or an Optional of one), else None."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    hint = args[0] if typing.get_origin(hint) in (typing.Union, types.UnionType) and len(args) == 1 else hint
+    return hint if dataclasses.is_dataclass(hint) else None
+
+
+def _options_fields(cls: Any) -> list[inspect.Parameter]:
+    """An options dataclass's fields as the keyword parameters they become (``--field``)."""
+    out = []
+    for f in dataclasses.fields(cls):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        out.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=default))
+    return out
+
+
 def _parser_for(func: Callable[..., Any], sub: argparse.ArgumentParser) -> None:
     hints = typing.get_type_hints(func)
     for param in inspect.signature(func).parameters.values():
-        _add_parameter(sub, param, hints.get(param.name, str))
+        options = _options_class(hints.get(param.name))
+        if options is None:
+            _add_parameter(sub, param, hints.get(param.name, str))
+            continue
+        field_hints = typing.get_type_hints(options)
+        for field_param in _options_fields(options):
+            _add_parameter(sub, field_param, field_hints[field_param.name])
+
+
+def _call_arguments(func: Callable[..., Any], parsed: dict[str, Any]) -> dict[str, Any]:
+    """The parsed flags as ``func``'s arguments: an options dataclass's flags gathered into it."""
+    hints = typing.get_type_hints(func)
+    kwargs = dict(parsed)
+    for param in inspect.signature(func).parameters.values():
+        options = _options_class(hints.get(param.name))
+        if options is not None:
+            kwargs[param.name] = options(**{f.name: kwargs.pop(f.name) for f in dataclasses.fields(options)})
+    return kwargs
 
 
 def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, Callable[..., Any] | None]:
@@ -114,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
-    kwargs = {k: v for k, v in vars(ns).items() if k not in ("_func", "command", "subcommand")}
+    kwargs = _call_arguments(func, {k: v for k, v in vars(ns).items() if k not in ("_func", "command", "subcommand")})
     # the one error path: a bad input is one line naming its file or field, exit status 2; any
     # other exception is a bug and keeps its traceback
     try:

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
 from efficientfuser.cli import main
 from efficientfuser.config import load_config

@@ -54,9 +54,9 @@ def tree(tmp_path):
                 scenarios=scenarios, out=tmp_path / "out", egg=egg)
 
 
-def plan_of(tree, **kw):
+def plan_of(tree, **options):
     args = {k: v for k, v in tree.items() if k != "egg"}
-    return lr.make_plan(**args, **kw)
+    return lr.make_plan(**args, options=lr.CarlaEvalOptions(**options))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -137,7 +137,7 @@ def test_input_checks(tree):
 def test_dry_run_prints_commands_and_writes_nothing(tree, capsys, tmp_path):
     args = {k: v for k, v in tree.items() if k != "egg"}
     args["carla_root"] = tmp_path / "nowhere"             # a dry run works without CARLA
-    assert lr.carla_eval_command(**args, servers=2, dry_run=True) == 0
+    assert lr.carla_eval_command(**args, options=lr.CarlaEvalOptions(servers=2, dry_run=True)) == 0
     text = capsys.readouterr().out
     assert text.count("CarlaUE4.sh -carla-rpc-port=") == 2 and "-carla-rpc-port=2010" in text
     assert text.count("leaderboard_evaluator.py") == 2 and "--trafficManagerPort=8010" in text
@@ -162,8 +162,9 @@ def test_cli_parses_the_command(tree, monkeypatch):
             str(tree["routes"]), str(tree["scenarios"]), str(tree["out"]), "--servers", "4",
             "--no-resume", "--gpus", "0", "1", "--dry-run"]
     assert cli.main(argv) == 0
-    assert seen["servers"] == 4 and seen["resume"] is False and seen["gpus"] == [0, 1]
-    assert seen["dry_run"] is True and seen["checkpoint"] == tree["checkpoint"]
+    options = seen["options"]
+    assert options.servers == 4 and options.resume is False and options.gpus == [0, 1]
+    assert options.dry_run is True and options.offscreen == "opengl" and seen["checkpoint"] == tree["checkpoint"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -363,7 +364,7 @@ def test_carla_eval_command_end_to_end_with_crash_and_resume(tree, monkeypatch, 
     monkeypatch.setattr(lr, "port_open", world.ready)
     monkeypatch.setattr(lr, "_sleep", world.sleep)
     args = {k: v for k, v in tree.items() if k != "egg"}
-    assert lr.carla_eval_command(**args, servers=2, server_wait=30.0) == 0
+    assert lr.carla_eval_command(**args, options=lr.CarlaEvalOptions(servers=2, server_wait=30.0)) == 0
     out = capsys.readouterr().out
     assert "server crashed" in out and "driving score 100.00" in out
     kinds = [k for k, _, _ in world.launched]
@@ -378,7 +379,7 @@ def test_carla_eval_command_end_to_end_with_crash_and_resume(tree, monkeypatch, 
 
     # a different split cannot resume into the same folder
     with pytest.raises(lr.CarlaEvalError, match="another shard split"):
-        lr.carla_eval_command(**args, servers=3)
+        lr.carla_eval_command(**args, options=lr.CarlaEvalOptions(servers=3))
 
 
 def test_carla_eval_command_needs_the_installations(tree):
