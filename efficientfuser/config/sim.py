@@ -5,7 +5,8 @@ in the simulator it was trained in; the route planner's distances are the agent'
 simulator alike."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 from efficientfuser.config.section import ConfigSection, _check
@@ -13,6 +14,58 @@ from efficientfuser.config.section import ConfigSection, _check
 
 def _sim_check(ok: bool, name: str, message: str) -> None:
     _check(ok, "sim", name, message)
+
+
+@dataclass
+class ExpertParams(ConfigSection):
+    """The simulator's privileged expert (``sim.expert``; ``sim.drivers.Expert`` says what it
+    does with each). Speeds m/s, distances m, accelerations m/s^2, times s."""
+
+    _section: ClassVar[str] = "sim.expert"
+    cruise_speed: float = 8.0
+    lookahead_m: float = 2.5        # pure pursuit's look-ahead: lookahead_m + lookahead_s x speed,
+    lookahead_s: float = 0.6        # clipped to [lookahead_min_m, lookahead_max_m]
+    lookahead_min_m: float = 4.0
+    lookahead_max_m: float = 9.0
+    curve_lookahead_m: float = 35.0  # the curvature ahead that caps the speed, this far
+    lat_accel: float = 2.2          # m/s^2 allowed in curves
+    comfort_brake: float = 2.5      # m/s^2 used to plan slowing for curves / stops
+    go_accel: float = 2.0           # m/s^2 of the predicted "go" profile
+    horizon: float = 5.0            # s of prediction
+    pred_dt: float = 0.25
+    margin_long: float = 1.5        # m added around cars in the conflict test
+    margin_lat: float = 0.6
+    stop_buffer: float = 2.0        # m kept between the ego's nose and a conflict
+    follow_gap: float = 4.0         # IDM jam distance (m)
+    follow_time: float = 1.2        # IDM time headway (s)
+    consider_radius: float = 70.0   # m: vehicles farther away are ignored
+    time_buffer: float = 1.0        # s: a crossing car within this time of the ego conflicts
+    other_accel: float = 2.0        # m/s^2: others are also predicted speeding up at this ...
+    other_slow: float = 8.5         # ... when slower than this (m/s)
+    speed_gain: float = 1.5         # 1/s: acceleration per m/s below the target speed
+    on_route_lateral: float = 2.3   # m and ...
+    on_route_heading_deg: float = 50.0   # ... deg from the route: a car on the route (a leader
+                                    # or a follower, not a crossing car)
+    idm_accel: float = 3.0          # IDM's maximum acceleration a ...
+    idm_decel: float = 4.0          # ... and comfortable deceleration b (m/s^2)
+    idm_min_gap: float = 0.1        # m: the gap IDM divides by is at least this ...
+    idm_min_speed: float = 0.5      # ... and the desired speed (m/s)
+    junction_stop_m: float = 1.0    # m before a junction's entry where a yielding ego stops
+    stop_room_min: float = 0.3      # m: with less room than this to the stop, no stop is planned
+    brake_reserve: float = 0.95     # a stop may need up to this share of sim.max_brake
+    stop_slack_m: float = 0.5       # m short of the stop the approach speed plans for
+    approach_gain: float = 2.0      # 1/s: acceleration per m/s over the approach speed
+    creep_room_m: float = 3.0       # m: closer to the stop than this, no acceleration
+    hard_brake_margin: float = 1.1  # a stop needing more than comfort_brake brakes this much more
+    arrive_m: float = 1.0           # m before the route's end: no more acceleration
+    hold_speed: float = 0.2         # m/s: slower than this while slowing, brake at least ...
+    hold_brake: float = 0.5         # ... this much (stand still)
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            _check(getattr(self, f.name) >= 0, self._section, f.name, f"must be >= 0, got {getattr(self, f.name)}")
+        _check(self.pred_dt > 0 and self.horizon >= self.pred_dt, self._section, "pred_dt",
+               f"must be > 0 and at most sim.expert.horizon, got {self.pred_dt}")
 
 
 @dataclass
@@ -56,6 +109,7 @@ class SimConfig(ConfigSection):
     # --- traffic
     max_vehicles: int = 14               # other vehicles alive at once (nearest to the ego kept)
     spawn_radius_m: float = 140.0        # traffic appears/persists only within this of the ego
+    expert: ExpertParams = field(default_factory=ExpertParams)
 
     def validate(self) -> None:
         for name in ("main_size", "focus_size"):

@@ -30,7 +30,7 @@ import numpy as np
 from efficientfuser.data.writer import EpisodeWriter
 from efficientfuser.eval.records import COLLISIONS_VEHICLE
 from efficientfuser.config import AgentConfig, SimConfig
-from efficientfuser.sim.drivers import Expert, ExpertParams
+from efficientfuser.sim.drivers import Expert
 from efficientfuser.sim.routes import wrap
 from efficientfuser.sim.world import Observation, SimWorld, run_episode
 
@@ -119,7 +119,7 @@ class ExpertRecorder:
 
 def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_fraction: float = 0.5,
             noise_std: tuple[float, float] = (0.25, 0.15), save_every: int = 1,
-            include_focus: bool = True, params: ExpertParams | None = None,
+            include_focus: bool = True,
             seed: int = 0, log=None, run_on: int = 0, agent_cfg: AgentConfig | None = None) -> CollectStats:
     """Drive ``routes`` (``Route`` objects, e.g. ``suites.training_routes(n)`` or a suite)
     with the expert and write one TCP-layout episode per route under ``out_dir``, a route
@@ -136,7 +136,7 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     world = SimWorld(cfg, agent_cfg)
-    expert = Expert(cfg, params)
+    expert = Expert(cfg)
     rng = np.random.default_rng(seed)
     stats = CollectStats()
     try:

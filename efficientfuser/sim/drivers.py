@@ -21,7 +21,6 @@ reads no image.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -33,32 +32,14 @@ from efficientfuser.sim.routes import world_to_ne, wrap
 from efficientfuser.sim.world import Observation
 
 
-@dataclass
-class ExpertParams:
-    cruise_speed: float = 8.0
-    lat_accel: float = 2.2          # m/s^2 allowed in curves
-    comfort_brake: float = 2.5      # m/s^2 used to plan slowing for curves / stops
-    go_accel: float = 2.0           # m/s^2 of the predicted "go" profile
-    horizon: float = 5.0            # s of prediction
-    pred_dt: float = 0.25
-    margin_long: float = 1.5        # m added around cars in the conflict test
-    margin_lat: float = 0.6
-    stop_buffer: float = 2.0        # m kept between the ego's nose and a conflict
-    follow_gap: float = 4.0         # IDM jam distance (m)
-    follow_time: float = 1.2        # IDM time headway (s)
-    consider_radius: float = 70.0   # m: vehicles farther away are ignored
-    time_buffer: float = 1.0        # s: a crossing car within this time of the ego conflicts
-    other_accel: float = 2.0        # m/s^2: others are also predicted speeding up at this
-
-
 class Expert:
     """Privileged rule-based driver; ``step(obs) -> (throttle, steer, brake)``."""
 
     uses_views = False              # reads the privileged state, never the images
 
-    def __init__(self, cfg: SimConfig | None = None, params: ExpertParams | None = None) -> None:
+    def __init__(self, cfg: SimConfig | None = None) -> None:
         self.cfg = cfg or SimConfig()
-        self.p = params or ExpertParams()
+        self.p = self.cfg.expert
         self.hint: Optional[int] = None
         self.waiting = False        # True when the last step yielded to a predicted conflict
         self.conflict = None        # the vehicle it yielded to (diagnostics)
@@ -82,8 +63,9 @@ class Expert:
         return pv, ego, path, proj
 
     def _steer(self, ego, path, s_ego: float) -> float:
+        p = self.p
         v = float(ego.speed)
-        ld = float(np.clip(2.5 + 0.6 * v, 4.0, 9.0))
+        ld = float(np.clip(p.lookahead_m + p.lookahead_s * v, p.lookahead_min_m, p.lookahead_max_m))
         target = path.point_at(s_ego + ld)
         d = target - ego.position
         h = float(ego.heading)
@@ -98,7 +80,7 @@ class Expert:
 
     def _curve_speed(self, path, s_ego: float, v: float) -> float:
         i0 = path.index_at(s_ego)
-        i1 = min(len(path.s) - 1, path.index_at(s_ego + 35.0))
+        i1 = min(len(path.s) - 1, path.index_at(s_ego + self.p.curve_lookahead_m))
         best = self.p.cruise_speed
         if i1 - i0 < 3:
             return best
@@ -194,13 +176,32 @@ class Expert:
         steer = self._steer(ego, path, s_ego)
         v_target = self._curve_speed(path, s_ego, v)
         remaining = path.length - s_ego
-        accel = 1.5 * (v_target - v)
-        L, W = ego.LENGTH, ego.WIDTH
+        accel = p.speed_gain * (v_target - v)
         times = np.arange(p.pred_dt, p.horizon + 1e-9, p.pred_dt)
         s_go, pe, he = self._go_profile(path, s_ego, v, v_target, times)
-        first_conflict = None      # (time index, vehicle)
+        lead, first_conflict = self._scan(pv, ego, path, proj, times, pe, he)
+        if lead is not None:
+            accel = min(accel, self._follow(v, v_target, *lead))
+        self.waiting, self.conflict = False, None
+        if first_conflict is not None:
+            accel = self._yield(accel, first_conflict, pv, ego, path, s_ego, v, s_go, times)
+        if remaining < p.arrive_m:
+            accel = min(accel, 0.0)
+        throttle = float(np.clip(accel / self.cfg.max_accel, 0.0, 1.0))
+        brake = float(np.clip(-accel / self.cfg.max_brake, 0.0, 1.0))
+        if v < p.hold_speed and accel < 0:
+            brake = max(brake, p.hold_brake)
+        return throttle, steer, brake
+
+    def _scan(self, pv, ego, path, proj, times, pe, he):
+        """The nearest car ahead on the route, as (gap m, speed m/s), and the first predicted
+        conflict with another car, as (time index, car, its positions, its headings); each
+        None when there is none."""
+        p = self.p
+        L, W = ego.LENGTH, ego.WIDTH
+        s_ego, i0 = proj.s, proj.index
+        first_conflict = None
         lead_gap, lead_speed = None, 0.0
-        i0 = proj.index
         for other in pv.road.vehicles:
             if other is ego:
                 continue
@@ -209,8 +210,8 @@ class Expert:
                 continue
             # where is it relative to the route?
             po_proj = path.project(other.position, i0, window=(-12, 70))
-            on_route = abs(po_proj.lateral) < 2.3 and \
-                abs(float(wrap(other.heading - path.heading[po_proj.index]))) < np.radians(50)
+            on_route = abs(po_proj.lateral) < p.on_route_lateral and \
+                abs(float(wrap(other.heading - path.heading[po_proj.index]))) < np.radians(p.on_route_heading_deg)
             if on_route and po_proj.s <= s_ego:
                 continue                                   # a follower: its job to keep away
             if on_route and po_proj.s > s_ego:
@@ -220,49 +221,49 @@ class Expert:
                 continue
             po, ho = self._predict_other(other, pv.road_map, times)
             mask = self._overlap_buffered(pe, he, po, ho, L, W)
-            if other.speed < 8.5:     # it may also speed up
+            if other.speed < p.other_slow:     # it may also speed up
                 pa, ha = self._predict_other(other, pv.road_map, times, accel=p.other_accel)
                 mask |= self._overlap_buffered(pe, he, pa, ha, L, W)
             hit = np.nonzero(mask)[0]
             if len(hit) and (first_conflict is None or hit[0] < first_conflict[0]):
                 first_conflict = (int(hit[0]), other, po, ho)
-        if lead_gap is not None:
-            dv = v - lead_speed
-            s_star = p.follow_gap + max(0.0, v * p.follow_time + v * dv / (2 * math.sqrt(4.0 * 3.0)))
-            idm = 3.0 * (1 - (v / max(v_target, 0.5)) ** 4 - (s_star / max(lead_gap, 0.1)) ** 2)
-            accel = min(accel, idm)
-        self.waiting, self.conflict = False, None
-        if first_conflict is not None:
-            k, other, po, ho = first_conflict
-            s_c = float(s_go[k])
-            s_stop = s_c - L - p.stop_buffer
-            entry = self._junction_entry_before(path, pv.road_map, s_c, s_ego)
-            if entry is not None:
-                s_stop = min(s_stop, entry - 1.0)
-            room = s_stop - s_ego
-            need = v * v / (2 * max(room, 0.05))
-            if room > 0.3 and need <= self.cfg.max_brake * 0.95:
-                v_ok = math.sqrt(2 * p.comfort_brake * max(room - 0.5, 0.0))
-                accel = min(accel, 2.0 * (v_ok - v), 0.0 if room < 3.0 else accel)
-                if need > p.comfort_brake:
-                    accel = min(accel, -need * 1.1)
-                self.waiting, self.conflict = True, other
-            else:
-                # too late to stop short: stop only if standing here is safe from it
-                still = self._overlap(np.repeat(ego.position[None], len(times), 0),
-                                      np.full(len(times), ego.heading), po, ho, L, W)
-                if not still.any():
-                    accel = min(accel, -self.cfg.max_brake)
-                    self.waiting, self.conflict = True, other
-                else:
-                    accel = max(accel, self.cfg.max_accel)
-        if remaining < 1.0:
-            accel = min(accel, 0.0)
-        throttle = float(np.clip(accel / self.cfg.max_accel, 0.0, 1.0))
-        brake = float(np.clip(-accel / self.cfg.max_brake, 0.0, 1.0))
-        if v < 0.2 and accel < 0:
-            brake = max(brake, 0.5)
-        return throttle, steer, brake
+        return (None if lead_gap is None else (lead_gap, lead_speed)), first_conflict
+
+    def _follow(self, v: float, v_target: float, gap: float, lead_speed: float) -> float:
+        """IDM's acceleration behind a leader ``gap`` m ahead driving at ``lead_speed``."""
+        p = self.p
+        dv = v - lead_speed
+        s_star = p.follow_gap + max(0.0, v * p.follow_time + v * dv / (2 * math.sqrt(p.idm_decel * p.idm_accel)))
+        return p.idm_accel * (1 - (v / max(v_target, p.idm_min_speed)) ** 4 - (s_star / max(gap, p.idm_min_gap)) ** 2)
+
+    def _yield(self, accel: float, conflict, pv, ego, path, s_ego: float, v: float, s_go, times) -> float:
+        """Stop short of the first conflict (at the junction's entry when it lies inside a
+        junction not yet entered); when that is too late, stop only if standing still is safe
+        from the other car, else go on. Sets ``waiting`` and ``conflict`` when it yields."""
+        p = self.p
+        L, W = ego.LENGTH, ego.WIDTH
+        k, other, po, ho = conflict
+        s_c = float(s_go[k])
+        s_stop = s_c - L - p.stop_buffer
+        entry = self._junction_entry_before(path, pv.road_map, s_c, s_ego)
+        if entry is not None:
+            s_stop = min(s_stop, entry - p.junction_stop_m)
+        room = s_stop - s_ego
+        need = v * v / (2 * max(room, 0.05))
+        if room > p.stop_room_min and need <= self.cfg.max_brake * p.brake_reserve:
+            v_ok = math.sqrt(2 * p.comfort_brake * max(room - p.stop_slack_m, 0.0))
+            accel = min(accel, p.approach_gain * (v_ok - v), 0.0 if room < p.creep_room_m else accel)
+            if need > p.comfort_brake:
+                accel = min(accel, -need * p.hard_brake_margin)
+            self.waiting, self.conflict = True, other
+            return accel
+        # too late to stop short: stop only if standing here is safe from it
+        still = self._overlap(np.repeat(ego.position[None], len(times), 0),
+                              np.full(len(times), ego.heading), po, ho, L, W)
+        if not still.any():
+            self.waiting, self.conflict = True, other
+            return min(accel, -self.cfg.max_brake)
+        return max(accel, self.cfg.max_accel)
 
 
 class BlindDriver:
