@@ -166,6 +166,53 @@ def _grid_lines(ax: Any, grid_hw: tuple[int, int], image_hw: tuple[int, int]) ->
         ax.axvline(j * iw / w - 0.5, color="white", linewidth=0.5, alpha=0.5)
 
 
+def _draw_matrix(ax: Any, fig: Any, attention: np.ndarray, groups: dict, n: int, layer: int, head: int) -> None:
+    """(a) the attention matrix, the token groups split by red lines and labelled on both axes."""
+    im = ax.imshow(attention, cmap="viridis", vmin=0.0, interpolation="nearest")
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    names = [g for g in GROUP_NAMES if groups[g][1] > groups[g][0]]
+    for g in names[1:]:
+        edge = groups[g][0] - 0.5
+        ax.axhline(edge, color="red", linewidth=1.2)
+        ax.axvline(edge, color="red", linewidth=1.2)
+    centres = [(groups[g][0] + groups[g][1] - 1) / 2 for g in names]
+    ax.set_xticks(centres)
+    ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
+    ax.set_yticks(centres)
+    ax.set_yticklabels(names, fontsize=8)
+    ax.set_xlim(-0.5, n - 0.5)
+    ax.set_ylim(n - 0.5, -0.5)
+    ax.set_xlabel("key (attended token)")
+    ax.set_ylabel("query token")
+    ax.set_title(f"(a) decoder attention, layer {layer} head {head}", fontsize=10)
+
+
+def _draw_views(fig: Any, grid: Any, inputs: Mapping[str, Any], maps: dict[str, np.ndarray],
+                row_labels: list[str]) -> None:
+    """(b) the prediction tokens' attention over the image tokens, upsampled onto both views:
+    one row a prediction token (or their mean), one colour scale for every panel, stretched
+    over the values shown, so the views compare directly and near-uniform maps of an untrained
+    network still show structure."""
+    views = {"main": _image_hwc(inputs["main"]), "focus": _image_hwc(inputs["focus"])}
+    vmin = float(min(maps["main"].min(), maps["focus"].min()))
+    vmax = float(max(maps["main"].max(), maps["focus"].max()))
+    if vmax - vmin < 1e-9:
+        vmin, vmax = vmin - 1e-3, vmax + 1e-3
+    for r in range(maps["main"].shape[0]):
+        for c, name in enumerate(("main", "focus")):
+            ax = fig.add_subplot(grid[r, 1 + c])
+            img = views[name]
+            heat = upsample(maps[name][r], img.shape[:2])
+            ax.imshow(img)
+            hm = ax.imshow(heat, cmap="jet", alpha=0.45, vmin=vmin, vmax=vmax)
+            share = float(maps[name][r].sum())
+            ax.set_title(f"(b) {name} view: {share:.1%} of attention\n{row_labels[r]}", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            _grid_lines(ax, maps[name].shape[-2:], img.shape[:2])
+        fig.colorbar(hm, ax=ax, fraction=0.046, pad=0.04, label="attention weight")
+
+
 def render_attention_figure(model: Any, inputs: Mapping[str, Any], attention: np.ndarray,
                             out_png: str | Path, layer: int, head: int, rows: str = "mean",
                             title: Optional[str] = None, dpi: int = 110) -> Path:
@@ -188,53 +235,14 @@ def render_attention_figure(model: Any, inputs: Mapping[str, Any], attention: np
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(fig_rows, 3, width_ratios=(1.45, 1.0, 1.0))
 
-    # (a) the attention matrix, groups split by red lines and labelled on both axes
-    ax = fig.add_subplot(grid[:, 0])
-    im = ax.imshow(attention, cmap="viridis", vmin=0.0, interpolation="nearest")
-    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
-    names = [g for g in GROUP_NAMES if groups[g][1] > groups[g][0]]
-    for g in names[1:]:
-        edge = groups[g][0] - 0.5
-        ax.axhline(edge, color="red", linewidth=1.2)
-        ax.axvline(edge, color="red", linewidth=1.2)
-    centres = [(groups[g][0] + groups[g][1] - 1) / 2 for g in names]
-    ax.set_xticks(centres)
-    ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
-    ax.set_yticks(centres)
-    ax.set_yticklabels(names, fontsize=8)
-    ax.set_xlim(-0.5, n - 0.5)
-    ax.set_ylim(n - 0.5, -0.5)
-    ax.set_xlabel("key (attended token)")
-    ax.set_ylabel("query token")
-    ax.set_title(f"(a) decoder attention, layer {layer} head {head}", fontsize=10)
-
-    # (b) prediction tokens -> image tokens, upsampled onto the views
+    _draw_matrix(fig.add_subplot(grid[:, 0]), fig, attention, groups, n, layer, head)
     if maps is None:
         ax = fig.add_subplot(grid[:, 1:])
         ax.axis("off")
         ax.text(0.5, 0.5, "no prediction tokens in this model\n(learnable_tokens: false)",
                 ha="center", va="center", fontsize=10)
     else:
-        views = {"main": _image_hwc(inputs["main"]), "focus": _image_hwc(inputs["focus"])}
-        # one colour scale for every panel of (b), stretched over the values shown, so the
-        # views compare directly and near-uniform maps of an untrained net still show structure
-        vmin = float(min(maps["main"].min(), maps["focus"].min()))
-        vmax = float(max(maps["main"].max(), maps["focus"].max()))
-        if vmax - vmin < 1e-9:
-            vmin, vmax = vmin - 1e-3, vmax + 1e-3
-        for r in range(map_rows):
-            for c, name in enumerate(("main", "focus")):
-                ax = fig.add_subplot(grid[r, 1 + c])
-                img = views[name]
-                heat = upsample(maps[name][r], img.shape[:2])
-                ax.imshow(img)
-                hm = ax.imshow(heat, cmap="jet", alpha=0.45, vmin=vmin, vmax=vmax)
-                share = float(maps[name][r].sum())
-                ax.set_title(f"(b) {name} view: {share:.1%} of attention\n{row_labels[r]}", fontsize=8)
-                ax.set_xticks([])
-                ax.set_yticks([])
-                _grid_lines(ax, maps[name].shape[-2:], img.shape[:2])
-            fig.colorbar(hm, ax=ax, fraction=0.046, pad=0.04, label="attention weight")
+        _draw_views(fig, grid, inputs, maps, row_labels)
     if title:
         fig.suptitle(title, fontsize=10)
     out = Path(out_png)

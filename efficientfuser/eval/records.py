@@ -22,7 +22,7 @@ import json
 import math
 import re
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 from efficientfuser.atomic import write_text
 from efficientfuser.errors import UserError
@@ -175,24 +175,9 @@ def make_record(route_id: str, index: int, infractions: dict[str, list[str]],
     overrides the derived one (e.g. :data:`STATUS_SIMULATION_CRASHED`).
     """
     where = f"make_record(route_id={route_id!r})"
-    unknown = sorted(set(infractions) - set(INFRACTION_KEYS))
-    if unknown:
-        raise ValueError(f"{where}: unknown infraction key {unknown[0]!r} "
-                         f"(known: {', '.join(INFRACTION_KEYS)})")
-    for name, value in (("route_completion", route_completion), ("route_length", route_length),
-                        ("duration_game", duration_game), ("duration_system", duration_system),
-                        ("outside_lanes_percent", outside_lanes_percent)):
-        if not _finite(value):
-            raise ValueError(f"{where}: {name} must be a finite number, got {value!r}")
-    if not 0.0 <= route_completion <= 100.0 + 1e-9:
-        raise ValueError(f"{where}: route_completion must be a percentage in [0, 100], "
-                         f"got {route_completion}")
-    if route_length < 0:
-        raise ValueError(f"{where}: route_length must be >= 0 m, got {route_length}")
-    if not 0.0 <= outside_lanes_percent <= 100.0:
-        raise ValueError(f"{where}: outside_lanes_percent must be in [0, 100], "
-                         f"got {outside_lanes_percent}")
-
+    _check_record_inputs(where, infractions, route_completion=route_completion, route_length=route_length,
+                         duration_game=duration_game, duration_system=duration_system,
+                         outside_lanes_percent=outside_lanes_percent)
     lists = {key: [str(m) for m in infractions.get(key, [])] for key in INFRACTION_KEYS}
     outside = lists[OUTSIDE_ROUTE_LANES]
     if outside_lanes_percent > 0 and not outside:
@@ -223,6 +208,25 @@ def make_record(route_id: str, index: int, infractions: dict[str, list[str]],
             "duration_system": float(duration_system),
         },
     }
+
+
+def _check_record_inputs(where: str, infractions: dict, **numbers: float) -> None:
+    """:func:`make_record`'s inputs: known infraction keys, finite numbers, and the ranges."""
+    unknown = sorted(set(infractions) - set(INFRACTION_KEYS))
+    if unknown:
+        raise ValueError(f"{where}: unknown infraction key {unknown[0]!r} "
+                         f"(known: {', '.join(INFRACTION_KEYS)})")
+    for name, value in numbers.items():
+        if not _finite(value):
+            raise ValueError(f"{where}: {name} must be a finite number, got {value!r}")
+    if not 0.0 <= numbers["route_completion"] <= 100.0 + 1e-9:
+        raise ValueError(f"{where}: route_completion must be a percentage in [0, 100], "
+                         f"got {numbers['route_completion']}")
+    if numbers["route_length"] < 0:
+        raise ValueError(f"{where}: route_length must be >= 0 m, got {numbers['route_length']}")
+    if not 0.0 <= numbers["outside_lanes_percent"] <= 100.0:
+        raise ValueError(f"{where}: outside_lanes_percent must be in [0, 100], "
+                         f"got {numbers['outside_lanes_percent']}")
 
 
 def _outside_percent_or_fail(messages: Sequence[str], where: str) -> float:
@@ -323,7 +327,14 @@ def validate_record(record: Any, source: str, index: int) -> dict:
     if status == STATUS_STARTED:
         raise fail("status", "'Started': the route never finished (partial file)")
 
-    infractions = record["infractions"]
+    out = dict(record)
+    out.update(infractions=_checked_infractions(record["infractions"], fail),
+               scores=_checked_scores(record["scores"], fail), meta=_checked_meta(record["meta"], fail))
+    return out
+
+
+def _checked_infractions(infractions: Any, fail: Callable[[str, str], ResultsError]) -> dict:
+    """A record's infractions: every key's list of messages (an absent key: none)."""
     if not isinstance(infractions, dict):
         raise fail("infractions", f"must be a mapping, got {type(infractions).__name__}")
     unknown = sorted(set(infractions) - set(INFRACTION_KEYS))
@@ -335,8 +346,11 @@ def validate_record(record: Any, source: str, index: int) -> dict:
         if not isinstance(value, list):
             raise fail(f"infractions.{key}", f"must be a list of messages, got {value!r}")
         lists[key] = [str(m) for m in value]
+    return lists
 
-    scores = record["scores"]
+
+def _checked_scores(scores: Any, fail: Callable[[str, str], ResultsError]) -> dict:
+    """A record's scores: finite, in range, and score_composed = score_route x score_penalty."""
     if not isinstance(scores, dict):
         raise fail("scores", f"must be a mapping, got {type(scores).__name__}")
     clean_scores = {}
@@ -356,8 +370,11 @@ def validate_record(record: Any, source: str, index: int) -> dict:
     if not math.isclose(clean_scores["score_composed"], composed, rel_tol=COMPOSED_RTOL, abs_tol=COMPOSED_ATOL):
         raise fail("scores.score_composed", f"{clean_scores['score_composed']} is not score_route x "
                    f"score_penalty = {clean_scores['score_route']} x {clean_scores['score_penalty']} = {composed:.6g}")
+    return clean_scores
 
-    meta = record["meta"]
+
+def _checked_meta(meta: Any, fail: Callable[[str, str], ResultsError]) -> dict:
+    """A record's meta: its route length (needed for per-km rates) and durations, as floats."""
     if not isinstance(meta, dict):
         raise fail("meta", f"must be a mapping, got {type(meta).__name__}")
     if "route_length" not in meta:
@@ -370,10 +387,7 @@ def validate_record(record: Any, source: str, index: int) -> dict:
             clean_meta[key] = float(meta[key])
     if clean_meta["route_length"] < 0:
         raise fail("meta.route_length", f"must be >= 0, got {clean_meta['route_length']}")
-
-    out = dict(record)
-    out.update(infractions=lists, scores=clean_scores, meta=clean_meta)
-    return out
+    return clean_meta
 
 
 def read_checkpoint(path: str | Path) -> dict:
