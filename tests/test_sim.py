@@ -339,3 +339,18 @@ def test_road_shortcuts_agree_with_highway_env():
         assert checked > 300 and found > 200 and touching > 0   # queued cars come within the pre-check
     finally:
         w.close()
+
+
+def test_the_maps_say_where_traffic_appears_and_meets_the_ego():
+    from efficientfuser.sim.maps import get_map
+
+    merge = get_map("merge")
+    assert merge.spawn_lanes() == [("M:a", "M:b", 0), ("M:r", "M:q", 0), ("M:q", "M:b", 0)]
+    assert merge.challenger_lane == {"M:r": ("M:a", "M:b", 0)}
+    cross = get_map("intersection")
+    lanes = cross.spawn_lanes()
+    assert len(lanes) == 4 and all(b in cross.entries_of["J00"] and a.startswith("J00:s") for a, b, _ in lanes)
+    assert cross.is_u_turn("J00:s1", "J00:t1") and not cross.is_u_turn("J00:s1", "J00:t2")
+    grid = get_map("grid")
+    roads_between = [(a, b) for a, b, _ in grid.spawn_lanes() if a not in grid.entry_nodes]
+    assert roads_between and all(b in set().union(*grid.entries_of.values()) for a, b in roads_between)

@@ -69,6 +69,50 @@ class ExpertParams(ConfigSection):
 
 
 @dataclass
+class TrafficParams(ConfigSection):
+    """The simulator's other cars (``sim.traffic``): where and how they appear, how they are
+    timed against the ego, when they go. Speeds m/s, distances m, times s; (low, high) pairs
+    are drawn uniformly."""
+
+    _section: ClassVar[str] = "sim.traffic"
+    ego_start_speed: tuple[float, float] = (3.0, 6.0)   # the ego's speed when the route starts
+    speed: tuple[float, float] = (6.0, 9.0)            # a new car's speed
+    initial_min_distance_m: float = 25.0  # the route's first cars appear at least this far from
+    spawn_min_distance_m: float = 60.0    # the ego, later ones this far (out of view)
+    initial_end_m: float = 8.0         # a first car's place: anywhere on its lane but the last metres
+    initial_tries: int = 60            # draws to place the route's first cars
+    spawn_along: float = 0.3           # a later car appears this fraction along a road between
+    spawn_along_max_m: float = 20.0    # junctions, at most this far (a spur's: at its start)
+    free_radius_m: float = 12.0        # no car appears closer than this to another
+    route_tries: int = 8               # draws of an exit for a new car's route
+    challenger_speed: tuple[float, float] = (7.0, 9.0)  # the car timed to meet the ego at its
+    challenger_timing: tuple[float, float] = (0.6, 1.3) # first junction, placed this share of
+                                       # its travel time from the ego's arrival ...
+    challenger_ego_speed_margin: float = 2.0   # ... reckoned at the ego's speed plus this,
+    challenger_ego_speed_min: float = 4.0      # and at least this
+    merge_challenger_speed: float = 8.0        # on the merge's main road, for an ego on the ramp,
+    merge_challenger_timing: tuple[float, float] = (0.7, 1.2)   # placed so against the ego's
+    merge_point_before_end_m: float = 80.0     # distance to the merge point, this far before
+                                               # the route's end
+    leave_beyond_m: float = 20.0       # a car farther than sim.spawn_radius_m + this is taken away,
+    leave_at_end_m: float = 6.0        # ... and one within this of an exit's end,
+    stopped_speed: float = 1.0         # ... and one slower than this for stuck_s (a gridlock of
+    stuck_s: float = 10.0              # IDM traffic),
+    crashed_s: float = 3.0             # ... and one crashed into another for this long
+
+    def validate(self) -> None:
+        s = self._section
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            _check(all(v >= 0 for v in values), s, f.name, f"must be >= 0, got {value}")
+            if isinstance(value, tuple):
+                _check(value[0] <= value[1], s, f.name, f"must be (low, high), got {list(value)}")
+        for name in ("initial_tries", "route_tries"):
+            _check(getattr(self, name) >= 1, s, name, f"must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
 class SimConfig(ConfigSection):
     """All times in seconds, distances in metres, speeds in m/s, accelerations in m/s^2."""
 
@@ -110,6 +154,7 @@ class SimConfig(ConfigSection):
     max_vehicles: int = 14               # other vehicles alive at once (nearest to the ego kept)
     spawn_radius_m: float = 140.0        # traffic appears/persists only within this of the ego
     expert: ExpertParams = field(default_factory=ExpertParams)
+    traffic: TrafficParams = field(default_factory=TrafficParams)
 
     def validate(self) -> None:
         for name in ("main_size", "focus_size"):

@@ -102,6 +102,25 @@ class RoadMap:
     entry_nodes: list[str] = field(default_factory=list)   # where traffic appears
     exit_nodes: list[str] = field(default_factory=list)    # where traffic leaves
     junction_centers: dict[str, np.ndarray] = field(default_factory=dict)
+    # the nodes where a lane enters each junction (a merge's: where its roads meet the main one)
+    entries_of: dict[str, set[str]] = field(default_factory=dict)
+    # an ego whose route starts at a node here gets its challenger on that lane (the merge's
+    # main road for an ego on the ramp), not on another arm of a junction
+    challenger_lane: dict[str, LaneIndex] = field(default_factory=dict)
+
+    def spawn_lanes(self) -> list[LaneIndex]:
+        """Lanes where traffic appears: outside the junctions, those that start at an entry
+        node or lead into a junction (spurs, the roads between junctions), in the network's
+        order."""
+        entries = set().union(*self.entries_of.values()) if self.entries_of else set()
+        return [(a, b, 0) for a, to in self.network.graph.items() for b in to
+                if (a, b) not in self.junction_of and (a in self.entry_nodes or b in entries)]
+
+    def is_u_turn(self, start: str, goal: str) -> bool:
+        """``goal`` is the spur end of the arm that the node ``start`` belongs to: a route from
+        there would turn straight back out of the arm it came from."""
+        junction, _, arm = start.partition(":")
+        return goal == f"{junction}:t{arm[-1:]}"
 
     def lane(self, index: LaneIndex) -> AbstractLane:
         return self.network.get_lane(index)
@@ -187,6 +206,7 @@ def add_intersection(m: RoadMap, name: str, center, priorities=(1, 3, 1, 3)) -> 
         for dest, lane in lanes.items():
             net.add_lane(f"{name}:i{k}", f"{name}:x{dest}", lane)
             m.junction_of[(f"{name}:i{k}", f"{name}:x{dest}")] = name
+        m.entries_of.setdefault(name, set()).add(f"{name}:i{k}")
         exit_pt = c + _rot((k + 1) * np.pi / 2) @ np.array([h, w / 2])
         ports[k] = (entry, exit_pt)
     box = np.array([[-h, -h], [h, -h], [h, h], [-h, h]]) + c
@@ -232,6 +252,7 @@ def add_roundabout(m: RoadMap, name: str, center, radius: float = 16.0, rho: flo
         for key in ((f"{name}:i{k}", f"{name}:E{k}"), (f"{name}:X{k}", f"{name}:x{k}"),
                     (f"{name}:X{k}", f"{name}:E{k}"), (f"{name}:E{k}", f"{name}:X{nxt}")):
             m.junction_of[key] = name
+        m.entries_of.setdefault(name, set()).add(f"{name}:i{k}")
         ports[k] = (c + rot @ np.array([w / 2, yc]), c + rot @ np.array([-w / 2, yc]))
     m.junction_discs.append((c, radius - w / 2 - 0.3, radius + w / 2))
     m.junction_centers[name] = c
@@ -311,6 +332,8 @@ def build_merge(name: str = "merge") -> RoadMap:
     m.junction_centers["M"] = np.array([0.0, y])
     m.entry_nodes += ["M:a", "M:r"]
     m.exit_nodes += ["M:c"]
+    m.entries_of["M"] = {"M:b", "M:q"}
+    m.challenger_lane["M:r"] = ("M:a", "M:b", 0)
     return m
 
 

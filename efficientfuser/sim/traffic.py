@@ -191,8 +191,6 @@ class RouteEnv(AbstractEnv):
     and IDM traffic; ``config["route"]`` (a ``Route``) and ``config["sim"]`` choose them. The
     reward is always 0 and the env never terminates by itself: ``SimWorld`` keeps the score."""
 
-    STUCK_S = 10.0     # a traffic car stopped (< 1 m/s) this long is removed (gridlocks of IDM traffic)
-
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
@@ -234,44 +232,32 @@ class RouteEnv(AbstractEnv):
         first = self.road_map.lane(lanes[0])
         ego = EgoVehicle(self.road, first.position(route.start_s, 0.0),
                          heading=first.heading_at(route.start_s), speed=0.0)
+        t = self.sim_cfg.traffic
         ego.MIN_SPEED, ego.MAX_SPEED = 0.0, float(self.sim_cfg.max_speed)
-        ego.speed = float(min(self.np_random.uniform(3.0, 6.0), ego.MAX_SPEED))
+        ego.speed = float(min(self.np_random.uniform(*t.ego_start_speed), ego.MAX_SPEED))
         self.road.vehicles.append(ego)
         self.controlled_vehicles = [ego]
         traffic = route.traffic
-        self._spawn_lanes = self._entry_lanes()
+        self._spawn_lanes = self.road_map.spawn_lanes()
         if traffic.challenger:
             self._spawn_challenger()
         tries = 0
-        while sum(1 for v in self.road.vehicles if v is not ego) < traffic.initial and tries < 60:
+        while sum(1 for v in self.road.vehicles if v is not ego) < traffic.initial and tries < t.initial_tries:
             tries += 1
             self._spawn_random(initial=True)
-
-    def _entry_lanes(self) -> list[tuple]:
-        """Lanes that lead into a junction and start at a spur or a connecting road."""
-        out = []
-        for a, to in self.road_map.network.graph.items():
-            for b in to:
-                if (a, b) in self.road_map.junction_of:
-                    continue
-                if a in self.road_map.entry_nodes or b.split(":")[-1].startswith("i") \
-                        or b in ("M:b", "M:q"):
-                    out.append((a, b, 0))
-        return out
 
     def _route_for(self, lane_index: tuple) -> list[tuple]:
         """A random onward route from ``lane_index`` to one of the map's exits (no U-turn)."""
         nodes = self.road_map.exit_nodes
         rng = self.np_random
         start = lane_index[1]
-        for _ in range(8):
+        for _ in range(self.sim_cfg.traffic.route_tries):
             goal = nodes[int(rng.integers(len(nodes)))]
             path = self.road_map.shortest_path(start, goal)
             if len(path) < 2:
                 continue
             # refuse a U-turn straight back out of the arm we came from
-            if goal.endswith(f"t{lane_index[0][-1]}") and goal.split(":")[0] == lane_index[0].split(":")[0] \
-                    and len(path) <= 3:
+            if self.road_map.is_u_turn(lane_index[0], goal) and len(path) <= 3:
                 continue
             return [lane_index] + [(a, b, 0) for a, b in zip(path[:-1], path[1:])]
         return [lane_index]
@@ -282,7 +268,7 @@ class RouteEnv(AbstractEnv):
     def _add_vehicle(self, lane_index: tuple, s: float, speed: float) -> Optional[TrafficVehicle]:
         lane = self.road_map.lane(lane_index)
         pos = lane.position(s, 0.0)
-        if not self._free(pos, 12.0):
+        if not self._free(pos, self.sim_cfg.traffic.free_radius_m):
             return None
         v = TrafficVehicle(self.road, pos, heading=lane.heading_at(s), speed=speed,
                            target_speed=self.road_map.lane(lane_index).speed_limit)
@@ -293,7 +279,8 @@ class RouteEnv(AbstractEnv):
         return v
 
     def _spawn_random(self, initial: bool) -> None:
-        ego = self.vehicle
+        """One car on a random spawn lane: anywhere along it at the start of the route (but not
+        right behind the ego on its own lane), else at the lane's spawn point."""
         rng = self.np_random
         lanes = self._spawn_lanes
         if not lanes:
@@ -301,46 +288,61 @@ class RouteEnv(AbstractEnv):
         li = lanes[int(rng.integers(len(lanes)))]
         lane = self.road_map.lane(li)
         if initial:
-            s = float(rng.uniform(0.0, max(lane.length - 8.0, 1.0)))
+            s = float(rng.uniform(0.0, max(lane.length - self.sim_cfg.traffic.initial_end_m, 1.0)))
         else:
-            s = float(min(lane.length * 0.3, 20.0)) if li[0] not in self.road_map.entry_nodes else 0.0
-        pos = lane.position(s, 0.0)
+            s = self._spawn_s(li)
+        self._spawn_at(li, s, initial)
+
+    def _spawn_s(self, li: tuple) -> float:
+        """Where a car appears on spawn lane ``li``: at the start of a spur (an entry node), a
+        little way along a road between junctions."""
+        t = self.sim_cfg.traffic
+        lane = self.road_map.lane(li)
+        return 0.0 if li[0] in self.road_map.entry_nodes else float(min(lane.length * t.spawn_along, t.spawn_along_max_m))
+
+    def _spawn_at(self, li: tuple, s: float, initial: bool) -> None:
+        """The one spawn rule: a car at ``s`` on ``li`` when that is far enough from the ego (the
+        route's first cars may be nearer) and inside the traffic radius, at a drawn speed."""
+        t = self.sim_cfg.traffic
+        ego = self.vehicle
+        pos = self.road_map.lane(li).position(s, 0.0)
         d = float(np.linalg.norm(pos - ego.position))
-        min_d = 25.0 if initial else 60.0
+        min_d = t.initial_min_distance_m if initial else t.spawn_min_distance_m
         if d < min_d or d > self.sim_cfg.spawn_radius_m:
             return
-        if li == self.path.lanes[0] and initial:   # nobody right behind the ego at the start
-            ego_s = self.route.start_s
-            if s < ego_s:
-                return
-        self._add_vehicle(li, s, float(rng.uniform(6.0, 9.0)))
+        if initial and li == self.path.lanes[0] and s < self.route.start_s:   # nobody right behind the ego
+            return
+        self._add_vehicle(li, s, float(self.np_random.uniform(*t.speed)))
 
     def _spawn_challenger(self) -> None:
-        """One car on another arm of the ego's first junction, timed to arrive with the ego."""
+        """One car on another arm of the ego's first junction, timed to arrive with the ego;
+        for an ego starting where the map names a challenger lane (the merge's ramp), a car on
+        that lane near the merge point instead."""
         rng = self.np_random
+        t = self.sim_cfg.traffic
         ego = self.vehicle
         lanes = self.path.lanes
         jpos = next((i for i, li in enumerate(lanes) if li[:2] in self.road_map.junction_of), None)
-        if jpos is None:   # merges: a main-road car near the merge point
-            if self.route.map_name == "merge" and lanes[0][0] == "M:r":
-                li = ("M:a", "M:b", 0)
+        if jpos is None:
+            li = self.road_map.challenger_lane.get(lanes[0][0])
+            if li is not None:
                 lane = self.road_map.lane(li)
-                d_ego = self.path.s[self.path.index_at(1e9)] - 80.0
-                s = lane.length - float(d_ego) * rng.uniform(0.7, 1.2)
-                self._add_vehicle(li, float(np.clip(s, 0.0, lane.length - 5)), 8.0)
+                d_ego = self.path.s[self.path.index_at(1e9)] - t.merge_point_before_end_m
+                s = lane.length - float(d_ego) * rng.uniform(*t.merge_challenger_timing)
+                self._add_vehicle(li, float(np.clip(s, 0.0, lane.length - 5)), t.merge_challenger_speed)
             return
         entry_lane = lanes[jpos - 1]
         d_ego = self.road_map.lane(entry_lane).length - (self.route.start_s if jpos == 1 else 0.0)
         junction = self.road_map.junction_of[lanes[jpos][:2]]
-        arms = [li for li in self._spawn_lanes
-                if li[1].startswith(junction + ":i") and li[1] != entry_lane[1]]
+        entries = self.road_map.entries_of[junction]
+        arms = [li for li in self._spawn_lanes if li[1] in entries and li[1] != entry_lane[1]]
         if not arms:
             return
         li = arms[int(rng.integers(len(arms)))]
         lane = self.road_map.lane(li)
-        speed = float(rng.uniform(7.0, 9.0))
-        t_ego = d_ego / max(ego.speed + 2.0, 4.0)
-        s = lane.length - speed * t_ego * rng.uniform(0.6, 1.3)
+        speed = float(rng.uniform(*t.challenger_speed))
+        t_ego = d_ego / max(ego.speed + t.challenger_ego_speed_margin, t.challenger_ego_speed_min)
+        s = lane.length - speed * t_ego * rng.uniform(*t.challenger_timing)
         self._add_vehicle(li, float(np.clip(s, 0.0, lane.length - 3.0)), speed)
 
     def step(self, action):
@@ -349,6 +351,10 @@ class RouteEnv(AbstractEnv):
         return out
 
     def _manage_traffic(self) -> None:
+        """Take away the cars that are far, at a route's end, stuck in a gridlock or crashed
+        into each other; then new cars at each spawn lane's spawn point, ``Route.traffic.rate``
+        a second per lane on average, up to ``sim.max_vehicles``."""
+        t = self.sim_cfg.traffic
         ego = self.vehicle
         keep = []
         for v in self.road.vehicles:
@@ -356,14 +362,13 @@ class RouteEnv(AbstractEnv):
                 keep.append(v)
                 continue
             lane = v.lane
-            far = np.linalg.norm(v.position - ego.position) > self.sim_cfg.spawn_radius_m + 20
+            far = np.linalg.norm(v.position - ego.position) > self.sim_cfg.spawn_radius_m + t.leave_beyond_m
             at_end = (v.lane_index[1] in self.road_map.exit_nodes
-                      and lane.local_coordinates(v.position)[0] > lane.length - 6.0)
+                      and lane.local_coordinates(v.position)[0] > lane.length - t.leave_at_end_m)
             dt = 1.0 / self.config["policy_frequency"]
-            v.stopped_for = getattr(v, "stopped_for", 0.0) + dt if v.speed < 1.0 else 0.0
+            v.stopped_for = getattr(v, "stopped_for", 0.0) + dt if v.speed < t.stopped_speed else 0.0
             v.crashed_for = getattr(v, "crashed_for", 0.0) + dt if v.crashed else 0.0
-            # a traffic gridlock or a crash between two traffic cars: take the car away
-            stuck = v.stopped_for > self.STUCK_S or v.crashed_for > 3.0
+            stuck = v.stopped_for > t.stuck_s or v.crashed_for > t.crashed_s
             if not (far or at_end or stuck):
                 keep.append(v)
         self.road.vehicles = keep
@@ -375,9 +380,4 @@ class RouteEnv(AbstractEnv):
             if len(self.road.vehicles) - 1 >= self.sim_cfg.max_vehicles:
                 break
             if self.np_random.uniform() < p:
-                lane = self.road_map.lane(li)
-                s = 0.0 if li[0] in self.road_map.entry_nodes else float(min(lane.length * 0.3, 20.0))
-                pos = lane.position(s, 0.0)
-                d = float(np.linalg.norm(pos - ego.position))
-                if 60.0 <= d <= self.sim_cfg.spawn_radius_m:
-                    self._add_vehicle(li, s, float(self.np_random.uniform(6.0, 9.0)))
+                self._spawn_at(li, self._spawn_s(li), initial=False)
