@@ -46,7 +46,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     rounds = d.intervention_rounds if d.finetune_epochs > 0 else 0
     weights = {"expert/*": d.expert_weight, "interventions*": d.intervention_weight}
     tunes = round_configs(cfg, rounds, d.finetune_epochs, d.last_finetune_epochs, weights, d.finetune_freeze)
-    checkpoint = _train_and_tune(cfg, tunes, out)
+    checkpoint = train_and_tune(cfg, tunes, out)
     print("[4/4] driving sim-short: model, expert, blind baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
@@ -69,7 +69,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     return 0
 
 
-def _train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
+def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
     """Train ``cfg`` on ``out/data/expert``, then one intervention round per entry of ``tunes``,
     all driving the same training routes (round r the r-th block: ``demo.rotate_routes``),
     each fine-tuning with its config on all of ``out/data``; the checkpoint to drive."""
@@ -81,7 +81,7 @@ def _train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
     if not (run / "best" / "model.safetensors").exists():
         fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True)
     checkpoint = run / "best"
-    _prepare(checkpoint, d.backend)
+    prepare_checkpoint(checkpoint, d.backend)
     rounds = len(tunes)
     for r, tune in enumerate(tunes, start=1):
         suffix = "" if r == 1 else f"_{r}"
@@ -95,11 +95,11 @@ def _train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
         if not (tuned / "best" / "model.safetensors").exists():
             fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint)
         checkpoint = tuned / "best"
-        _prepare(checkpoint, d.backend)
+        prepare_checkpoint(checkpoint, d.backend)
     return checkpoint
 
 
-def _prepare(checkpoint: Path, backend: str) -> None:
+def prepare_checkpoint(checkpoint: Path, backend: str) -> None:
     """Make ``checkpoint`` drivable on ``backend``: for onnx, its graph beside the weights
     (written again when the weights are newer)."""
     graph, weights = Path(checkpoint) / "model.onnx", Path(checkpoint) / "model.safetensors"

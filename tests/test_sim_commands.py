@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from efficientfuser.config import ConfigError, load_config
-from efficientfuser.sim.commands import (_Job, collect_routes, episode_seed, evaluate, evaluate_routes,
+from efficientfuser.sim.commands import (EvalJob, collect_routes, episode_seed, evaluate, evaluate_routes,
                                          sim_config_of)
 from efficientfuser.config import SimConfig
 from efficientfuser.sim.suites import get_suite, training_routes
@@ -32,7 +32,7 @@ def _tree(folder: Path) -> dict[str, bytes]:
 
 def test_evaluate_workers_match_one_process():
     routes = get_suite("sim-short")[:3]
-    job = _Job("blind", None, SimConfig(), None)
+    job = EvalJob("blind", None, SimConfig(), None)
     one = evaluate_routes(job, routes, workers=1, progress=False)
     two = evaluate_routes(job, routes, workers=2, progress=False)
     assert [r["route_id"] for r in two] == [r.route_id for r in routes]
@@ -113,19 +113,19 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
 
     from efficientfuser.checkpoint import save_checkpoint
     from efficientfuser.model import build_model
-    from efficientfuser.demo import _prepare, demo_command
+    from efficientfuser.demo import demo_command, prepare_checkpoint
 
     cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=3",
                                    "sim.timeout_per_m_s=0.02"])
     folder = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
-    _prepare(folder, "onnx")
+    prepare_checkpoint(folder, "onnx")
     graph = folder / "model.onnx"
     stamp = graph.stat().st_mtime_ns
-    _prepare(folder, "onnx")                                   # up to date: not written again
+    prepare_checkpoint(folder, "onnx")                                   # up to date: not written again
     assert graph.stat().st_mtime_ns == stamp
     weights = folder / "model.safetensors"
     os.utime(weights, ns=(stamp + 10**9, stamp + 10**9))       # newer weights: exported again
-    _prepare(folder, "onnx")
+    prepare_checkpoint(folder, "onnx")
     assert graph.stat().st_mtime_ns > stamp
     with pytest.raises(ConfigError, match="demo.backend"):
         demo_command(out=tmp_path / "demo", set=["demo.backend=tensorrt"])     # refused before any work
@@ -220,7 +220,7 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     # round r drives the r-th block: other traffic each round, and over three rounds of 24 every
     # scenario of sim-short (the first 24 routes are intersections and roundabouts, no merge)
     from efficientfuser.sim import commands
-    from efficientfuser.demo import _train_and_tune, round_configs
+    from efficientfuser.demo import round_configs, train_and_tune
     from efficientfuser.sim.collect import InterventionStats
     from efficientfuser.train import run
 
@@ -247,10 +247,10 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     monkeypatch.setattr(run, "fit", lambda cfg, data, val, out, **kw: None)
     tunes = round_configs(load_config("sim_demo"), 3, 1, 2, {})
     demo = ["demo.backend=torch", "demo.workers=1"]
-    last = _train_and_tune(load_config("sim_demo", demo + ["demo.rotate_routes=true"]), tunes, tmp_path / "demo")
+    last = train_and_tune(load_config("sim_demo", demo + ["demo.rotate_routes=true"]), tunes, tmp_path / "demo")
     assert last == tmp_path / "demo" / "model_tuned_3" / "best"
     assert calls == [("interventions", 0, "model"), ("interventions_2", 1, "model_tuned"),
                      ("interventions_3", 2, "model_tuned_2")]
     calls.clear()
-    _train_and_tune(load_config("sim_demo", demo), tunes, tmp_path / "demo")     # the default
+    train_and_tune(load_config("sim_demo", demo), tunes, tmp_path / "demo")     # the default
     assert [block for _, block, _ in calls] == [0, 0, 0]

@@ -72,7 +72,9 @@ def repeated(routes: list[Route], repetitions: int) -> list[Route]:
 
 # -- evaluation workers ---------------------------------------------------------------------
 @dataclass
-class _Job:
+class EvalJob:
+    """What an evaluation worker needs to drive its routes (picklable: workers are spawned)."""
+
     driver: str
     checkpoint: Optional[str]
     sim: SimConfig
@@ -84,7 +86,7 @@ class _Job:
 _worker_state: dict = {}
 
 
-def _make_driver(job: _Job):
+def make_driver(job: EvalJob):
     from efficientfuser.sim.drivers import BlindDriver, Expert
 
     if job.driver == "model":
@@ -101,12 +103,12 @@ def _make_driver(job: _Job):
     return BlindDriver()
 
 
-def _init_worker(job: _Job) -> None:
+def _init_worker(job: EvalJob) -> None:
     """A worker runs on one core (``threads=1`` for a model); torch is imported only for a model
     driven in torch, so the ONNX, expert and baseline workers start seconds faster."""
     from efficientfuser.sim.world import SimWorld
 
-    _worker_state["driver"] = _make_driver(job)
+    _worker_state["driver"] = make_driver(job)
     _worker_state["world"] = SimWorld(job.sim, job.agent)
 
 
@@ -138,7 +140,7 @@ def _map_routes(fn, routes: list[Route], init, job, workers: int, desc: str, pro
         bar.close()
 
 
-def evaluate_routes(job: _Job, routes: list[Route], workers: int = 1, progress: bool = True) -> list[dict]:
+def evaluate_routes(job: EvalJob, routes: list[Route], workers: int = 1, progress: bool = True) -> list[dict]:
     """Leaderboard records of ``routes`` in route order, driven on ``workers`` processes."""
     return list(_map_routes(_run_route, routes, _init_worker, job, workers, f"evaluate {job.driver}",
                             progress))
@@ -168,7 +170,7 @@ def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = No
     if limit < 0:
         raise ConfigError(f"--limit: must be >= 0 (0 = the whole suite), got {limit}")
     routes = repeated(get_suite(suite)[:limit or None], repetitions)
-    job = _Job(driver, str(checkpoint) if checkpoint else None, sim, backend, config, cfg.agent)
+    job = EvalJob(driver, str(checkpoint) if checkpoint else None, sim, backend, config, cfg.agent)
     t0 = time.time()
     records = evaluate_routes(job, routes, workers, progress)
     write_results(out, records, total_routes=len(routes))
@@ -219,7 +221,9 @@ def episode_seed(seed: int, route: Route) -> int:
 
 
 @dataclass
-class _CollectJob:
+class CollectJob:
+    """What a collection worker needs to drive its routes (picklable: workers are spawned)."""
+
     out: str
     sim: SimConfig
     noise_fraction: float
@@ -233,7 +237,7 @@ class _CollectJob:
 _collect_job: dict = {}
 
 
-def _init_collector(job: _CollectJob) -> None:
+def _init_collector(job: CollectJob) -> None:
     _collect_job["job"] = job
     if job.checkpoint is not None:
         from efficientfuser.agents.sim_agent import SimAgent
@@ -247,7 +251,7 @@ def _collect_route(route: Route) -> dict:
 
     from efficientfuser.sim.collect import collect
 
-    job: _CollectJob = _collect_job["job"]
+    job: CollectJob = _collect_job["job"]
     stats = collect([route], Path(job.out), job.sim, noise_fraction=job.noise_fraction,
                     seed=episode_seed(job.seed, route), run_on=job.run_on, agent_cfg=job.agent)
     return asdict(stats)
@@ -258,7 +262,7 @@ def _intervene_route(route: Route):
     from efficientfuser.data.sources import needed_future
     from efficientfuser.sim.collect import collect_interventions
 
-    job: _CollectJob = _collect_job["job"]
+    job: CollectJob = _collect_job["job"]
     agent = _collect_job["agent"]
     return collect_interventions([route], Path(job.out), agent, job.sim, agent_cfg=job.agent,
                                  min_frames=needed_future(agent.policy.cfg) + 1)
@@ -273,7 +277,7 @@ def collect_routes(routes: list[Route], out: Path, cfg: Config, noise_fraction: 
     :func:`~efficientfuser.sim.collect.collect`."""
     from efficientfuser.sim.collect import CollectStats
 
-    job = _CollectJob(str(out), sim_config_of(cfg), float(noise_fraction), int(seed), run_on=int(run_on),
+    job = CollectJob(str(out), sim_config_of(cfg), float(noise_fraction), int(seed), run_on=int(run_on),
                       agent=cfg.agent)
     total = CollectStats()
     Path(out).mkdir(parents=True, exist_ok=True)
@@ -292,7 +296,7 @@ def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, worker
     from efficientfuser.sim.collect import InterventionStats
 
     cfg = checkpoint_config(checkpoint)
-    job = _CollectJob(str(out), cfg.sim, 0.0, 0, str(checkpoint), backend, agent=cfg.agent)
+    job = CollectJob(str(out), cfg.sim, 0.0, 0, str(checkpoint), backend, agent=cfg.agent)
     check_model(checkpoint, backend)
     total = InterventionStats()
     Path(out).mkdir(parents=True, exist_ok=True)

@@ -27,15 +27,15 @@ def route_gif(driver: str, checkpoint: Optional[str], out: Path, suite: str, rou
     import imageio.v2 as imageio
 
     from efficientfuser.config import Config
-    from efficientfuser.sim.commands import _Job, _make_driver, checkpoint_config
+    from efficientfuser.sim.commands import EvalJob, checkpoint_config, make_driver
     from efficientfuser.sim.suites import get_suite
     from efficientfuser.sim.world import SimWorld, run_episode
 
     cfg = checkpoint_config(checkpoint) if checkpoint else Config()
-    job = _Job(driver, checkpoint, cfg.sim, None, agent=cfg.agent)
+    job = EvalJob(driver, checkpoint, cfg.sim, None, agent=cfg.agent)
     world = SimWorld(cfg.sim, cfg.agent)
     try:
-        result = run_episode(get_suite(suite)[route_index], _make_driver(job), world=world, record_frames=True)
+        result = run_episode(get_suite(suite)[route_index], make_driver(job), world=world, record_frames=True)
     finally:
         world.close()
     frames = []
