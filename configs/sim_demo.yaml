@@ -1,6 +1,7 @@
 # The embedded-simulator demo (`make demo`): the paper's network shape at 128x128 with 2 decoder
-# layers, no ImageNet weights, trained on expert drives in highway-env. The sim views are the
-# "cameras": the main view is the whole camera image, the focus view is its own zoomed render.
+# layers, no ImageNet weights, trained on expert drives in highway-env, seen through the rig the
+# CARLA agent would ask for: a front camera (TCP's mount and field of view) and a narrow focus
+# camera on the same mount, for the traffic lights ahead.
 name: sim_demo
 model:
   main_size: [128, 128]
@@ -17,6 +18,8 @@ data:
   stationary_keep: 0.25  # a quarter of the frames standing at a junction: else "at rest, stay at rest"
 agent:
   focus_camera: true
+  camera_fov: 100.0      # TCP's; at 128 px wide the whole picture is the main view
+  focus_fov: 40.0        # a 1 m light head 60 m away spans 3 of the focus camera's 128 pixels
 control:
   max_throttle: 0.75
   waypoint_dt: 0.4       # data.waypoint_stride x the 0.2 s step
@@ -49,12 +52,7 @@ train:
   ema_decay: 0.98        # export an average of the last ~50 steps: the fine-tuning ends at a flat lr
   channels_last: true
 sim:
-  main_size: [128, 128]
-  main_range_m: 96.0     # 0.75 m/px: nearly all the cars the expert yields to are in view
-  focus_size: [128, 128] # 32 m, 0.25 m/px: the lanes near the car
-  # the other cars' last 0.6 s drawn behind them (3 boxes, darker): one frame shows who moves
-  # and how fast, as Roach's BEV does for TCP's expert
-  trail_s: 0.6
+  views: camera          # the rig above, drawn by sim/camera.py
 demo:                    # what `efficientfuser demo` runs (config/demo.py says what each does)
   episodes: 32
   waiting_episodes: 16

@@ -36,6 +36,7 @@ COMMANDS: dict[str, str] = {
     "collect": "efficientfuser.sim.commands:collect_command",
     "interventions": "efficientfuser.sim.commands:interventions_command",
     "evaluate": "efficientfuser.sim.commands:evaluate_command",
+    "sim render": "efficientfuser.sim.look:render_command",
     "demo": "efficientfuser.demo:demo_command",
 }
 

@@ -29,7 +29,7 @@ def _empty(route: Route) -> Route:
 
 @pytest.fixture(scope="module")
 def world():
-    w = SimWorld(SimConfig())
+    w = SimWorld(SimConfig(views="topdown"))
     yield w
     w.close()
 
@@ -38,7 +38,7 @@ def test_suites_are_fixed_and_complete():
     long = get_suite("sim-long")
     assert len(SHORT) == 32 and len(long) == 10
     assert len({r.route_id for r in SHORT + long}) == 42
-    assert {r.scenario.split("-")[0] for r in SHORT} == {"intersection", "roundabout", "merge"}
+    assert {r.scenario.split("-")[0] for r in SHORT} == {"intersection", "signal", "roundabout", "merge"}
     assert get_suite("sim-short") == SHORT            # rebuilt identically
     for r in long:
         assert 250 < r.path().length < 800
@@ -115,7 +115,7 @@ def test_a_config_written_with_extra_sim_reads_it_as_the_sim_section():
 
 
 def test_views_have_configured_shapes_and_offroad_differs():
-    cfg = SimConfig(main_size=(96, 160), focus_size=(64, 48))
+    cfg = SimConfig(views="topdown", main_size=(96, 160), focus_size=(64, 48))
     w = SimWorld(cfg)
     obs = w.reset(_empty(SHORT[0]))
     assert obs.front_rgb.shape == (96, 160, 3) and obs.front_rgb.dtype == np.uint8
@@ -153,7 +153,7 @@ def test_same_seed_and_actions_give_the_same_episode():
     runs = []
     for _ in range(2):
         res = run_episode(SHORT[9].with_(density="high"), ScriptedDriver(controls),
-                          SimConfig(timeout_base_s=5.0, timeout_per_m_s=0.0), record_frames=True)
+                          SimConfig(views="topdown", timeout_base_s=5.0, timeout_per_m_s=0.0), record_frames=True)
         runs.append(res)
     a, b = runs
     assert a.steps == b.steps and a.infractions == b.infractions
@@ -184,7 +184,7 @@ def test_collision_is_counted_and_ends_the_route(world):
 @pytest.mark.parametrize("speed", [0.0, 8.0])
 def test_trail_shows_where_a_moving_car_was(speed):
     def trail_pixels(trail_s: float) -> int:
-        w = SimWorld(SimConfig(trail_s=trail_s))
+        w = SimWorld(SimConfig(views="topdown", trail_s=trail_s))
         w.reset(_empty(SHORT[7]))
         lane = w.env.road_map.lane(w.path.lanes[0])
         s = lane.local_coordinates(w.ego.position)[0] + 25.0
@@ -313,7 +313,7 @@ def test_road_shortcuts_agree_with_highway_env():
     code would pass over: same neighbours, and every pair it finds touching is a close pair."""
     from highway_env.road.regulation import RegulatedRoad
 
-    w = SimWorld(SimConfig())
+    w = SimWorld(SimConfig(views="topdown"))
     try:
         obs = w.reset(SHORT[9].with_(density="high"))
         expert = Expert(w.cfg)

@@ -140,7 +140,7 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
 
 
 def test_sim_config_of_refuses_mismatched_camera():
-    cfg = load_config("sim_demo", ["sim.main_size=[96,96]"])
+    cfg = load_config("sim_bev", ["sim.main_size=[96,96]"])
     with pytest.raises(ConfigError) as err:
         sim_config_of(cfg)
     assert "sim.main_size" in str(err.value) and "data.camera_size" in str(err.value)

@@ -51,6 +51,7 @@ except ImportError:  # pragma: no cover - depends on how the leaderboard was sta
 from efficientfuser.config import Config
 from efficientfuser.control.mixing import Controls
 from efficientfuser.control.policy import DrivingPolicy, SensorReadings
+from efficientfuser.rig import FOCUS_ID, FRONT_ID, camera_rig
 
 log = logging.getLogger("efficientfuser.agents.carla_leaderboard")
 
@@ -60,7 +61,7 @@ __all__ = ["ENTRY_POINT", "get_entry_point", "agent_class", "sensor_specs", "bgr
 ENTRY_POINT = "EfficientFuserAgent"
 FRAME_RATE = 20.0            # Hz: the leaderboard's fixed_delta_seconds is 1/20 s
 
-FRONT_ID, FOCUS_ID, IMU_ID, GNSS_ID, SPEED_ID = "rgb", "rgb_focus", "imu", "gps", "speed"
+IMU_ID, GNSS_ID, SPEED_ID = "imu", "gps", "speed"
 CAMERA_TYPE, IMU_TYPE, GNSS_TYPE, SPEED_TYPE = (
     "sensor.camera.rgb", "sensor.other.imu", "sensor.other.gnss", "sensor.speedometer")
 
@@ -74,22 +75,13 @@ def get_entry_point() -> str:
 # pure helpers (no carla, no leaderboard)
 
 def sensor_specs(cfg: Config) -> list[dict[str, Any]]:
-    """The leaderboard sensor list for ``cfg``: front camera, optional focus camera, IMU,
-    GNSS and speedometer (TCP's ids and sampling rates)."""
-    a = cfg.agent
-    height, width = cfg.data.camera_size
-    mount = {"x": float(a.camera_x), "y": float(a.camera_y), "z": float(a.camera_z),
-             "roll": 0.0, "pitch": 0.0, "yaw": 0.0}
+    """The leaderboard sensor list for ``cfg``: the cameras of its rig
+    (:func:`efficientfuser.rig.camera_rig`: front, and the narrow focus camera when
+    ``agent.focus_camera``), IMU, GNSS and speedometer (TCP's ids and sampling rates)."""
     specs: list[dict[str, Any]] = [
-        {"type": CAMERA_TYPE, **mount, "width": int(width), "height": int(height),
-         "fov": float(a.camera_fov), "id": FRONT_ID},
-    ]
-    if a.focus_camera:
-        # same mount, narrow field of view; rendered at the model's focus input size, since
-        # the policy resizes it to model.focus_size anyway
-        fh, fw = cfg.model.focus_size
-        specs.append({"type": CAMERA_TYPE, **mount, "width": int(fw), "height": int(fh),
-                      "fov": float(a.focus_fov), "id": FOCUS_ID})
+        {"type": CAMERA_TYPE, "x": cam.x, "y": cam.y, "z": cam.z, "roll": 0.0, "pitch": 0.0, "yaw": 0.0,
+         "width": cam.width, "height": cam.height, "fov": cam.fov, "id": cam.id}
+        for cam in camera_rig(cfg).cameras]
     origin = {"x": 0.0, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}
     specs += [
         {"type": IMU_TYPE, **origin, "sensor_tick": 0.05, "id": IMU_ID},

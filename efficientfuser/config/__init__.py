@@ -17,9 +17,9 @@ from efficientfuser.config.section import ConfigError, ConfigSection
 from efficientfuser.config.sections import (BACKENDS, BETA_DECODES, IMAGE_STAGES, IMAGENET_WINDOW, PRECISIONS,
                                             AgentConfig, ControlConfig, DataConfig, LossConfig, ModelConfig,
                                             TrainConfig)
-from efficientfuser.config.sim import ExpertParams, SimConfig, TrafficParams
+from efficientfuser.config.sim import CameraParams, ExpertParams, LightParams, SimConfig, TrafficParams
 
 __all__ = ["BACKENDS", "BETA_DECODES", "IMAGE_STAGES", "IMAGENET_WINDOW", "PRECISIONS", "RECIPES_DIR", "REPO_ROOT",
-           "AgentConfig", "Config", "ConfigError", "ConfigSection", "ControlConfig", "DataConfig", "DemoConfig", "ExpertParams", "LossConfig",
+           "AgentConfig", "CameraParams", "Config", "ConfigError", "ConfigSection", "ControlConfig", "DataConfig", "DemoConfig", "ExpertParams", "LightParams", "LossConfig",
            "ModelConfig", "SimConfig", "TrafficParams", "TrainConfig", "config_from_dict", "load_config", "recipe_names",
            "resolve_recipe"]

@@ -17,7 +17,7 @@ from efficientfuser.atomic import write_text
 from efficientfuser.config.demo import DemoConfig
 from efficientfuser.config.section import ConfigError
 from efficientfuser.config.sections import AgentConfig, ControlConfig, DataConfig, ModelConfig, TrainConfig
-from efficientfuser.config.sim import SimConfig
+from efficientfuser.config.sim import TOPDOWN_FIELDS, SimConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RECIPES_DIR = REPO_ROOT / "configs"
@@ -116,7 +116,16 @@ def _build(cls: type, data: dict, prefix: str) -> Any:
 
 
 def config_from_dict(data: dict) -> Config:
-    return _build(Config, _moved_sim(dict(data or {})), "")
+    return _build(Config, _topdown_before_cameras(_moved_sim(dict(data or {}))), "")
+
+
+def _topdown_before_cameras(data: dict) -> dict:
+    """A ``sim`` section that sets the top-down views' fields but not ``sim.views`` was written
+    before the simulator had cameras (every older checkpoint's config): it drives top-down."""
+    sim = data.get("sim")
+    if isinstance(sim, dict) and "views" not in sim and any(name in sim for name in TOPDOWN_FIELDS):
+        return {**data, "sim": {**sim, "views": "topdown"}}
+    return data
 
 
 # what older checkpoints held in extra.sim and where it is now: the route planner's distances

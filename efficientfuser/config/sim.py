@@ -60,6 +60,9 @@ class ExpertParams(ConfigSection):
     arrive_m: float = 1.0           # m before the route's end: no more acceleration
     hold_speed: float = 0.2         # m/s: slower than this while slowing, brake at least ...
     hold_brake: float = 0.5         # ... this much (stand still)
+    light_stop_m: float = 1.0       # m: it stops its nose this far before a red light's line,
+    light_lookahead_m: float = 60.0 # m: looking this far ahead for the next line,
+    yellow_brake: float = 3.0       # m/s^2: and stops for a yellow that needs at most this
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
@@ -113,6 +116,62 @@ class TrafficParams(ConfigSection):
 
 
 @dataclass
+class LightParams(ConfigSection):
+    """The traffic lights of the signalised junctions (``sim.lights``). Each junction's two
+    phase groups (the north-south and the east-west approaches) take turns: green, yellow,
+    then all red; the green times and the all-red are drawn per junction and route seed from
+    these (low, high) ranges, and the cycle starts at a drawn offset. Times s, distances m,
+    decelerations m/s^2."""
+
+    _section: ClassVar[str] = "sim.lights"
+    green_s: tuple[float, float] = (7.0, 11.0)
+    yellow_s: float = 3.0                # CARLA's default yellow
+    all_red_s: tuple[float, float] = (1.0, 2.0)
+    traffic_stop_decel: float = 5.0      # the other cars stop for yellow or red if they can
+                                         # within this deceleration, else drive through
+    traffic_jam_m: float = 1.0           # ... their nose this far before the stop line
+    red_light_radius_m: float = 15.0     # a red light is run only within this of its stop line
+    head_size_m: float = 1.0             # the lit head (sim.maps places its pole): width and
+    head_height_m: float = 4.5           # height, and its centre this high
+
+    def validate(self) -> None:
+        s = self._section
+        for name in ("green_s", "all_red_s"):
+            lo, hi = getattr(self, name)
+            _check(0 <= lo <= hi, s, name, f"must be (low, high) with 0 <= low <= high, got {[lo, hi]}")
+        _check(self.green_s[0] > 0, s, "green_s", "the green time must be > 0")
+        for name in ("yellow_s", "traffic_jam_m", "red_light_radius_m"):
+            _check(getattr(self, name) >= 0, s, name, f"must be >= 0, got {getattr(self, name)}")
+        for name in ("traffic_stop_decel", "head_size_m", "head_height_m"):
+            _check(getattr(self, name) > 0, s, name, f"must be > 0, got {getattr(self, name)}")
+
+
+@dataclass
+class CameraParams(ConfigSection):
+    """How the simulator draws the rig's cameras (``sim.camera``; ``sim.camera`` module): the
+    ground raster, the far fog, what is drawn how far. Distances m."""
+
+    _section: ClassVar[str] = "sim.camera"
+    ground_ppm: float = 8.0              # the finest ground raster, pixels per metre; coarser
+    ground_levels: int = 7               # ... halvings of it for pixels that cover more ground
+    max_range_m: float = 150.0           # ground beyond this, and every object, is not drawn
+    fog_m: float = 90.0                  # colours fade to the haze over this distance (1/e)
+    car_height_m: float = 1.5
+    near_m: float = 0.2                  # faces nearer the camera than this are clipped
+
+    def validate(self) -> None:
+        s = self._section
+        for name in ("ground_ppm", "max_range_m", "fog_m", "car_height_m", "near_m"):
+            _check(getattr(self, name) > 0, s, name, f"must be > 0, got {getattr(self, name)}")
+        _check(1 <= self.ground_levels <= 12, s, "ground_levels", f"must be in [1, 12], got {self.ground_levels}")
+
+
+VIEWS = ("camera", "topdown")
+TOPDOWN_FIELDS = ("main_size", "main_range_m", "focus_size", "focus_range_m", "view_center_ahead_m",
+                  "draw_ego", "trail_s")
+
+
+@dataclass
 class SimConfig(ConfigSection):
     """All times in seconds, distances in metres, speeds in m/s, accelerations in m/s^2."""
 
@@ -121,7 +180,12 @@ class SimConfig(ConfigSection):
     # --- stepping
     policy_frequency: int = 5            # Hz: one observation/control per 1/policy_frequency s
     simulation_frequency: int = 15       # Hz: highway-env integration steps
-    # --- views (H, W) in pixels; "range" = metres covered by the view's height (square pixels)
+    # --- what the driver sees: "camera" renders the rig of efficientfuser.rig (the cameras the
+    # CARLA agent asks for: agent.camera_*, data.camera_size, agent.focus_camera / focus_fov,
+    # model.focus_size) with sim.camera; "topdown" draws two ego-up maps with the fields below
+    views: str = "camera"
+    camera: CameraParams = field(default_factory=CameraParams)
+    # --- top-down views (H, W) in pixels; "range" = metres covered by the view's height
     main_size: tuple[int, int] = (128, 128)
     main_range_m: float = 64.0
     focus_size: tuple[int, int] = (128, 128)
@@ -155,8 +219,10 @@ class SimConfig(ConfigSection):
     spawn_radius_m: float = 140.0        # traffic appears/persists only within this of the ego
     expert: ExpertParams = field(default_factory=ExpertParams)
     traffic: TrafficParams = field(default_factory=TrafficParams)
+    lights: LightParams = field(default_factory=LightParams)
 
     def validate(self) -> None:
+        _sim_check(self.views in VIEWS, "views", f"must be one of {', '.join(VIEWS)}, got {self.views!r}")
         for name in ("main_size", "focus_size"):
             size = tuple(int(v) for v in getattr(self, name))
             _sim_check(len(size) == 2 and min(size) >= 16, name,

@@ -30,6 +30,7 @@ import numpy as np
 from efficientfuser.data.writer import EpisodeWriter
 from efficientfuser.eval.records import COLLISIONS_VEHICLE
 from efficientfuser.config import AgentConfig, SimConfig
+from efficientfuser.rig import Rig
 from efficientfuser.sim.drivers import Expert
 from efficientfuser.sim.routes import wrap
 from efficientfuser.sim.world import Observation, SimWorld, run_episode
@@ -120,7 +121,8 @@ class ExpertRecorder:
 def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_fraction: float = 0.5,
             noise_std: tuple[float, float] = (0.25, 0.15), save_every: int = 1,
             include_focus: bool = True,
-            seed: int = 0, log=None, run_on: int = 0, agent_cfg: AgentConfig | None = None) -> CollectStats:
+            seed: int = 0, log=None, run_on: int = 0, agent_cfg: AgentConfig | None = None,
+            rig: Rig | None = None) -> CollectStats:
     """Drive ``routes`` (``Route`` objects, e.g. ``suites.training_routes(n)`` or a suite)
     with the expert and write one TCP-layout episode per route under ``out_dir``, a route
     already there skipped.
@@ -131,11 +133,12 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
     coasts on for this many more steps, recorded with that control as the label, so that the
     last frames before the route's end have the later frames their waypoints need
     (``data.sources.needed_future``) and become samples; the routes end 30 m before their spur
-    does. ``agent_cfg``: the route planner's distances (:class:`~efficientfuser.sim.world.SimWorld`)."""
+    does. ``agent_cfg``, ``rig``: the route planner's distances and the cameras
+    (:class:`~efficientfuser.sim.world.SimWorld`)."""
     cfg = sim_cfg or SimConfig()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    world = SimWorld(cfg, agent_cfg)
+    world = SimWorld(cfg, agent_cfg, rig)
     expert = Expert(cfg)
     rng = np.random.default_rng(seed)
     stats = CollectStats()
@@ -306,18 +309,19 @@ class TakeoverRecorder:
 
 def collect_interventions(routes: Iterable, out_dir, agent, sim_cfg: SimConfig | None = None,
                           rule: TakeoverRule | None = None, min_frames: int = 5,
-                          include_focus: bool = True, agent_cfg: AgentConfig | None = None) -> InterventionStats:
+                          include_focus: bool = True, agent_cfg: AgentConfig | None = None,
+                          rig: Rig | None = None) -> InterventionStats:
     """Drive ``routes`` with ``agent`` (a SimAgent) under the expert's watch; write every
     takeover with at least ``min_frames`` frames (a sample needs the recorded frames of its
     waypoints after it: ``data.sources.needed_future``) under ``out_dir``. A takeover that ends in a
     collision is dropped. A finished route leaves a ``.<route_id>.done`` marker and is not
-    driven again when the collection is rerun into the same folder. ``agent_cfg``: the route
-    planner's distances (:class:`~efficientfuser.sim.world.SimWorld`)."""
+    driven again when the collection is rerun into the same folder. ``agent_cfg``, ``rig``: the
+    route planner's distances and the cameras (:class:`~efficientfuser.sim.world.SimWorld`)."""
     cfg = sim_cfg or SimConfig()
     rule = rule or TakeoverRule()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    world, expert = SimWorld(cfg, agent_cfg), Expert(cfg)
+    world, expert = SimWorld(cfg, agent_cfg, rig), Expert(cfg)
     stats = InterventionStats()
     try:
         for route in routes:

@@ -16,6 +16,7 @@ from typing import Optional
 from tqdm import tqdm
 
 from efficientfuser.config import AgentConfig, Config, ConfigError, SimConfig, load_config
+from efficientfuser.rig import Rig, camera_rig
 from efficientfuser.sim.suites import Route, get_suite, training_routes
 
 DRIVERS = ("model", "expert", "blind", "tracker")
@@ -23,11 +24,11 @@ INTERVENTION_SEED0 = 60_000    # training-route seeds of the interventions (expe
 
 
 def sim_config_of(cfg: Config) -> SimConfig:
-    """The simulator settings of ``cfg`` (its ``sim`` section), checked against the rest: the
-    simulator's views must be the cameras that ``data.camera_size`` describes, and the
-    waypoint interval the step of the collected frames."""
+    """The simulator settings of ``cfg`` (its ``sim`` section), checked against the rest: top-down
+    views must have the camera's size (``data.camera_size``; the cameras are the rig's), and
+    the waypoint interval must be the step of the collected frames."""
     sim = cfg.sim
-    if tuple(sim.main_size) != tuple(cfg.data.camera_size):
+    if sim.views == "topdown" and tuple(sim.main_size) != tuple(cfg.data.camera_size):
         raise ConfigError(f"sim.main_size {list(sim.main_size)} must equal data.camera_size "
                           f"{list(cfg.data.camera_size)}: the sim's main view is the camera")
     # The collector saves every control step, so the waypoints (every data.waypoint_stride-th
@@ -81,6 +82,7 @@ class EvalJob:
     backend: Optional[str]
     config: Optional[str] = None      # the recipe whose control settings the "tracker" driver uses
     agent: AgentConfig = field(default_factory=AgentConfig)   # the route planner's distances
+    rig: Optional[Rig] = None         # the cameras (sim.views "camera")
 
 
 _worker_state: dict = {}
@@ -109,7 +111,7 @@ def _init_worker(job: EvalJob) -> None:
     from efficientfuser.sim.world import SimWorld
 
     _worker_state["driver"] = make_driver(job)
-    _worker_state["world"] = SimWorld(job.sim, job.agent)
+    _worker_state["world"] = SimWorld(job.sim, job.agent, job.rig)
 
 
 def _run_route(route: Route) -> dict:
@@ -170,7 +172,8 @@ def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = No
     if limit < 0:
         raise ConfigError(f"--limit: must be >= 0 (0 = the whole suite), got {limit}")
     routes = repeated(get_suite(suite)[:limit or None], repetitions)
-    job = EvalJob(driver, str(checkpoint) if checkpoint else None, sim, backend, config, cfg.agent)
+    job = EvalJob(driver, str(checkpoint) if checkpoint else None, sim, backend, config, cfg.agent,
+                  camera_rig(cfg))
     t0 = time.time()
     records = evaluate_routes(job, routes, workers, progress)
     write_results(out, records, total_routes=len(routes))
@@ -232,6 +235,7 @@ class CollectJob:
     backend: Optional[str] = None        # the model's ("torch" / "onnx"; default: its config's)
     run_on: int = 0                      # expert episodes: steps recorded past the route's end
     agent: AgentConfig = field(default_factory=AgentConfig)   # the route planner's distances
+    rig: Optional[Rig] = None            # the cameras (sim.views "camera")
 
 
 _collect_job: dict = {}
@@ -253,7 +257,8 @@ def _collect_route(route: Route) -> dict:
 
     job: CollectJob = _collect_job["job"]
     stats = collect([route], Path(job.out), job.sim, noise_fraction=job.noise_fraction,
-                    seed=episode_seed(job.seed, route), run_on=job.run_on, agent_cfg=job.agent)
+                    seed=episode_seed(job.seed, route), run_on=job.run_on, agent_cfg=job.agent,
+                    rig=job.rig)
     return asdict(stats)
 
 
@@ -265,7 +270,7 @@ def _intervene_route(route: Route):
     job: CollectJob = _collect_job["job"]
     agent = _collect_job["agent"]
     return collect_interventions([route], Path(job.out), agent, job.sim, agent_cfg=job.agent,
-                                 min_frames=needed_future(agent.policy.cfg) + 1)
+                                 min_frames=needed_future(agent.policy.cfg) + 1, rig=job.rig)
 
 
 def collect_routes(routes: list[Route], out: Path, cfg: Config, noise_fraction: float = 0.5,
@@ -278,7 +283,7 @@ def collect_routes(routes: list[Route], out: Path, cfg: Config, noise_fraction: 
     from efficientfuser.sim.collect import CollectStats
 
     job = CollectJob(str(out), sim_config_of(cfg), float(noise_fraction), int(seed), run_on=int(run_on),
-                      agent=cfg.agent)
+                      agent=cfg.agent, rig=camera_rig(cfg))
     total = CollectStats()
     Path(out).mkdir(parents=True, exist_ok=True)
     for d in _map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress,
@@ -296,7 +301,7 @@ def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, worker
     from efficientfuser.sim.collect import InterventionStats
 
     cfg = checkpoint_config(checkpoint)
-    job = CollectJob(str(out), cfg.sim, 0.0, 0, str(checkpoint), backend, agent=cfg.agent)
+    job = CollectJob(str(out), cfg.sim, 0.0, 0, str(checkpoint), backend, agent=cfg.agent, rig=camera_rig(cfg))
     check_model(checkpoint, backend)
     total = InterventionStats()
     Path(out).mkdir(parents=True, exist_ok=True)

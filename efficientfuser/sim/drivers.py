@@ -6,6 +6,8 @@
   through highway-env's kinematic bicycle (heading rate = v sin(beta) / (L/2));
 * speed: cruise speed capped by the curvature ahead (lateral acceleration limit, with the
   distance needed to slow down), IDM car-following behind the vehicle ahead on the route;
+* traffic lights: it stops at the route's next stop line on red, and on yellow when it can
+  do so gently;
 * yielding: every nearby vehicle's next ``horizon`` s is predicted along its own planned
   lanes at constant speed and checked against the ego's "go" profile (accelerate to the target
   speed along the route); at the first predicted overlap the ego stops short of it (at the
@@ -28,8 +30,13 @@ import numpy as np
 from efficientfuser.control.pid import WaypointTracker
 from efficientfuser.data.features import global_to_ego
 from efficientfuser.config import SimConfig
+from efficientfuser.sim.lights import RED, YELLOW, tail_offset
 from efficientfuser.sim.routes import world_to_ne, wrap
 from efficientfuser.sim.world import Observation
+
+
+STOP_LINE_CLEARANCE_M = 1.0     # a yielding car that has to clear a stop line plans to stop this far
+                                # past it (it stops up to stop_slack_m short)
 
 
 class Expert:
@@ -95,7 +102,10 @@ class Expert:
 
     def _predict_other(self, v, road_map, times: np.ndarray, accel: float = 0.0):
         """(T, 2) positions and (T,) headings along the vehicle's own route, at constant speed
-        (``accel`` = 0) or speeding up at ``accel`` to its lane's speed limit."""
+        (``accel`` = 0) or speeding up at ``accel`` to its lane's speed limit; a car stopping
+        for its light (``light_stop``) stays where it is."""
+        if getattr(v, "light_stop", False):
+            return np.repeat(np.asarray(v.position, float)[None], len(times), 0), np.full(len(times), float(v.heading))
         lane_index = getattr(v, "target_lane_index", None) or v.lane_index
         route = list(getattr(v, "route", None) or [lane_index])
         keys = [r[:2] for r in route]
@@ -185,6 +195,7 @@ class Expert:
         self.waiting, self.conflict = False, None
         if first_conflict is not None:
             accel = self._yield(accel, first_conflict, pv, ego, path, s_ego, v, s_go, times)
+        accel = self._obey_lights(accel, pv, path, s_ego, v, obs.timestamp, ego.LENGTH)
         if remaining < p.arrive_m:
             accel = min(accel, 0.0)
         throttle = float(np.clip(accel / self.cfg.max_accel, 0.0, 1.0))
@@ -221,7 +232,7 @@ class Expert:
                 continue
             po, ho = self._predict_other(other, pv.road_map, times)
             mask = self._overlap_buffered(pe, he, po, ho, L, W)
-            if other.speed < p.other_slow:     # it may also speed up
+            if other.speed < p.other_slow and not getattr(other, "light_stop", False):   # it may also speed up
                 pa, ha = self._predict_other(other, pv.road_map, times, accel=p.other_accel)
                 mask |= self._overlap_buffered(pe, he, pa, ha, L, W)
             hit = np.nonzero(mask)[0]
@@ -236,6 +247,51 @@ class Expert:
         s_star = p.follow_gap + max(0.0, v * p.follow_time + v * dv / (2 * math.sqrt(p.idm_decel * p.idm_accel)))
         return p.idm_accel * (1 - (v / max(v_target, p.idm_min_speed)) ** 4 - (s_star / max(gap, p.idm_min_gap)) ** 2)
 
+    def _stop_within(self, accel: float, room: float, v: float) -> float:
+        """``accel`` capped to stop in ``room`` m from ``v`` m/s: the approach speed for that
+        room at the comfortable deceleration, no acceleration in the last metres, and harder
+        braking when the room needs more than comfortable."""
+        p = self.p
+        need = v * v / (2 * max(room, 0.05))
+        v_ok = math.sqrt(2 * p.comfort_brake * max(room - p.stop_slack_m, 0.0))
+        accel = min(accel, p.approach_gain * (v_ok - v), 0.0 if room < p.creep_room_m else accel)
+        if need > p.comfort_brake:
+            accel = min(accel, -need * p.hard_brake_margin)
+        return accel
+
+    @staticmethod
+    def _clear_of_stop_line(path, s_stop: float, s_ego: float, length: float, s_limit: float) -> float:
+        """``s_stop`` moved on until the tail is over a stop line the nose has crossed (a car
+        that waits astride the line runs the red when it goes on), if that stays short of
+        ``s_limit``."""
+        for s_line, _stop in path.stop_lines:
+            clear = s_line + tail_offset(length) + STOP_LINE_CLEARANCE_M
+            if s_ego + length / 2 > s_line and s_ego < clear and s_stop < clear <= s_limit:
+                return clear
+        return s_stop
+
+    def _obey_lights(self, accel: float, pv, path, s_ego: float, v: float, t: float, length: float) -> float:
+        """Stop at the route's next stop line when its light is red, or yellow and the stop
+        needs at most ``sim.expert.yellow_brake``; go on through a yellow it cannot stop for
+        and past a line its nose has crossed. Sets ``waiting`` when it stops."""
+        p = self.p
+        if pv.signals is None:
+            return accel
+        for s_line, stop in path.stop_lines:
+            gap = s_line - s_ego - length / 2          # nose to line
+            if gap < -p.light_stop_m:
+                continue                               # crossed: clear the line
+            if gap > p.light_lookahead_m:
+                break
+            state = pv.signals.state(stop, t)
+            room = gap - p.light_stop_m
+            need = v * v / (2 * max(room, 0.05))
+            if state == RED or (state == YELLOW and need <= p.yellow_brake):
+                self.waiting = True
+                return min(self._stop_within(accel, room, v), 0.0 if room <= 0 else accel)
+            break
+        return accel
+
     def _yield(self, accel: float, conflict, pv, ego, path, s_ego: float, v: float, s_go, times) -> float:
         """Stop short of the first conflict (at the junction's entry when it lies inside a
         junction not yet entered); when that is too late, stop only if standing still is safe
@@ -248,15 +304,12 @@ class Expert:
         entry = self._junction_entry_before(path, pv.road_map, s_c, s_ego)
         if entry is not None:
             s_stop = min(s_stop, entry - p.junction_stop_m)
+        s_stop = self._clear_of_stop_line(path, s_stop, s_ego, L, s_c - L)
         room = s_stop - s_ego
         need = v * v / (2 * max(room, 0.05))
         if room > p.stop_room_min and need <= self.cfg.max_brake * p.brake_reserve:
-            v_ok = math.sqrt(2 * p.comfort_brake * max(room - p.stop_slack_m, 0.0))
-            accel = min(accel, p.approach_gain * (v_ok - v), 0.0 if room < p.creep_room_m else accel)
-            if need > p.comfort_brake:
-                accel = min(accel, -need * p.hard_brake_margin)
             self.waiting, self.conflict = True, other
-            return accel
+            return self._stop_within(accel, room, v)
         # too late to stop short: stop only if standing here is safe from it
         still = self._overlap(np.repeat(ego.position[None], len(times), 0),
                               np.full(len(times), ego.heading), po, ho, L, W)

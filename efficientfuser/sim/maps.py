@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Optional
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, StraightLane
@@ -90,6 +91,36 @@ class FastRoadNetwork(RoadNetwork):
         return self._index[3][tuple(lane_index)]
 
 
+@dataclass(frozen=True)
+class StopLine:
+    """Where a signalised approach stops: the end of ``lane`` (the lane into the junction) at
+    ``point``, traffic heading ``heading``; the light that controls it is phase ``group`` of
+    ``junction`` (0: arms 0 and 2, 1: arms 1 and 3), its pole at ``pole`` on the far side of the
+    junction, its head facing the approach."""
+
+    junction: str
+    arm: int
+    group: int
+    lane: LaneIndex
+    point: np.ndarray
+    heading: float
+    width: float
+    pole: np.ndarray
+
+    @property
+    def half_span(self) -> float:
+        """Half the length of the line: it spans STOP_LINE_SPAN of the lane's width."""
+        return STOP_LINE_SPAN * self.width / 2
+
+    @property
+    def direction(self) -> np.ndarray:
+        return np.array([np.cos(self.heading), np.sin(self.heading)])
+
+    @property
+    def name(self) -> str:
+        return f"{self.junction}:{self.arm}"
+
+
 @dataclass
 class RoadMap:
     """A built map: the network plus what traffic, routes and rendering need to know."""
@@ -107,6 +138,13 @@ class RoadMap:
     # an ego whose route starts at a node here gets its challenger on that lane (the merge's
     # main road for an ego on the ramp), not on another arm of a junction
     challenger_lane: dict[str, LaneIndex] = field(default_factory=dict)
+    signalised: list[str] = field(default_factory=list)     # junctions with traffic lights
+    stop_lines: list[StopLine] = field(default_factory=list)
+    stop_by_lane: dict[tuple[str, str], StopLine] = field(default_factory=dict)
+
+    def stop_line_of(self, lane_index) -> Optional[StopLine]:
+        """The stop line at the end of the lane ``lane_index`` (None: not a signalised approach)."""
+        return self.stop_by_lane.get(tuple(lane_index[:2])) if lane_index else None
 
     def spawn_lanes(self) -> list[LaneIndex]:
         """Lanes where traffic appears: outside the junctions, those that start at an entry
@@ -283,7 +321,9 @@ def connect(m: RoadMap, a: str, ka: int, ports_a: dict, b: str, kb: int, ports_b
 # maps
 
 def _junction(m: RoadMap, kind: str, name: str, center) -> dict:
-    if kind == "intersection":
+    if kind in ("intersection", "signal"):
+        if kind == "signal":
+            m.signalised.append(name)
         return add_intersection(m, name, center)
     if kind == "roundabout":
         return add_roundabout(m, name, center)
@@ -308,7 +348,32 @@ def build_grid(name: str, kinds: list[list[str]], spacing: float = 110.0,
                     connect(m, jn, k, p, f"J{nb[0]}{nb[1]}", (k + 2) % 4, ports[nb])
             else:
                 add_spur(m, jn, k, p, spur)
+    add_stop_lines(m)
     return m
+
+
+# where a signal's pole stands, in the frame of the approach it controls (x to its right, y
+# against its travel, metres from the junction's centre): beyond the kerb of the road that
+# leaves the junction straight ahead, past the junction's far edge, so that a car stopped at
+# the line sees its light ahead
+POLE_SIDE_M, POLE_BEYOND_M, JUNCTION_HALF_M = 1.5, 1.5, 11.0
+STOP_LINE_SPAN = 0.8      # share of the lane's width a stop line spans (CARLA's stop waypoints)
+
+
+def add_stop_lines(m: RoadMap) -> None:
+    """A stop line at every approach of the signalised junctions: the end of the lane into
+    each arm's entry node."""
+    for junction in m.signalised:
+        c = m.junction_centers[junction]
+        for k in range(4):
+            entry = f"{junction}:i{k}"
+            lane_key = next((a, b) for a, to in m.network.graph.items() for b in to if b == entry)
+            lane = m.lane((*lane_key, 0))
+            pole = c + _rot(k * np.pi / 2) @ np.array([LANE_WIDTH + POLE_SIDE_M, -JUNCTION_HALF_M - POLE_BEYOND_M])
+            stop = StopLine(junction, k, k % 2, (*lane_key, 0), np.asarray(lane.position(lane.length, 0.0)),
+                            float(lane.heading_at(lane.length)), float(lane.width_at(lane.length)), pole)
+            m.stop_lines.append(stop)
+            m.stop_by_lane[lane_key] = stop
 
 
 def build_merge(name: str = "merge") -> RoadMap:
@@ -340,12 +405,14 @@ def build_merge(name: str = "merge") -> RoadMap:
 MAP_LAYOUTS: dict[str, object] = {
     "intersection": lambda: build_grid("intersection", [["intersection"]], spur=90.0),
     "roundabout": lambda: build_grid("roundabout", [["roundabout"]], spur=90.0),
+    # the intersection with traffic lights at its four approaches
+    "signal": lambda: build_grid("signal", [["signal"]], spur=90.0),
     "merge": build_merge,
     # sim-long: several junctions in a row, and a 2x3 grid mixing both junction kinds
-    "chain": lambda: build_grid("chain", [["intersection", "roundabout", "intersection",
-                                           "roundabout", "intersection"]]),
-    "grid": lambda: build_grid("grid", [["intersection", "roundabout", "intersection"],
-                                        ["roundabout", "intersection", "roundabout"]]),
+    "chain": lambda: build_grid("chain", [["signal", "roundabout", "intersection",
+                                           "roundabout", "signal"]]),
+    "grid": lambda: build_grid("grid", [["intersection", "roundabout", "signal"],
+                                        ["roundabout", "signal", "roundabout"]]),
 }
 
 

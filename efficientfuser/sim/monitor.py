@@ -4,7 +4,10 @@
 (``efficientfuser.eval.records``): collisions_vehicle (ends the route by default: a crashed
 highway-env car cannot drive on), collisions_layout (each time the ego leaves the tarmac),
 outside_route_lanes (distance with the ego's centre outside the planned lanes, as a percentage
-of the route), route_dev (farther than ``sim.route_dev_m`` from the planned lanes: ends),
+of the route), red_light (as leaderboard 1.0 counts it: a point of the car's tail, between 0.8 and 1 half
+lengths (+ 1 m) behind its centre, crosses a stop line while that light is red, the car
+driving with the lane, within ``sim.lights.red_light_radius_m`` of the line; each light once
+until another is crossed), route_dev (farther than ``sim.route_dev_m`` from the planned lanes: ends),
 route_timeout (ends) and vehicle_blocked (slow for ``sim.blocked_s`` with no vehicle ahead:
 ends). Route completion is the distance along the planned lanes.
 """
@@ -15,9 +18,10 @@ from typing import Optional
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, INFRACTION_KEYS, ROUTE_DEV,
-                                         ROUTE_TIMEOUT, VEHICLE_BLOCKED)
+from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, INFRACTION_KEYS, RED_LIGHT,
+                                         ROUTE_DEV, ROUTE_TIMEOUT, VEHICLE_BLOCKED)
 from efficientfuser.config import SimConfig
+from efficientfuser.sim.lights import RED, Signals, tail_offset
 from efficientfuser.sim.routes import RoutePath, world_to_ne
 
 
@@ -26,8 +30,10 @@ class InfractionMonitor:
 
     OFFROAD_MARGIN = 1.0     # m beyond a lane's edge before the centre counts as off the road
 
-    def __init__(self, path: RoutePath, cfg: SimConfig) -> None:
-        self.path, self.cfg = path, cfg
+    def __init__(self, path: RoutePath, cfg: SimConfig, signals: Optional[Signals] = None) -> None:
+        self.path, self.cfg, self.signals = path, cfg, signals
+        self.last_tail: Optional[np.ndarray] = None
+        self.last_light = None         # the stop line of the last red light run
         self.infractions: dict[str, list[str]] = {k: [] for k in INFRACTION_KEYS}
         self.hint = 0
         self.best_s = 0.0
@@ -70,6 +76,7 @@ class InfractionMonitor:
             self.infractions[COLLISIONS_LAYOUT].append(
                 f"Agent collided against object with type=static.offroad and id=0 at {self._where(pos)}")
         self.offroad = off
+        self._check_red_light(ego, pos, t)
         if ego.crashed and not self.crashed:
             self.crashed = True
             other = next((v for v in road.vehicles if v is not ego and v.crashed), None)
@@ -98,6 +105,30 @@ class InfractionMonitor:
         if t >= self.timeout:
             self.infractions[ROUTE_TIMEOUT].append("Route timeout.")
             self.done = True
+
+    def _check_red_light(self, ego: Vehicle, pos: np.ndarray, t: float) -> None:
+        if self.signals is None:
+            return
+        fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        tail = pos - fwd * tail_offset(ego.LENGTH)
+        last, self.last_tail = self.last_tail, tail
+        if last is None:
+            return
+        p = self.cfg.lights
+        for stop in self.signals.stop_lines:
+            d = stop.direction
+            before, after = float((last - stop.point) @ d), float((tail - stop.point) @ d)
+            lateral = float((tail - stop.point) @ np.array([-d[1], d[0]]))
+            if not (before < 0.0 <= after) or abs(lateral) > stop.half_span:
+                continue
+            if stop is self.last_light:
+                continue
+            self.last_light = None           # another light passed: a red one counts again
+            if float(fwd @ d) > 0 and float(np.linalg.norm(tail - stop.point)) <= p.red_light_radius_m \
+                    and self.signals.state(stop, t) == RED:
+                self.infractions[RED_LIGHT].append(
+                    f"Agent ran a red light {stop.name} at {self._where(stop.point)}")
+                self.last_light = stop
 
     def _something_ahead(self, ego: Vehicle, road) -> bool:
         h = ego.heading

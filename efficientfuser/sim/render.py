@@ -27,13 +27,18 @@ EGO = (40, 90, 230)
 OTHER = (235, 190, 40)
 TRAIL = (150, 125, 45)    # where the other vehicles were (SimConfig.trail_s)
 CRASHED = (220, 40, 40)
+KERB = (190, 185, 175)     # the cameras' ground only (RoadRaster details)
+KERB_M = 0.4
+STOP_LINE_M = 0.5          # width of a stop line's white band
 
 
 class RoadRaster:
     """The map drawn world-aligned at ``ppm`` pixels per metre; ``image[row, col]`` with
-    row = (y - y0) * ppm, col = (x - x0) * ppm in highway-env world coordinates."""
+    row = (y - y0) * ppm, col = (x - x0) * ppm in highway-env world coordinates. ``details``
+    (the cameras' ground) adds kerbs along the road's edges and round the roundabout islands,
+    and the stop lines of the signalised approaches."""
 
-    def __init__(self, road_map: RoadMap, ppm: float) -> None:
+    def __init__(self, road_map: RoadMap, ppm: float, details: bool = False) -> None:
         self.ppm = float(ppm)
         x0, y0, x1, y1 = road_map.bounds(margin=60.0)
         self.x0, self.y0 = x0, y0
@@ -47,8 +52,12 @@ class RoadRaster:
             left = [self._px(lane.position(s, -half)) for s in ss]
             right = [self._px(lane.position(s, half)) for s in ss]
             pygame.draw.polygon(surf, ROAD, left + right[::-1])
+        if details:
+            self._draw_kerbs(surf, road_map)
         for c, r_in, r_out in road_map.junction_discs:   # keep roundabout islands off-road
             pygame.draw.circle(surf, OFFROAD, self._px(c), r_in * ppm)
+            if details:
+                pygame.draw.circle(surf, KERB, self._px(c), r_in * ppm, max(1, int(round(KERB_M * ppm))))
         lw = max(1, int(round(0.15 * ppm)))
         for lane in lanes:
             half = lane.width_at(0) / 2
@@ -62,16 +71,40 @@ class RoadRaster:
                         a = self._px(lane.position(s, side))
                         b = self._px(lane.position(min(s + 3.0, lane.length), side))
                         pygame.draw.line(surf, MARKING, a, b, lw)
+        if details:
+            for stop in road_map.stop_lines:
+                half = stop.half_span
+                side = np.array([-stop.direction[1], stop.direction[0]])
+                back = stop.point - stop.direction * STOP_LINE_M / 2
+                pygame.draw.line(surf, MARKING, self._px(back - side * half), self._px(back + side * half),
+                                 max(1, int(round(STOP_LINE_M * ppm))))
         self.image = np.ascontiguousarray(pygame.surfarray.array3d(surf).swapaxes(0, 1))
         self.height, self.width = self.image.shape[:2]
+
+    def _draw_kerbs(self, surf, road_map: RoadMap) -> None:
+        """A kerb band just outside each lane's edges that are not shared with another lane
+        (drawn under the road, so where lanes meet the road covers it)."""
+        width = max(1, int(round(KERB_M * self.ppm)))
+        for lane in road_map.network.lanes_list():
+            half = lane.width_at(0) / 2 + KERB_M / 2
+            ss = np.linspace(0.0, lane.length, max(2, int(lane.length) + 2))
+            for side in (-half, half):
+                pygame.draw.lines(surf, KERB, False, [self._px(lane.position(s, side)) for s in ss], width)
+        lanes = road_map.network.lanes_list()
+        for lane in lanes:       # the road again on top of the kerbs
+            ss = np.linspace(0.0, lane.length, max(2, int(lane.length / 0.5) + 2))
+            half = lane.width_at(0) / 2
+            left = [self._px(lane.position(s, -half)) for s in ss]
+            right = [self._px(lane.position(s, half)) for s in ss]
+            pygame.draw.polygon(surf, ROAD, left + right[::-1])
 
     def _px(self, p) -> tuple[float, float]:
         return ((float(p[0]) - self.x0) * self.ppm, (float(p[1]) - self.y0) * self.ppm)
 
 
 @lru_cache(maxsize=16)
-def get_raster(map_name: str, ppm: float) -> RoadRaster:
-    return RoadRaster(get_map(map_name), ppm)
+def get_raster(map_name: str, ppm: float, details: bool = False) -> RoadRaster:
+    return RoadRaster(get_map(map_name), ppm, details)
 
 
 class View:

@@ -13,6 +13,8 @@ from arm to arm; an intersection turn is one lane and gains none).
 """
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,6 +125,18 @@ class RoutePath:
         lateral = float(rel[0] * -t[1] + rel[1] * t[0])
         s = float(np.clip(self.s[i] + along, 0.0, self.length))
         return Projection(s=s, lateral=lateral, index=i, lane_pos=int(self.lane_id[i]))
+
+    @functools.cached_property
+    def stop_lines(self) -> list:
+        """(s, StopLine) of every signalised stop line the route crosses, in order: s is the
+        distance along the route of the end of the lane into the junction."""
+        out = []
+        for i, index in enumerate(self.lanes[:-1]):
+            stop = self.map.stop_line_of(index)
+            rows = np.nonzero(self.lane_id == i)[0]
+            if stop is not None and len(rows):
+                out.append((float(self.s[rows[-1]]), stop))
+        return out
 
     def index_at(self, s: float) -> int:
         return int(np.clip(np.searchsorted(self.s, s), 0, len(self.s) - 1))

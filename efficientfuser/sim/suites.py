@@ -2,9 +2,10 @@
 
 Every route is fully determined by this file (map, start, planned nodes, seed, traffic), so
 results compare across versions of the model. ``sim-short`` (32 routes, ~100-140 m, one
-junction each: intersection left / straight / right, roundabout exits 1-3, ramp merge) mirrors
-Town05 Short; ``sim-long`` (10 routes, 300-600 m over 3-5 junctions of a chain or a 2x3 grid)
-mirrors Town05 Long.
+junction each: intersection left / straight / right, 9 of those 21 at traffic lights,
+roundabout exits 1-3, ramp merge) mirrors Town05 Short; ``sim-long`` (10 routes, 300-600 m over
+3-5 junctions of a chain or a 2x3 grid, two of each map's intersections signalised) mirrors
+Town05 Long.
 """
 from __future__ import annotations
 
@@ -64,6 +65,7 @@ class Route:
 
 _TURN_EXIT = {"right": -1, "straight": 2, "left": 1}   # exit arm = (entry arm + offset) % 4
 _DENS = ("low", "medium", "high")
+_SIGNALISED = (1, 3, 5)    # of each turn's 7 intersection routes, these have traffic lights
 
 
 def _short_routes() -> list[Route]:
@@ -78,8 +80,9 @@ def _short_routes() -> list[Route]:
         for j in range(7):
             arm = (j + {"left": 0, "straight": 1, "right": 2}[turn]) % 4
             dest = (arm + _TURN_EXIT[turn]) % 4
-            add(f"intersection-{turn}", "intersection", (f"J00:s{arm}", f"J00:t{dest}"),
-                _DENS[(j + len(routes)) % 3])
+            signal = j in _SIGNALISED
+            add(f"{'signal' if signal else 'intersection'}-{turn}", "signal" if signal else "intersection",
+                (f"J00:s{arm}", f"J00:t{dest}"), _DENS[(j + len(routes)) % 3])
     for j in range(6):
         arm, exit_no = j % 4, 1 + j % 3
         dest = (arm - exit_no) % 4            # exits counted counter-clockwise from the entry

@@ -24,6 +24,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
 from efficientfuser.config import SimConfig
+from efficientfuser.sim.lights import GREEN, Signals
 from efficientfuser.sim.maps import RoadMap, get_map
 from efficientfuser.sim.suites import Route, get_suite
 
@@ -78,6 +79,8 @@ class TrafficRoad(RegulatedRoad):
                 reach = (a.speed + b.speed) * self.HORIZON + a.LENGTH + b.LENGTH
                 if np.linalg.norm(a.position - b.position) > reach:
                     continue
+                if getattr(a, "light_stop", False) or getattr(b, "light_stop", False):
+                    continue                    # it stops at its red light: no conflict
                 for v in (a, b):
                     if id(v) not in preds:
                         preds[id(v)] = v.predict_trajectory_constant_speed(times)
@@ -164,7 +167,11 @@ class TrafficRoad(RegulatedRoad):
 
 
 class TrafficVehicle(IDMVehicle):
-    """Other cars: IDM on their planned lanes, no lane changes (every road has one lane)."""
+    """Other cars: IDM on their planned lanes, no lane changes (every road has one lane). On a
+    signalised approach whose light is yellow or red they stop at the line (IDM behind a car
+    standing ``sim.lights.traffic_jam_m`` past it) when they can within
+    ``sim.lights.traffic_stop_decel``, else they drive through; ``light_stop`` says they are
+    stopping for a light."""
 
     DISTANCE_WANTED = 6.0
     COMFORT_ACC_MAX = 3.0
@@ -174,6 +181,39 @@ class TrafficVehicle(IDMVehicle):
                  target_speed=None, route=None, enable_lane_change=False, timer=None):
         super().__init__(road, position, heading, speed, target_lane_index, target_speed, route,
                          enable_lane_change=False, timer=timer)
+        self.light_stop = False
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        accel = super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+        if ego_vehicle is self:
+            stop = self._light_stop_gap()
+            self.light_stop = stop is not None
+            if stop is not None:
+                accel = min(accel, self._idm_to_standstill(stop))
+        return accel
+
+    def _light_stop_gap(self) -> Optional[float]:
+        """Metres from the nose to the stop line this car must stop at now, or None."""
+        signals = getattr(self.road, "signals", None)
+        if signals is None or self.lane_index is None:
+            return None
+        stop = signals.stop_ahead(self.lane_index)
+        if stop is None or signals.state(stop, self.road.time) == GREEN:
+            return None
+        gap = self.lane.length - self.lane.local_coordinates(self.position)[0] - self.LENGTH / 2
+        v = max(float(self.speed), 0.0)
+        if gap < 0 or v * v / (2 * signals.params.traffic_stop_decel) > gap:
+            return None          # too late to stop: through on yellow (or a red just begun)
+        return float(gap)
+
+    def _idm_to_standstill(self, gap: float) -> float:
+        """IDM's acceleration towards a standing obstacle ``gap`` m ahead, kept
+        ``sim.lights.traffic_jam_m`` clear."""
+        v = max(float(self.speed), 0.0)
+        v0 = max(float(self.target_speed or 0.0), 0.1)
+        s_star = (self.road.signals.params.traffic_jam_m + v * self.TIME_WANTED
+                  + v * v / (2 * np.sqrt(self.COMFORT_ACC_MAX * -self.COMFORT_ACC_MIN)))
+        return float(self.COMFORT_ACC_MAX * (1 - (v / v0) ** self.DELTA - (s_star / max(gap, 0.05)) ** 2))
 
 
 class _NullObservation(ObservationType):
@@ -228,6 +268,8 @@ class RouteEnv(AbstractEnv):
         self.road = TrafficRoad(network=self.road_map.network, np_random=self.np_random,
                                   record_history=False)
         self.road.junction_of = self.road_map.junction_of
+        self.signals = Signals(self.road_map, self.sim_cfg.lights, int(route.seed))
+        self.road.signals, self.road.time = self.signals, 0.0
         lanes = self.path.lanes
         first = self.road_map.lane(lanes[0])
         ego = EgoVehicle(self.road, first.position(route.start_s, 0.0),
@@ -346,7 +388,9 @@ class RouteEnv(AbstractEnv):
         self._add_vehicle(li, float(np.clip(s, 0.0, lane.length - 3.0)), speed)
 
     def step(self, action):
+        self.road.time = float(self.time)     # the lights' clock during this step
         out = super().step(action)
+        self.road.time = float(self.time)
         self._manage_traffic()
         return out
 

@@ -35,8 +35,10 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from efficientfuser.control.planner import RoutePlanner
 from efficientfuser.eval.records import OUTSIDE_ROUTE_LANES
-from efficientfuser.sim import render
+from efficientfuser.rig import Rig
+from efficientfuser.sim import camera, render
 from efficientfuser.config import AgentConfig, SimConfig
+from efficientfuser.sim.lights import Signals
 from efficientfuser.sim.maps import RoadMap
 from efficientfuser.sim.monitor import InfractionMonitor
 from efficientfuser.sim.routes import RoutePath, heading_to_compass, world_to_ne
@@ -53,12 +55,14 @@ class Privileged:
     ego: Vehicle
     path: RoutePath
     road_map: RoadMap
+    signals: Optional[Signals] = None
 
 
 @dataclass
 class Observation:
-    front_rgb: Optional[np.ndarray]       # (H, W, 3) uint8, main view (None: not drawn)
-    focus_rgb: Optional[np.ndarray]       # (h, w, 3) uint8, zoomed view, same centre
+    front_rgb: Optional[np.ndarray]       # (H, W, 3) uint8, front camera or main view (None: not drawn)
+    focus_rgb: Optional[np.ndarray]       # (h, w, 3) uint8, narrow camera or zoomed view (None:
+                                          # none, the policy cuts the focus view from the front)
     speed: float                          # m/s
     position: tuple[float, float]         # (north, east) m, GPS-like
     compass: float                        # rad, clockwise from north
@@ -82,9 +86,12 @@ class SimWorld:
     """One reusable simulator: ``reset(route)`` -> Observation, ``step(control)`` ->
     Observation; ``done``, ``monitor`` and ``result()`` report the route. ``agent``: the route
     planner's distances that pick each observation's target point (the agent's, so that the
-    collected data's targets are the ones the agent will pick when it drives)."""
+    collected data's targets are the ones the agent will pick when it drives). ``rig``: the
+    cameras drawn when ``sim.views`` is "camera" (``efficientfuser.rig.camera_rig`` of the
+    recipe; default: that of the defaults with this ``sim`` and ``agent``)."""
 
-    def __init__(self, cfg: SimConfig | None = None, agent: AgentConfig | None = None) -> None:
+    def __init__(self, cfg: SimConfig | None = None, agent: AgentConfig | None = None,
+                 rig: Optional[Rig] = None) -> None:
         self.cfg = cfg or SimConfig()
         self.agent = agent or AgentConfig()
         a_lim = max(self.cfg.max_accel, self.cfg.max_brake)
@@ -97,10 +104,17 @@ class SimWorld:
                        "speed_range": (0.0, self.cfg.max_speed), "longitudinal": True,
                        "lateral": True, "clip": True},
         })
-        self.main_view = render.View(self.cfg.main_size, self.cfg.main_range_m,
-                                     self.cfg.view_center_ahead_m)
-        self.focus_view = render.View(self.cfg.focus_size, self.cfg.focus_range_m,
-                                      self.cfg.view_center_ahead_m)
+        self.rig = rig
+        if self.cfg.views == "camera":
+            if rig is None:
+                from efficientfuser.config import Config
+                from efficientfuser.rig import camera_rig
+
+                self.rig = camera_rig(Config(sim=self.cfg, agent=self.agent))
+            self.cameras = [camera.CameraView(spec, self.cfg.camera) for spec in self.rig.cameras]
+        else:
+            self.main_view = render.View(self.cfg.main_size, self.cfg.main_range_m, self.cfg.view_center_ahead_m)
+            self.focus_view = render.View(self.cfg.focus_size, self.cfg.focus_range_m, self.cfg.view_center_ahead_m)
         self.route: Optional[Route] = None
         self.monitor: Optional[InfractionMonitor] = None
         self.t = 0.0
@@ -118,7 +132,7 @@ class SimWorld:
         self.plan = self.path.global_plan(self.cfg.plan_spacing_m, self.cfg.plan_ring_points)
         self.planner = RoutePlanner(self.agent.planner_min_distance, self.agent.planner_max_distance)
         self.planner.set_route(self.plan)
-        self.monitor = InfractionMonitor(self.path, self.cfg)
+        self.monitor = InfractionMonitor(self.path, self.cfg, self.env.signals)
         self.t = 0.0
         self.steps = 0
         self._wall0 = time.perf_counter()
@@ -137,7 +151,7 @@ class SimWorld:
     def step(self, control) -> Observation:
         if self.monitor is None:
             raise RuntimeError("SimWorld.step before reset")
-        if self.cfg.trail_steps:
+        if self.cfg.trail_steps and self.cfg.views == "topdown":
             self._remember()
         self.env.step(control_to_action(control, self.cfg))
         self.t += self.cfg.dt
@@ -163,9 +177,26 @@ class SimWorld:
         return [v for v in self.env.road.vehicles if (v is not ego or self.cfg.draw_ego)
                 and np.linalg.norm(v.position - ego.position) <= 90]
 
-    def views(self) -> tuple[np.ndarray, np.ndarray]:
-        """(main, focus) views of this step. With ``sim.trail_s`` the other vehicles' trails
-        are drawn first (the previous steps' boxes), then every vehicle's box on top."""
+    def views(self) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """(main, focus) images of this step: the rig's front and focus cameras (focus None
+        without a focus camera), or the two top-down views."""
+        if self.cfg.views == "camera":
+            return self._camera_views()
+        return self._topdown_views()
+
+    def _camera_views(self) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        ego, p = self.ego, self.cfg.camera
+        boxes = [camera.vehicle_box(v, p) for v in self.env.road.vehicles if v is not ego]
+        signals = self.env.signals
+        for stop in signals.stop_lines:
+            boxes += camera.light_boxes(stop, signals.state(stop, self.t), self.cfg.lights)
+        pyramid = camera.get_pyramid(self.route.map_name, p.ground_ppm, p.ground_levels)
+        images = [view.render(pyramid, ego.position, ego.heading, boxes) for view in self.cameras]
+        return images[0], (images[1] if len(images) > 1 else None)
+
+    def _topdown_views(self) -> tuple[np.ndarray, np.ndarray]:
+        """With ``sim.trail_s`` the other vehicles' trails are drawn first (the previous steps'
+        boxes), then every vehicle's box on top."""
         ego = self.ego
         boxes = [(c, render.TRAIL) for _v, past in self._trail.values() for c in past]
         for v in self._drawn_vehicles():
@@ -189,7 +220,7 @@ class SimWorld:
             position=(float(ne[0]), float(ne[1])), compass=heading_to_compass(ego.heading),
             timestamp=float(self.t), command=int(command),
             target_point=(float(target[0]), float(target[1])),
-            privileged=Privileged(self.env.road, ego, self.path, self.env.road_map))
+            privileged=Privileged(self.env.road, ego, self.path, self.env.road_map, self.env.signals))
 
     def result(self) -> "EpisodeResult":
         m = self.monitor

@@ -1,0 +1,60 @@
+"""``efficientfuser sim render``: what the network sees on one drive, frame by frame."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+from efficientfuser.atomic import write_text
+from efficientfuser.config import ConfigError, load_config
+
+
+def render_command(suite: str = "sim-short", route: int = 0, out: Path = Path("outputs/render"),
+                   config: str = "sim_demo", driver: str = "expert", checkpoint: Optional[Path] = None,
+                   every: int = 1, set: Optional[list[str]] = None) -> int:
+    """Drive route --route of --suite and write its camera frames: front/NNNN.png and (with a
+    focus camera) focus/NNNN.png every --every steps, drive.gif (front | focus), and
+    camera.json (each camera's size, field of view, intrinsics K and mount) under --out.
+
+    The rig and the simulator are --config's (with --set overrides), or the checkpoint's when
+    --driver model drives with --checkpoint; --driver expert (default), blind or tracker."""
+    import imageio.v2 as imageio
+    from PIL import Image
+
+    from efficientfuser.rig import camera_rig
+    from efficientfuser.sim.commands import DRIVERS, EvalJob, checkpoint_config, make_driver, sim_config_of
+    from efficientfuser.sim.report import side_by_side
+    from efficientfuser.sim.suites import get_suite
+    from efficientfuser.sim.world import SimWorld, run_episode
+
+    if driver not in DRIVERS:
+        raise ConfigError(f"--driver: must be one of {', '.join(DRIVERS)}, got {driver!r}")
+    if driver == "model" and checkpoint is None:
+        raise ConfigError("--checkpoint: needed to render the model's drive")
+    if every < 1:
+        raise ConfigError(f"--every: must be >= 1, got {every}")
+    cfg = checkpoint_config(checkpoint) if driver == "model" else load_config(config, set or [])
+    routes = get_suite(suite)
+    if not 0 <= route < len(routes):
+        raise ConfigError(f"--route: {suite} has routes 0..{len(routes) - 1}, got {route}")
+    rig = camera_rig(cfg)
+    job = EvalJob(driver, str(checkpoint) if checkpoint else None, sim_config_of(cfg), None, config,
+                  cfg.agent, rig)
+    world = SimWorld(job.sim, cfg.agent, rig)
+    try:
+        result = run_episode(routes[route], make_driver(job), world=world, record_frames=True)
+    finally:
+        world.close()
+    out = Path(out)
+    frames = result.frames[::every]
+    for name, k in (("front", 0), ("focus", 1)):
+        if frames and frames[0][k] is not None:
+            (out / name).mkdir(parents=True, exist_ok=True)
+            for i, pair in enumerate(frames):
+                Image.fromarray(pair[k]).save(out / name / f"{i * every:04d}.png")
+    imageio.mimsave(out / "drive.gif", [side_by_side(*pair) for pair in frames], duration=0.2 * every, loop=0)
+    cameras = {"views": cfg.sim.views, "cameras": [c.describe() for c in rig.cameras] if cfg.sim.views == "camera" else []}
+    write_text(out / "camera.json", json.dumps(cameras, indent=2) + "\n")
+    print(f"{routes[route].route_id} ({routes[route].scenario}) driven by {driver}: {len(frames)} frames, "
+          f"route completion {result.route_completion:.0f} %, in {out}")
+    return 0
