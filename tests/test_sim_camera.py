@@ -234,3 +234,22 @@ def test_the_expert_waits_for_green_and_runs_no_red_light():
     assert result.completed and not result.infractions[RED_LIGHT]
     at_red = [(nose, v) for t, nose, v in waits if 15.0 < t < 20.0]
     assert all(v < 0.05 and -3.0 < nose < 0.0 for nose, v in at_red)      # stopped before the line
+
+
+def test_sim_render_writes_the_frames_a_gif_and_the_rig(tmp_path):
+    import json
+
+    from PIL import Image
+
+    from efficientfuser.sim.look import render_command
+
+    assert render_command(route=SIGNAL_ROUTES[0].index, out=tmp_path, every=10,
+                          set=["sim.timeout_base_s=4", "sim.timeout_per_m_s=0"]) == 0
+    fronts, focuses = sorted((tmp_path / "front").glob("*.png")), sorted((tmp_path / "focus").glob("*.png"))
+    assert len(fronts) == len(focuses) == 2                  # 4 s at 5 Hz, every 10th step
+    assert Image.open(fronts[0]).size == (128, 128) and (tmp_path / "drive.gif").stat().st_size > 0
+    rig = json.loads((tmp_path / "camera.json").read_text())["cameras"]
+    assert [c["id"] for c in rig] == ["rgb", "rgb_focus"]
+    focal = 64 / np.tan(np.radians(40.0) / 2)
+    assert rig[1]["intrinsics"][0] == pytest.approx([focal, 0.0, 64.0])
+    assert rig[1]["extrinsics"]["translation"] == [-1.5, 0.0, 2.0]
