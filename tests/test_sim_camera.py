@@ -253,3 +253,30 @@ def test_sim_render_writes_the_frames_a_gif_and_the_rig(tmp_path):
     focal = 64 / np.tan(np.radians(40.0) / 2)
     assert rig[1]["intrinsics"][0] == pytest.approx([focal, 0.0, 64.0])
     assert rig[1]["extrinsics"]["translation"] == [-1.5, 0.0, 2.0]
+
+
+def test_the_expert_does_not_yield_to_a_car_waiting_at_its_red_light():
+    world = SimWorld(SimConfig(views="topdown"))
+    route = _quiet(next(r for r in SIGNAL_ROUTES if r.scenario == "signal-right"))
+    world.reset(route)
+    mine = _stops(world)[0]
+    exit_arm = int(world.path.lanes[-1][1][-1])             # the right turn leaves by this arm ...
+    waiting = next(s for s in world.env.road_map.stop_lines if s.arm == exit_arm)   # ... beside its approach
+    assert waiting.group != mine.group
+    cars, expert, yielded = [], Expert(world.cfg), []
+
+    def hold(obs, control, w):
+        yielded.append(bool(cars) and expert.conflict is cars[0])
+        force(w, mine.group, GREEN)                           # the ego's green, the car's red
+        if not cars:                                          # the car stands at its line
+            lane = w.env.road_map.lane(waiting.lane)
+            s = lane.length - TrafficVehicle.LENGTH / 2 - LightParams().traffic_jam_m
+            car = TrafficVehicle(w.env.road, lane.position(s, 0.0), lane.heading_at(s), speed=0.0, target_speed=9.0)
+            car.route, car.target_lane_index = [waiting.lane], waiting.lane
+            w.env.road.vehicles.append(car)
+            cars.append(car)
+
+    result = run_episode(route, expert, world=world, on_step=hold)
+    world.close()
+    assert cars[0].light_stop and cars[0].speed < 0.1 and cars[0] in world.env.road.vehicles   # waits on
+    assert result.completed and not result.infractions[RED_LIGHT] and not any(yielded)

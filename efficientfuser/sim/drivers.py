@@ -102,10 +102,7 @@ class Expert:
 
     def _predict_other(self, v, road_map, times: np.ndarray, accel: float = 0.0):
         """(T, 2) positions and (T,) headings along the vehicle's own route, at constant speed
-        (``accel`` = 0) or speeding up at ``accel`` to its lane's speed limit; a car stopping
-        for its light (``light_stop``) stays where it is."""
-        if getattr(v, "light_stop", False):
-            return np.repeat(np.asarray(v.position, float)[None], len(times), 0), np.full(len(times), float(v.heading))
+        (``accel`` = 0) or speeding up at ``accel`` to its lane's speed limit."""
         lane_index = getattr(v, "target_lane_index", None) or v.lane_index
         route = list(getattr(v, "route", None) or [lane_index])
         keys = [r[:2] for r in route]
@@ -230,9 +227,11 @@ class Expert:
                 if lead_gap is None or gap < lead_gap:
                     lead_gap, lead_speed = gap, float(other.speed)
                 continue
+            if getattr(other, "light_stop", False):
+                continue                                   # it stops at its light, short of the junction
             po, ho = self._predict_other(other, pv.road_map, times)
             mask = self._overlap_buffered(pe, he, po, ho, L, W)
-            if other.speed < p.other_slow and not getattr(other, "light_stop", False):   # it may also speed up
+            if other.speed < p.other_slow:     # it may also speed up
                 pa, ha = self._predict_other(other, pv.road_map, times, accel=p.other_accel)
                 mask |= self._overlap_buffered(pe, he, pa, ha, L, W)
             hit = np.nonzero(mask)[0]

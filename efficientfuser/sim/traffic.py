@@ -395,8 +395,8 @@ class RouteEnv(AbstractEnv):
         return out
 
     def _manage_traffic(self) -> None:
-        """Take away the cars that are far, at a route's end, stuck in a gridlock or crashed
-        into each other; then new cars at each spawn lane's spawn point, ``Route.traffic.rate``
+        """Take away the cars that are far, at a route's end, stuck in a gridlock (standing, but
+        not at a red light) or crashed into each other; then new cars at each spawn lane's spawn point, ``Route.traffic.rate``
         a second per lane on average, up to ``sim.max_vehicles``."""
         t = self.sim_cfg.traffic
         ego = self.vehicle
@@ -410,7 +410,8 @@ class RouteEnv(AbstractEnv):
             at_end = (v.lane_index[1] in self.road_map.exit_nodes
                       and lane.local_coordinates(v.position)[0] > lane.length - t.leave_at_end_m)
             dt = 1.0 / self.config["policy_frequency"]
-            v.stopped_for = getattr(v, "stopped_for", 0.0) + dt if v.speed < t.stopped_speed else 0.0
+            slow = v.speed < t.stopped_speed and not getattr(v, "light_stop", False)   # not waiting for green
+            v.stopped_for = getattr(v, "stopped_for", 0.0) + dt if slow else 0.0
             v.crashed_for = getattr(v, "crashed_for", 0.0) + dt if v.crashed else 0.0
             stuck = v.stopped_for > t.stuck_s or v.crashed_for > t.crashed_s
             if not (far or at_end or stuck):
