@@ -280,3 +280,27 @@ def test_the_expert_does_not_yield_to_a_car_waiting_at_its_red_light():
     world.close()
     assert cars[0].light_stop and cars[0].speed < 0.1 and cars[0] in world.env.road.vehicles   # waits on
     assert result.completed and not result.infractions[RED_LIGHT] and not any(yielded)
+
+
+def test_the_recorded_sample_is_what_the_policy_is_handed(tmp_path):
+    from efficientfuser.data.dataset import DrivingDataset
+    from efficientfuser.data.features import model_inputs
+    from efficientfuser.sim.collect import collect
+
+    cfg = load_config("sim_demo", ["sim.timeout_base_s=3", "sim.timeout_per_m_s=0"])
+    rig = camera_rig(cfg)
+    route = SIGNAL_ROUTES[0]
+    seen = []
+    world = SimWorld(cfg.sim, cfg.agent, rig)
+    run_episode(route, Expert(cfg.sim), world=world, views=True,
+                on_step=lambda obs, control, w: seen.append((obs.front_rgb, obs.focus_rgb, obs.speed)))
+    world.close()
+    collect([route], tmp_path, cfg.sim, noise_fraction=0.0, agent_cfg=cfg.agent, rig=rig)
+    data = DrivingDataset(tmp_path, cfg, train=False)
+    for i in (0, 3):
+        raw = data.raw(i)
+        front, focus, speed = seen[int(raw.image.stem)]
+        sample = data[i]
+        handed = model_inputs(front, speed, np.zeros(2), 4, cfg, focus_rgb=focus)
+        assert np.array_equal(sample["main"].numpy(), handed["main"])
+        assert np.array_equal(sample["focus"].numpy(), handed["focus"])
