@@ -114,7 +114,8 @@ class CameraView:
         self.fog = (1.0 - np.exp(-d / params.fog_m))[:, None]                 # (N, 1)
         footprint = np.maximum(d / f, d * d / (z * f))                       # m a pixel spans
         level = np.ceil(np.log2(np.maximum(footprint * params.ground_ppm, 1.0)))
-        self.level = np.clip(level, 0, params.ground_levels - 1).astype(int)
+        level = np.clip(level, 0, params.ground_levels - 1).astype(int)
+        self.by_level = [np.nonzero(level == k)[0] for k in range(params.ground_levels)]   # into pix
 
     # -- projection
     def to_camera(self, pts: np.ndarray, ego_xy, heading: float) -> np.ndarray:
@@ -156,9 +157,8 @@ class CameraView:
         wx = ego_xy[0] + self.fwd * c - self.right * s
         wy = ego_xy[1] + self.fwd * s + self.right * c
         out = np.empty((len(self.pix), 3), dtype=np.float32)
-        for k, image in enumerate(pyramid.levels):
-            sel = self.level == k
-            if not sel.any():
+        for k, (image, sel) in enumerate(zip(pyramid.levels, self.by_level)):
+            if not len(sel):
                 continue
             ppm = pyramid.ppm / (1 << k)
             ci = np.clip(((wx[sel] - pyramid.x0) * ppm).astype(np.int64), 0, image.shape[1] - 1)
