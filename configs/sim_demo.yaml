@@ -37,9 +37,11 @@ control:
   # Beta mean: steer is decoded as that mean (TCP's rule snaps to full lock wherever one Beta
   # parameter is below 1), acc by TCP's rule, whose go/stop snap drives better than the mean
   beta_decode: mean_steer
-  # standing 10 s, creep 1.5 s (control/creep.py): a one-frame network cannot tell when the car
-  # it waits for has gone
-  creep_after_s: 10.0
+  # standing 22 s, creep 1.5 s (control/creep.py): a one-frame network cannot tell when the car
+  # it waits for has gone; 22 s is longer than a red light can last after its yellow
+  # (sim.lights: at most 2 + 11 + 3 + 2 s of red after 3 s of yellow), so it never creeps
+  # through a red one
+  creep_after_s: 22.0
 train:
   epochs: 2              # the first training; then the demo's rounds of takeovers + fine-tuning
   lr: 5.0e-4
@@ -52,6 +54,7 @@ train:
   ema_decay: 0.98        # export an average of the last ~50 steps: the fine-tuning ends at a flat lr
   channels_last: true
 sim:
+  blocked_s: 30.0        # longer than the creep's wait (control.creep_after_s): a stall creeps first
   views: camera          # the rig above, drawn by sim/camera.py
 demo:                    # what `efficientfuser demo` runs (config/demo.py says what each does)
   episodes: 32
