@@ -63,6 +63,8 @@ class ExpertParams(ConfigSection):
     light_stop_m: float = 1.0       # m: it stops its nose this far before a red light's line,
     light_lookahead_m: float = 60.0 # m: looking this far ahead for the next line,
     yellow_brake: float = 3.0       # m/s^2: and stops for a yellow that needs at most this
+    stop_line_clear_m: float = 1.0  # m: yielding astride a stop line, it plans to stop with its
+                                    # tail this far over (it stops up to stop_slack_m short)
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):

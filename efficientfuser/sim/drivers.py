@@ -35,9 +35,6 @@ from efficientfuser.sim.routes import world_to_ne, wrap
 from efficientfuser.sim.world import Observation
 
 
-STOP_LINE_CLEARANCE_M = 1.0     # a yielding car that has to clear a stop line plans to stop this far
-                                # past it (it stops up to stop_slack_m short)
-
 
 class Expert:
     """Privileged rule-based driver; ``step(obs) -> (throttle, steer, brake)``."""
@@ -258,13 +255,12 @@ class Expert:
             accel = min(accel, -need * p.hard_brake_margin)
         return accel
 
-    @staticmethod
-    def _clear_of_stop_line(path, s_stop: float, s_ego: float, length: float, s_limit: float) -> float:
-        """``s_stop`` moved on until the tail is over a stop line the nose has crossed (a car
-        that waits astride the line runs the red when it goes on), if that stays short of
-        ``s_limit``."""
+    def _clear_of_stop_line(self, path, s_stop: float, s_ego: float, length: float, s_limit: float) -> float:
+        """``s_stop`` moved on until the tail is ``sim.expert.stop_line_clear_m`` over a stop
+        line the nose has crossed (a car that waits astride the line runs the red when it goes
+        on), if that stays short of ``s_limit``."""
         for s_line, _stop in path.stop_lines:
-            clear = s_line + tail_offset(length) + STOP_LINE_CLEARANCE_M
+            clear = s_line + tail_offset(length) + self.p.stop_line_clear_m
             if s_ego + length / 2 > s_line and s_ego < clear and s_stop < clear <= s_limit:
                 return clear
         return s_stop
