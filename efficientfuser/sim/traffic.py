@@ -2,7 +2,8 @@
 
 ``RouteEnv`` is a highway-env environment on one of ``maps``' layouts with the ego on a planned
 route and IDM traffic that appears on the entry lanes around it (``Route.traffic``: the initial
-count, the spawn rate, a timed challenger at the ego's first junction) and leaves at the exits.
+count, the spawn rate, a timed challenger at the ego's first junction), stops at the red lights
+of the signalised junctions (``sim.lights``) and leaves at the exits.
 ``TrafficRoad`` is highway-env's regulated road (the lower-priority car of a predicted conflict
 stops) with its costly parts computed once per check; ``EgoVehicle`` is the driven car,
 ``TrafficVehicle`` the others. ``sim.world.SimWorld`` drives it and keeps the score.
