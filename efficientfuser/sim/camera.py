@@ -148,8 +148,9 @@ class CameraView:
             return img
         canvas = Image.fromarray(img)
         draw = ImageDraw.Draw(canvas)
+        eye = self.eye(ego_xy, heading)
         for dist, box in sorted(visible, key=lambda item: -item[0]):
-            self._draw_box(draw, box, dist, ego_xy, heading)
+            self._draw_box(draw, box, dist, ego_xy, heading, eye)
         return np.asarray(canvas).copy()
 
     def _ground(self, pyramid: GroundPyramid, ego_xy, heading: float) -> np.ndarray:
@@ -172,7 +173,8 @@ class CameraView:
         return np.array([ego_xy[0] + c * self.spec.x - s * self.spec.y,
                          ego_xy[1] + s * self.spec.x + c * self.spec.y, self.spec.z])
 
-    def _draw_box(self, draw: ImageDraw.ImageDraw, box: Box, dist: float, ego_xy, heading: float) -> None:
+    def _draw_box(self, draw: ImageDraw.ImageDraw, box: Box, dist: float, ego_xy, heading: float,
+                  eye: np.ndarray) -> None:
         world = box.corners()                                   # (8, 3)
         cam = self.to_camera(world, ego_xy, heading)            # (8, 3)
         near = self.params.near_m
@@ -184,7 +186,6 @@ class CameraView:
                             or px[:, 1].max() < 0 or px[:, 1].min() > self.h):
             return                                              # outside the picture
         normals, centres = box_faces(box)                       # (6, 3) each
-        eye = self.eye(ego_xy, heading)
         facing = ((eye - centres) * normals).sum(1) > 0
         fog = 1.0 - np.exp(-dist / self.params.fog_m)
         shade = AMBIENT + DIFFUSE * np.maximum(normals @ SUN, 0.0)

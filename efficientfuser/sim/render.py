@@ -46,14 +46,14 @@ class RoadRaster:
         surf = pygame.Surface((w, h))
         surf.fill(OFFROAD)
         lanes = road_map.network.lanes_list()
+        if details:          # under the road, so that where lanes meet the road covers them
+            self._draw_kerbs(surf, lanes)
         for lane in lanes:
             ss = np.linspace(0.0, lane.length, max(2, int(lane.length / 0.5) + 2))
             half = lane.width_at(0) / 2
             left = [self._px(lane.position(s, -half)) for s in ss]
             right = [self._px(lane.position(s, half)) for s in ss]
             pygame.draw.polygon(surf, ROAD, left + right[::-1])
-        if details:
-            self._draw_kerbs(surf, road_map)
         for c, r_in, r_out in road_map.junction_discs:   # keep roundabout islands off-road
             pygame.draw.circle(surf, OFFROAD, self._px(c), r_in * ppm)
             if details:
@@ -81,22 +81,15 @@ class RoadRaster:
         self.image = np.ascontiguousarray(pygame.surfarray.array3d(surf).swapaxes(0, 1))
         self.height, self.width = self.image.shape[:2]
 
-    def _draw_kerbs(self, surf, road_map: RoadMap) -> None:
-        """A kerb band just outside each lane's edges that are not shared with another lane
-        (drawn under the road, so where lanes meet the road covers it)."""
+    def _draw_kerbs(self, surf, lanes) -> None:
+        """A kerb band just outside both edges of every lane (the road drawn afterwards covers
+        it where lanes meet)."""
         width = max(1, int(round(KERB_M * self.ppm)))
-        for lane in road_map.network.lanes_list():
+        for lane in lanes:
             half = lane.width_at(0) / 2 + KERB_M / 2
             ss = np.linspace(0.0, lane.length, max(2, int(lane.length) + 2))
             for side in (-half, half):
                 pygame.draw.lines(surf, KERB, False, [self._px(lane.position(s, side)) for s in ss], width)
-        lanes = road_map.network.lanes_list()
-        for lane in lanes:       # the road again on top of the kerbs
-            ss = np.linspace(0.0, lane.length, max(2, int(lane.length / 0.5) + 2))
-            half = lane.width_at(0) / 2
-            left = [self._px(lane.position(s, -half)) for s in ss]
-            right = [self._px(lane.position(s, half)) for s in ss]
-            pygame.draw.polygon(surf, ROAD, left + right[::-1])
 
     def _px(self, p) -> tuple[float, float]:
         return ((float(p[0]) - self.x0) * self.ppm, (float(p[1]) - self.y0) * self.ppm)
