@@ -56,8 +56,9 @@ class SignalTiming:
 
 def draw_timing(params: LightParams, rng: np.random.Generator) -> SignalTiming:
     green = (float(rng.uniform(*params.green_s)), float(rng.uniform(*params.green_s)))
-    timing = SignalTiming(green, float(params.yellow_s), float(rng.uniform(*params.all_red_s)), 0.0)
-    return SignalTiming(green, timing.yellow, timing.all_red, float(rng.uniform(0.0, timing.cycle)))
+    yellow, all_red = float(params.yellow_s), float(rng.uniform(*params.all_red_s))
+    cycle = green[0] + green[1] + 2 * (yellow + all_red)
+    return SignalTiming(green, yellow, all_red, float(rng.uniform(0.0, cycle)))
 
 
 class Signals:
