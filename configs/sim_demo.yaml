@@ -64,6 +64,8 @@ demo:                    # what `efficientfuser demo` runs (config/demo.py says 
   intervention_waiting: 8
   finetune_epochs: 1
   last_finetune_epochs: 2
+  calibration_episodes: 8   # held-out expert drives where eq. 4's k_c, k_w are chosen
+  calibration_waiting: 4
   intervention_weight: 3.0
   expert_weight: 0.5
   repetitions: 4

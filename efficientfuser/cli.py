@@ -32,6 +32,8 @@ COMMANDS: dict[str, str] = {
     "data throughput": "efficientfuser.data.commands:throughput_command",
     "score": "efficientfuser.eval.commands:score_command",
     "attention": "efficientfuser.eval.attention:attention_command",
+    "calibrate-mixing": "efficientfuser.eval.calibrate:calibrate_mixing_command",
+    "ablate": "efficientfuser.ablate:ablate_command",
     "carla-eval": "efficientfuser.agents.leaderboard_run:carla_eval_command",
     "collect": "efficientfuser.sim.commands:collect_command",
     "interventions": "efficientfuser.sim.commands:interventions_command",

@@ -3,7 +3,8 @@ expert's watch and fine-tune it on the expert's takeovers, drive it closed loop 
 beside the expert and the blind baseline, and print and save the scores.
 
 Everything lands under ``--out`` (default ``outputs/demo``): ``data/expert`` and
-``data/interventions`` (TCP layout), ``model/`` (first training run) and ``model_tuned/``
+``data/interventions`` (TCP layout), ``heldout/`` (expert drives of other routes, never trained
+on, where eq. 4's ``k_c`` and ``k_w`` are calibrated), ``model/`` (first training run) and ``model_tuned/``
 (the fine-tuned run; its ``best/`` is the checkpoint driven; round r > 1 of interventions
 adds ``data/interventions_r`` and ``model_tuned_r``; with the onnx backend each driven
 ``best/`` also holds its ``model.onnx``), ``<policy>/results.json``
@@ -20,6 +21,8 @@ from typing import Optional
 from efficientfuser.atomic import write_text
 from efficientfuser.config import Config, load_config
 
+DONE = ".done"                        # written last into a finished collection
+
 
 def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
                  set: Optional[list[str]] = None) -> int:
@@ -27,26 +30,24 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
 
     Collect expert drives; train; then each intervention round: the model drives other
     training routes while the expert watches, the stretches where the expert had to take over
-    join the data, and the model is fine-tuned on all of it (HG-DAgger); last, the model, the
+    join the data, and the model is fine-tuned on all of it (HG-DAgger); then eq. 4's k_c and
+    k_w are calibrated on held-out expert drives (calibrate-mixing); last, the model, the
     expert and the blind baseline drive sim-short, and the scores are printed and saved.
     --set dotted.key=value overrides the recipe, e.g. --set demo.repetitions=2 or
     --set train.epochs=1 (the first training)."""
-    from efficientfuser.sim.commands import collect_command, evaluate
+    from efficientfuser.sim.commands import evaluate
     from efficientfuser.sim.report import score_table, write_report
 
     cfg = load_config(config, set or [])
     d = cfg.demo
     t0 = time.time()
     out = Path(out)
-    data = out / "data"
-    print(f"[1/4] collecting expert drives into {data / 'expert'}")
-    collect_command(out=data / "expert", episodes=d.episodes, waiting_episodes=d.waiting_episodes, config=config,
-                    workers=d.workers, set=set)
+    print(f"[1/4] collecting expert drives into {out / 'data' / 'expert'} and {out / HELDOUT}")
+    collect_expert(cfg, config, set, out / "data" / "expert")
+    collect_heldout(cfg, out / HELDOUT)
     print(f"[2/4] training {cfg.name} ({cfg.train.epochs} epochs)")
-    rounds = d.intervention_rounds if d.finetune_epochs > 0 else 0
-    weights = {"expert/*": d.expert_weight, "interventions*": d.intervention_weight}
-    tunes = round_configs(cfg, rounds, d.finetune_epochs, d.last_finetune_epochs, weights, d.finetune_freeze)
-    checkpoint = train_and_tune(cfg, tunes, out)
+    checkpoint = train_and_tune(cfg, demo_tunes(cfg), out)
+    calibration = calibrate_checkpoint(checkpoint, out / HELDOUT)
     print("[4/4] driving sim-short: model, expert, blind baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
@@ -59,6 +60,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     summary["model"]["ds_fraction_of_expert"] = round(
         summaries["model"]["driving_score"] / max(summaries["expert"]["driving_score"], 1e-6), 3)
     summary["model"]["checkpoint"] = str(checkpoint)
+    summary["model"]["calibration"] = calibration
     summary["wall_s"] = round(time.time() - t0, 1)
     write_text(out / "summary.json", json.dumps(summary, indent=2))
     write_report(out, summaries, "sim-short", gif_driver=("model", str(checkpoint)))
@@ -67,6 +69,61 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     print(f"model DS = {summary['model']['ds_fraction_of_expert']:.1%} of the expert's; "
           f"{out / 'summary.json'} and {out / 'report.md'} written in {summary['wall_s']:.0f} s")
     return 0
+
+
+HELDOUT = "heldout"                  # under --out: the calibration drives, outside data/
+HELDOUT_SEED0 = 70_000               # their training-route seeds (expert data 50k and 90k,
+HELDOUT_WAITING_SEED0 = 80_000       # interventions 60k and 100k)
+
+
+def collect_expert(cfg: Config, config: str, set: Optional[list[str]], out: Path) -> None:
+    """The recipe's expert drives (``demo.episodes`` + ``demo.waiting_episodes``) into ``out``,
+    unless a finished collection is there."""
+    from efficientfuser.sim.commands import collect_command
+
+    if (out / DONE).exists():
+        print(f"  {out}: collected before")
+        return
+    d = cfg.demo
+    collect_command(out=out, episodes=d.episodes, waiting_episodes=d.waiting_episodes, config=config,
+                    workers=d.workers, set=set)
+    write_text(out / DONE, "")
+
+
+def collect_heldout(cfg: Config, out: Path) -> None:
+    """Expert drives of training routes on seeds no training run uses (``demo.calibration_episodes``
+    and ``demo.calibration_waiting``), for :func:`calibrate_checkpoint`."""
+    from efficientfuser.data.sources import needed_future
+    from efficientfuser.sim.commands import collect_routes
+    from efficientfuser.sim.suites import training_routes
+
+    d = cfg.demo
+    if d.calibration_episodes + d.calibration_waiting == 0 or (out / DONE).exists():
+        return
+    routes = (training_routes(d.calibration_episodes, seed0=HELDOUT_SEED0)
+              + training_routes(d.calibration_waiting, seed0=HELDOUT_WAITING_SEED0, waiting=True))
+    stats = collect_routes(routes, out, cfg, workers=d.workers, run_on=needed_future(cfg))
+    print(f"  held-out drives: {stats.kept}/{stats.episodes} kept, {stats.frames} frames in {out}")
+    write_text(out / DONE, "")
+
+
+def calibrate_checkpoint(checkpoint: Path, heldout: Path) -> Optional[dict]:
+    """eq. 4's ``k_c``, ``k_w`` chosen on ``heldout`` and written into the checkpoint's config
+    (``calibrate-mixing``); its report, or None without held-out drives."""
+    from efficientfuser.eval.calibrate import calibrate_mixing_command, calibration_of
+
+    if not (heldout / DONE).exists():
+        return None
+    calibrate_mixing_command(checkpoint=checkpoint, data=[str(heldout)])
+    return calibration_of(checkpoint)
+
+
+def demo_tunes(cfg: Config) -> list[Config]:
+    """The fine-tuning recipe of each of ``cfg.demo``'s intervention rounds."""
+    d = cfg.demo
+    rounds = d.intervention_rounds if d.finetune_epochs > 0 else 0
+    weights = {"expert/*": d.expert_weight, "interventions*": d.intervention_weight}
+    return round_configs(cfg, rounds, d.finetune_epochs, d.last_finetune_epochs, weights, d.finetune_freeze)
 
 
 def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
@@ -85,14 +142,15 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
     rounds = len(tunes)
     for r, tune in enumerate(tunes, start=1):
         suffix = "" if r == 1 else f"_{r}"
-        print(f"[3/4] intervention round {r}/{rounds}: the model drives, the expert takes "
-              f"over where needed; fine-tuning on all the data ({tune.train.epochs} epochs, "
-              f"weights {tune.data.weights})")
-        interventions_command(checkpoint=checkpoint, out=data / f"interventions{suffix}",
-                              episodes=d.intervention_episodes, waiting_episodes=d.intervention_waiting,
-                              workers=d.workers, backend=d.backend, route_block=r - 1 if d.rotate_routes else 0)
         tuned = out / f"model_tuned{suffix}"
-        if not (tuned / "best" / "model.safetensors").exists():
+        if not (tuned / "best" / "model.safetensors").exists():    # else its round ran before
+            print(f"[3/4] intervention round {r}/{rounds}: the model drives, the expert takes "
+                  f"over where needed; fine-tuning on all the data ({tune.train.epochs} epochs, "
+                  f"weights {tune.data.weights})")
+            interventions_command(checkpoint=checkpoint, out=data / f"interventions{suffix}",
+                                  episodes=d.intervention_episodes, waiting_episodes=d.intervention_waiting,
+                                  workers=d.workers, backend=d.backend,
+                                  route_block=r - 1 if d.rotate_routes else 0)
             fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint)
         checkpoint = tuned / "best"
         prepare_checkpoint(checkpoint, d.backend)

@@ -33,7 +33,7 @@ def test_recipes_set_what_the_paper_rows_change():
     ({"model": {"decoder_depth": 0}}, r"model.decoder_depth: must be >= 1"),
     ({"model": {"main_size": [100, 256]}}, r"model.main_size: must be \[height, width\], multiples of 32"),
     ({"model": {"dpeth": 3}}, r"model.dpeth: unknown field"),
-    ({"control": {"mixing": "average"}}, r"control.mixing: must be 'dynamic' or 'tcp'"),
+    ({"control": {"mixing": "average"}}, r"control.mixing: must be one of \('dynamic', 'tcp', 'control', 'trajectory'\)"),
     ({"model": {"attention_window": 0}}, r"model.attention_window: must be >= 1, got 0"),
     ({"model": {"attention_window": 8, "pretrained": "timm-hub"}},
      r"model.attention_window: ImageNet weights hold 7x7 attention-bias tables: keep 7"),

@@ -69,6 +69,20 @@ def test_torchscript_exporter_matches_eager_pytorch(tiny_export, tmp_path):
     _assert_matches_eager(onnx_model, model, cfg, seed=5)
 
 
+def test_a_model_without_the_focus_view_exports_without_its_input(tmp_path):
+    from efficientfuser.config import ConfigError
+    from efficientfuser.deploy.lanes import export_lanes
+
+    cfg = load_config("cpu_tiny", ["model.focus_view=false"])
+    torch.manual_seed(0)
+    model = build_model(cfg.model, load_pretrained=False).eval()
+    onnx_model = OnnxModel(export_onnx(model, cfg, tmp_path / "main_only.onnx", dynamo=False), threads=1)
+    assert onnx_model.inputs == ["main", "speed", "target_point", "command"]
+    _assert_matches_eager(onnx_model, model, cfg, seed=2)     # fed every input, the focus one left out
+    with pytest.raises(ConfigError, match="focus_view is false"):
+        export_lanes(model, cfg, tmp_path / "lanes")
+
+
 def test_policy_drives_the_same_on_torch_and_onnx(tiny_export):
     _, cfg, folder = tiny_export
     h, w = cfg.data.camera_size

@@ -93,9 +93,12 @@ def test_route_folders_reached_through_links_are_read_once(tmp_path, data):
     (root / "a").symlink_to(data / "route_000", target_is_directory=True)
     (root / "b").symlink_to(data / "route_001", target_is_directory=True)
     (root / "again").symlink_to(data / "route_001", target_is_directory=True)   # the same folder
-    (root / "loop").symlink_to(root, target_is_directory=True)                  # a cycle
     report = check_dataset(root, CFG)
     assert report.ok and report.routes == 2 and report.samples == 8
+    (root / "loop").symlink_to(root, target_is_directory=True)                  # a cycle: refused
+    report = check_dataset(root, CFG)
+    assert [p.kind for p in report.problems] == ["bad_value"]
+    assert str(report.problems[0]).endswith(f"symlink loop: {root / 'loop'} points back to {root}")
 
 
 # ---------------------------------------------------------------------------- atomic writes

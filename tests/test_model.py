@@ -7,6 +7,7 @@ import torch
 from efficientfuser.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from efficientfuser.config import load_config
 from efficientfuser.deploy.profile import PAPER_NUMBERS
+from efficientfuser.interface import TRAINING_OUTPUTS
 from efficientfuser.model import OUTPUT_NAMES, build_model, example_inputs
 from efficientfuser.model.backbone import EfficientVitBackbone, PretrainedWeightsError
 
@@ -23,8 +24,9 @@ def test_every_configuration_runs_forward_and_backward(name):
     expected = {"waypoints": (2, 4, 2), "alpha": (2, 2), "beta": (2, 2), "future_alpha": (2, f, 2),
                 "future_beta": (2, f, 2), "pred_speed": (2, 1), "feature": (2, 256),
                 "future_feature": (2, f, 256), "pred_loss_control": (2, 1),
-                "pred_loss_waypoint": (2, 1), "prefer": (2, 1)}
-    assert set(out) == set(OUTPUT_NAMES)
+                "pred_loss_waypoint": (2, 1), "prefer": (2, 1),
+                "traj_feature": (2, 256), "value_traj": (2, 1), "value_ctrl": (2, 1)}
+    assert set(out) == set(OUTPUT_NAMES) | set(TRAINING_OUTPUTS)
     assert {k: tuple(v.shape) for k, v in out.items()} == expected
     assert all(torch.isfinite(v).all() for v in out.values())
     assert ((out["prefer"] >= 0) & (out["prefer"] <= 1)).all()
@@ -36,6 +38,88 @@ def test_every_configuration_runs_forward_and_backward(name):
     params_m = sum(p.numel() for p in model.parameters()) / 1e6
     paper_params, _ = PAPER_NUMBERS[name]
     assert abs(params_m - paper_params) / paper_params < 0.03, params_m
+
+
+# the model options that are not a paper recipe of their own, at the tiny recipe's size
+MODEL_OPTIONS = [["model.focus_view=false"], ["model.future_head=tcp_gru"], ["model.learnable_tokens=false"],
+                 ["model.focus_view=false", "model.future_head=tcp_gru"]]
+
+
+@pytest.mark.parametrize("options", MODEL_OPTIONS, ids=lambda o: ",".join(o))
+def test_every_model_option_runs_forward_and_backward(options):
+    cfg = load_config("cpu_tiny", options)
+    torch.manual_seed(0)
+    model = build_model(cfg.model, load_pretrained=False)
+    out = model(**example_inputs(cfg.model, batch=2))
+    assert set(out) == set(OUTPUT_NAMES) | set(TRAINING_OUTPUTS)
+    assert out["future_alpha"].shape == (2, cfg.model.future_steps, 2)
+    assert all(torch.isfinite(v).all() for v in out.values())
+    sum(v.float().mean() for v in out.values()).backward()
+    assert [n for n, p in model.named_parameters() if p.grad is None] == []
+
+
+def test_without_the_focus_view_the_focus_input_is_read_by_nothing():
+    cfg = load_config("cpu_tiny", ["model.focus_view=false"])
+    torch.manual_seed(0)
+    model = build_model(cfg.model, load_pretrained=False).eval()
+    assert model.focus_backbone is None and model.fusions is None and model.n_focus == 0
+    assert model.token_groups["focus"] == (5, 5)
+    x = example_inputs(cfg.model, batch=1)
+    with torch.no_grad():
+        a = model(**x)
+        b = model(**{**x, "focus": torch.rand_like(x["focus"])})
+    for k in OUTPUT_NAMES:
+        assert torch.equal(a[k], b[k]), k
+    full = build_model(load_config("cpu_tiny").model, load_pretrained=False)
+    assert sum(p.numel() for p in model.parameters()) < 0.7 * sum(p.numel() for p in full.parameters())
+
+
+def test_the_speed_is_predicted_from_the_images_alone():
+    """TCP's intermediate supervision: the speed head sees the image path before the speed
+    measurement joins, so it cannot copy its input; the waypoints do read the speed."""
+    cfg = load_config("cpu_tiny")
+    torch.manual_seed(0)
+    model = build_model(cfg.model, load_pretrained=False).eval()
+    x = example_inputs(cfg.model, batch=2)
+    with torch.no_grad():
+        a = model(**x)
+        b = model(**{**x, "speed": x["speed"] + 0.5})
+        c = model(**{**x, "main": torch.rand_like(x["main"])})
+    assert torch.equal(a["pred_speed"], b["pred_speed"])
+    assert not torch.allclose(a["waypoints"], b["waypoints"])
+    assert not torch.allclose(a["pred_speed"], c["pred_speed"])
+
+
+def test_tcp_future_head_attends_over_the_image_tokens():
+    cfg = load_config("cpu_tiny", ["model.future_head=tcp_gru"])
+    torch.manual_seed(0)
+    model = build_model(cfg.model, load_pretrained=False).eval()
+    n_tokens = model.n_focus + model.n_main
+    assert model.control.future.attend[-1].out_features == n_tokens
+    x = example_inputs(cfg.model, batch=1)
+    with torch.no_grad():
+        out = model(**x)
+    assert out["future_alpha"].shape == (1, cfg.model.future_steps, 2)
+    assert (out["future_alpha"] > 0).all() and (out["future_beta"] > 0).all()
+    mlp = build_model(load_config("cpu_tiny").model, load_pretrained=False)
+    extra = sum(p.numel() for p in model.parameters()) - sum(p.numel() for p in mlp.parameters())
+    assert 0.5e6 < extra < 1.0e6, extra      # why the paper's size leaves it out (docs/method.md)
+
+
+def test_parts_not_from_imagenet_start_from_a_truncated_normal():
+    cfg = load_config("cpu_tiny")
+    torch.manual_seed(0)
+    model = build_model(cfg.model, load_pretrained=False)
+    backbones = {id(m) for b in (model.main_backbone, model.focus_backbone) for m in b.modules()}
+    linears = [m for m in model.modules() if isinstance(m, torch.nn.Linear) and id(m) not in backbones]
+    weights = torch.cat([m.weight.flatten() for m in linears])
+    assert len(linears) > 20
+    assert weights.abs().max() <= 0.04 + 1e-7                 # cut at 2 standard deviations
+    assert weights.std().item() == pytest.approx(0.02 * 0.880, rel=0.02)   # a normal cut at 2 sd
+    assert all(m.bias is None or not m.bias.any() for m in linears)
+    cfg.model.init_std = 0.0                                  # PyTorch's init: fan-in scaled
+    default = build_model(cfg.model, load_pretrained=False)
+    assert default.measurements.speed[0].weight.abs().max() > 0.1     # fan-in 1: U(-1, 1)
 
 
 def test_seeded_construction_and_forward_are_deterministic():

@@ -22,7 +22,8 @@ def small_config(mixing: str = "dynamic") -> Config:
 
 
 class FakeModel:
-    """Straight waypoints (desired 4 m/s), Beta giving throttle 1/3 and steer 0, prefer 0.6."""
+    """Straight waypoints (desired 4 m/s), Beta giving throttle 1/3 and steer 0, predicted losses
+    giving Prefer sigmoid(0.5 - 0.1) at k = 1; its own ``prefer`` output (0.6) is not used."""
 
     def __init__(self, **override):
         self.outputs = {
@@ -70,15 +71,16 @@ def test_normal_step_dynamic_hand_numbers():
     model = FakeModel()
     controls, diag = policy(model).step(readings())
     # tracker: desired 4 m/s, speed 3 -> throttle 0.75 (clipped), steer 0; control branch 1/3
-    # mix with Prefer 0.6: 0.6 * 1/3 + 0.4 * 0.75 = 0.5
-    assert controls.throttle == pytest.approx(0.5)
+    # mix with Prefer p = sigmoid(0.5 - 0.1): p * 1/3 + (1 - p) * 0.75
+    p = 1 / (1 + math.exp(-0.4))
+    assert controls.throttle == pytest.approx(p / 3 + (1 - p) * 0.75)
     assert controls.steer == pytest.approx(0.0) and controls.brake == 0.0
-    assert diag["branch"] == "ctrl" and diag["control_weight"] == pytest.approx(0.6)
+    assert diag["branch"] == "ctrl" and diag["control_weight"] == pytest.approx(p)
     assert diag["reason"] is None
     assert diag["target_point"] == pytest.approx((10.0, 0.0))   # north of us, facing north
     assert diag["ctrl"]["throttle"] == pytest.approx(1 / 3) and diag["traj"]["throttle"] == 0.75
     assert diag["pred_loss_control"] == pytest.approx(0.1)
-    assert diag["prefer_from_losses"] == pytest.approx(1 / (1 + math.exp(-0.4)))
+    assert diag["prefer"] == pytest.approx(p) and diag["prefer_network"] == pytest.approx(0.6)
     assert len(diag["waypoints"]) == 4
     batch = model.calls[0]
     assert batch["main"].shape == (1, 3, 64, 64) and batch["focus"].shape == (1, 3, 32, 32)
@@ -124,6 +126,23 @@ def test_beta_decode_chosen_by_config():
 def test_prefer_computed_from_losses_when_model_gives_none():
     controls, diag = policy(FakeModel(prefer=None)).step(readings())
     assert diag["prefer"] == pytest.approx(1 / (1 + math.exp(-0.4)))   # sigmoid(0.5 - 0.1)
+    assert diag["prefer_network"] is None
+
+
+def test_prefer_uses_the_configs_calibrated_k():
+    """calibrate-mixing writes k_c, k_w into config.yaml, not into the exported graph."""
+    p = DrivingPolicy(FakeModel(), small_config())
+    p.cfg.model.k_c, p.cfg.model.k_w = 10.0, 0.5
+    p.set_route(ROUTE)
+    _, diag = p.step(readings())
+    assert diag["prefer"] == pytest.approx(1 / (1 + math.exp(-(0.5 * 0.5 - 10.0 * 0.1))))
+
+
+@pytest.mark.parametrize("mixing, weight", [("control", 1.0), ("trajectory", 0.0)])
+def test_one_branch_mixing_modes(mixing, weight):
+    controls, diag = policy(mixing=mixing).step(readings())
+    assert diag["control_weight"] == weight
+    assert controls.throttle == pytest.approx(1 / 3 if weight else 0.75)
 
 
 def test_gps_position():
@@ -241,8 +260,9 @@ def test_torch_model_adapter():
                     "prefer": torch.full((b, 1), 0.7)}
 
     controls, diag = policy(TorchModel(Tiny())).step(readings())
-    # ctrl: acc 0, steer 0; tracker throttle 0.75; 0.7 * 0 + 0.3 * 0.75
-    assert diag["reason"] is None and controls.throttle == pytest.approx(0.225)
+    # ctrl: acc 0, steer 0; tracker throttle 0.75; Prefer p = sigmoid(1 - 0): p * 0 + (1 - p) * 0.75
+    p = 1 / (1 + math.exp(-1.0))
+    assert diag["reason"] is None and controls.throttle == pytest.approx((1 - p) * 0.75)
 
 
 @pytest.mark.slow

@@ -1,6 +1,8 @@
 """Losses, the schedule, overfitting, resume and DDP of the training recipe."""
 from __future__ import annotations
 
+import dataclasses
+
 import os
 import subprocess
 import sys
@@ -55,13 +57,22 @@ def test_losses_are_zero_at_the_targets_and_use_l1_without_distributions(tiny_da
     perfect = {"waypoints": batch["waypoints"], "alpha": batch["action_alpha"], "beta": batch["action_beta"],
                "future_alpha": batch["future_alpha"], "future_beta": batch["future_beta"],
                "pred_speed": batch["speed_target"], "feature": batch["feature"],
-               "future_feature": batch["future_feature"]}
+               "future_feature": batch["future_feature"], "traj_feature": batch["feature"],
+               "value_traj": batch["value"][:, None], "value_ctrl": batch["value"][:, None]}
     b = batch["main"].shape[0]
     perfect["pred_loss_waypoint"] = torch.zeros(b, 1)
     perfect["pred_loss_control"] = torch.zeros(b, 1)
     losses = compute_losses(perfect, batch, LossConfig())
-    for k in ("waypoint", "control", "future_control", "speed", "feature", "future_feature", "loss_estimator"):
+    assert set(losses) == {f.name for f in dataclasses.fields(LossConfig)} - {"action_concentration"} | {"total"}
+    for k in ("waypoint", "control", "future_control", "speed", "feature", "traj_feature", "future_feature",
+              "value", "loss_estimator"):
         assert losses[k].item() == pytest.approx(0.0, abs=1e-5), k
+    # TCP's value term: MSE of both branches' values, weighted 0.001, only where there is a value
+    assert batch["has_value"].all()
+    off = dict(perfect, value_traj=perfect["value_traj"] + 1.0, value_ctrl=perfect["value_ctrl"] - 2.0)
+    assert compute_losses(off, batch, LossConfig())["value"].item() == pytest.approx(5.0)
+    no_value = dict(batch, has_value=torch.zeros(b))
+    assert compute_losses(off, no_value, LossConfig())["value"].item() == 0.0
     # without Beta targets the control term is the L1 between Beta mean and [acc, steer]
     nodist = dict(batch, has_dist=torch.zeros(b), future_has_dist=torch.zeros_like(batch["future_has_dist"]))
     guess = dict(perfect, alpha=torch.full((b, 2), 2.0), beta=torch.full((b, 2), 2.0))   # mean 0.5 -> 0
@@ -85,7 +96,8 @@ def test_action_concentration_makes_beta_targets_from_the_actions(tiny_data):
     out = {"waypoints": batch["waypoints"], "alpha": alpha, "beta": beta, "future_alpha": fa,
            "future_beta": fb, "pred_speed": batch["speed_target"], "feature": batch["feature"],
            "future_feature": batch["future_feature"], "pred_loss_waypoint": torch.zeros(b, 1),
-           "pred_loss_control": torch.zeros(b, 1)}
+           "pred_loss_control": torch.zeros(b, 1), "traj_feature": batch["feature"],
+           "value_traj": batch["value"][:, None], "value_ctrl": batch["value"][:, None]}
     weights = LossConfig(action_concentration=kappa)
     losses = compute_losses(out, nodist, weights)
     assert losses["control"].item() == pytest.approx(0.0, abs=1e-5)

@@ -14,12 +14,13 @@ from efficientfuser.config.demo import DemoConfig
 from efficientfuser.config.loading import (RECIPES_DIR, REPO_ROOT, Config, config_from_dict, load_config,
                                            recipe_names, resolve_recipe)
 from efficientfuser.config.section import ConfigError, ConfigSection
-from efficientfuser.config.sections import (BACKENDS, BETA_DECODES, IMAGE_STAGES, IMAGENET_WINDOW, PRECISIONS,
+from efficientfuser.config.sections import (BACKENDS, BETA_DECODES, FUTURE_HEADS, IMAGE_STAGES, IMAGENET_WINDOW,
+                                            MIXINGS, PRECISIONS,
                                             AgentConfig, ControlConfig, DataConfig, LossConfig, ModelConfig,
                                             TrainConfig)
 from efficientfuser.config.sim import CameraParams, ExpertParams, LightParams, SimConfig, TrafficParams
 
-__all__ = ["BACKENDS", "BETA_DECODES", "IMAGE_STAGES", "IMAGENET_WINDOW", "PRECISIONS", "RECIPES_DIR", "REPO_ROOT",
+__all__ = ["BACKENDS", "BETA_DECODES", "FUTURE_HEADS", "MIXINGS", "IMAGE_STAGES", "IMAGENET_WINDOW", "PRECISIONS", "RECIPES_DIR", "REPO_ROOT",
            "AgentConfig", "CameraParams", "Config", "ConfigError", "ConfigSection", "ControlConfig", "DataConfig", "DemoConfig", "ExpertParams", "LightParams", "LossConfig",
            "ModelConfig", "SimConfig", "TrafficParams", "TrainConfig", "config_from_dict", "load_config", "recipe_names",
            "resolve_recipe"]

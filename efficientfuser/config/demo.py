@@ -31,6 +31,9 @@ class DemoConfig(ConfigSection):
                                       # spread of the score between training seeds
     rotate_routes: bool = False       # round r drives the r-th block of training routes (other
                                       # traffic) instead of the same routes every round
+    calibration_episodes: int = 8     # held-out expert drives of other training routes ...
+    calibration_waiting: int = 4      # ... and waiting ones, where k_c and k_w of eq. 4 are
+                                      # chosen (calibrate-mixing); 0 and 0: no calibration
     repetitions: int = 4              # sim-short driven this many times, the traffic reseeded
                                       # each time: one repetition's 32 routes leave the score's
                                       # standard error at ~5 points
@@ -41,7 +44,8 @@ class DemoConfig(ConfigSection):
     def validate(self) -> None:
         s = self._section
         for name in ("episodes", "waiting_episodes", "intervention_rounds", "intervention_episodes",
-                     "intervention_waiting", "finetune_epochs", "last_finetune_epochs"):
+                     "intervention_waiting", "finetune_epochs", "last_finetune_epochs",
+                     "calibration_episodes", "calibration_waiting"):
             _check(getattr(self, name) >= 0, s, name, f"must be >= 0, got {getattr(self, name)}")
         for name in ("intervention_weight", "expert_weight"):
             _check(getattr(self, name) >= 0, s, name, f"must be >= 0, got {getattr(self, name)}")

@@ -66,7 +66,12 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if value is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]
-        return _coerce(value, inner[0], where)
+        for alternative in inner[:-1]:         # the first that takes the value (bool | str)
+            try:
+                return _coerce(value, alternative, where)
+            except ConfigError:
+                pass
+        return _coerce(value, inner[-1], where)
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: must be a mapping, got {type(value).__name__}")

@@ -13,6 +13,7 @@ from efficientfuser.config.section import ConfigSection, _check
 # 7x7 windows at ImageNet's 224 (the size of the attention-bias tables in timm's weights)
 IMAGE_STAGES = 3
 IMAGENET_WINDOW = 7
+FUTURE_HEADS = ("mlp", "tcp_gru")     # model.future_head (model/heads.py)
 
 
 @dataclass
@@ -27,6 +28,9 @@ class ModelConfig(ConfigSection):
     attention_window: int = IMAGENET_WINDOW  # the backbones' local attention window (timm's and
                                              # ImageNet's 7); a stage whose grid fits in it attends
                                              # over the whole grid, else over padded windows
+    focus_view: bool = True                  # False: the main camera alone (no focus backbone,
+                                             # no fusion, no focus tokens; the ablation of the
+                                             # focus view)
     cross_attention: bool = True             # fuse the two views after every backbone stage
     cross_attention_heads: int = 4
     cross_attention_pool0: int = 2           # key/value pooling of the stage-0 maps (1 = none)
@@ -40,6 +44,13 @@ class ModelConfig(ConfigSection):
     head_hidden: int = 256
     feature_dim: int = 256                   # the expert's latent (Roach: 256)
     future_steps: int = 4                    # future control steps supervised
+    future_head: str = "mlp"                 # the future control steps: "mlp" (one layer a step
+                                             # on [X_c, waypoint GRU state]) | "tcp_gru" (TCP's
+                                             # control GRU with waypoint-guided attention over
+                                             # the image tokens; +0.72 M parameters)
+    init_std: float = 0.02                   # the parts not taken from ImageNet backbones (fusion,
+                                             # decoder, heads): linear weights ~ N(0, std) cut at
+                                             # 2 std, biases 0; 0: PyTorch's default init
     k_c: float = 1.0                         # loss estimator scale of the control loss (eq. 4)
     k_w: float = 1.0                         # loss estimator scale of the waypoint loss (eq. 4)
     pretrained: Optional[str] = None         # None | "timm-hub" | path to a timm checkpoint file
@@ -62,6 +73,9 @@ class ModelConfig(ConfigSection):
         _check(self.num_waypoints >= 1, s, "num_waypoints", "must be >= 1")
         _check(0 <= self.future_steps <= self.num_waypoints, s, "future_steps",
                f"must be in [0, num_waypoints={self.num_waypoints}]")
+        _check(self.future_head in FUTURE_HEADS, s, "future_head",
+               f"must be one of {FUTURE_HEADS}, got {self.future_head!r}")
+        _check(self.init_std >= 0, s, "init_std", f"must be >= 0 (0: PyTorch's init), got {self.init_std}")
         _check(self.cross_attention_pool0 >= 1, s, "cross_attention_pool0", "must be >= 1")
         for name in ("cross_attention_heads", "gru_hidden", "head_hidden", "feature_dim"):
             _check(getattr(self, name) >= 1, s, name, f"must be >= 1, got {getattr(self, name)}")
@@ -80,11 +94,22 @@ class DataConfig(ConfigSection):
     """How camera images and measurements become model inputs (shared by dataset and agents)."""
 
     _section: ClassVar[str] = "data"
+    augments: ClassVar[tuple[str, ...]] = ("none", "jitter", "tcp")
+    augment_schedules: ClassVar[tuple[str, ...]] = ("epoch", "run")
     camera_size: tuple[int, int] = (256, 900)    # (H, W) of the recorded front camera (TCP)
     focus_crop: float = 0.5                      # focus view = centre crop of this fraction of
                                                  # the main crop, resized to model.focus_size
     speed_scale: float = 12.0                    # speed input = speed / speed_scale (TCP)
-    augment: bool = True                         # photometric jitter on training samples only
+    # augmentation of training samples (data/augment.py): "none", "jitter" (this project's
+    # colour jitter) or "tcp" (TCP's imgaug pipeline, data/tcp_augment.py); older configs' true /
+    # false are read as "jitter" / "none"
+    augment: bool | str = "jitter"
+    augment_schedule: str = "epoch"              # "tcp": TCP's image count, which sets the ops'
+                                                 # strength: "epoch" as TCP ran (per loader
+                                                 # worker, from 0 each epoch: index / workers),
+                                                 # "run" one count over the run (epoch x len + index)
+    augment_workers: int = 8                     # "tcp", "epoch": loader workers x processes the
+                                                 # count is spread over (TCP: 8 a process)
     waypoint_stride: int = 1                     # recorded frames from one waypoint (and future
                                                  # control step) to the next: 1 for TCP's 2 Hz
                                                  # data; control.waypoint_dt = stride x frame step
@@ -99,6 +124,13 @@ class DataConfig(ConfigSection):
 
     def validate(self) -> None:
         s = self._section
+        if isinstance(self.augment, bool):       # configs from before the kinds: true was the jitter
+            self.augment = "jitter" if self.augment else "none"
+        _check(self.augment in self.augments, s, "augment",
+               f"must be one of {', '.join(self.augments)}, got {self.augment!r}")
+        _check(self.augment_schedule in self.augment_schedules, s, "augment_schedule",
+               f"must be one of {', '.join(self.augment_schedules)}, got {self.augment_schedule!r}")
+        _check(self.augment_workers >= 1, s, "augment_workers", f"must be >= 1, got {self.augment_workers}")
         self.camera_size = tuple(int(v) for v in self.camera_size)
         self.gps_scale = tuple(float(v) for v in self.gps_scale)
         _check(len(self.camera_size) == 2 and min(self.camera_size) >= 32, s, "camera_size",
@@ -130,7 +162,9 @@ class LossConfig(ConfigSection):
     future_control: float = 1.0
     speed: float = 0.05
     feature: float = 0.05
+    traj_feature: float = 0.05
     future_feature: float = 0.05
+    value: float = 0.001
     loss_estimator: float = 1.0
     # samples without Beta targets (has_dist 0): 0 = L1 on the Beta mean; k > 0 = the same KL as
     # with targets, against Beta(1 + k m, 1 + k (1 - m)) whose mode m is the expert's action
@@ -208,6 +242,7 @@ class TrainConfig(ConfigSection):
 
 
 BACKENDS = ("torch", "onnx")          # what runs the network when driving (control.backend)
+MIXINGS = ("dynamic", "tcp", "control", "trajectory")   # control.mixing (control/mixing.py)
 BETA_DECODES = ("tcp", "mean", "mean_steer")   # control.beta_decode: control.mixing.DECODE_RULES
 
 
@@ -216,7 +251,8 @@ class ControlConfig(ConfigSection):
     """From network outputs to throttle/steer/brake: TCP's tracker, and the mixing rule."""
 
     _section: ClassVar[str] = "control"
-    mixing: str = "dynamic"           # "dynamic" (loss estimator, eq. 4) | "tcp" (fixed alpha)
+    mixing: str = "dynamic"           # "dynamic" (loss estimator, eq. 4) | "tcp" (fixed alpha with
+                                      # the turning status) | "control" | "trajectory" (one branch)
     tcp_alpha: float = 0.3            # TCP's weight on the waypoint branch when not turning
     beta_decode: str = "tcp"          # the control branch's action: "tcp" (mode/edges) | "mean" |
                                       # "mean_steer" (TCP's rule on acc, the mean on steer)
@@ -252,7 +288,7 @@ class ControlConfig(ConfigSection):
 
     def validate(self) -> None:
         s = self._section
-        _check(self.mixing in ("dynamic", "tcp"), s, "mixing", f"must be 'dynamic' or 'tcp', got {self.mixing!r}")
+        _check(self.mixing in MIXINGS, s, "mixing", f"must be one of {MIXINGS}, got {self.mixing!r}")
         _check(self.backend in BACKENDS, s, "backend", f"must be one of {BACKENDS}, got {self.backend!r}")
         _check(self.beta_decode in BETA_DECODES, s, "beta_decode",
                f"must be one of {BETA_DECODES}, got {self.beta_decode!r}")

@@ -11,13 +11,16 @@
 * :func:`mix_tcp` with :class:`TurningStatus`: TCP's fixed rule. While not turning the waypoint
   branch gets ``1 - alpha``; while turning (more than 10 of the last 20 |steer| above 0.1) the
   control branch does.
+* :func:`mix_one`: one branch alone (the ablation's "control" and "trajectory" modes).
+
+The dynamic mix does not read the turning status: Prefer alone sets the weight, turning or not
+(the status is still kept and reported, so a drive's diagnostics compare with TCP's rule).
 
 Both mixes end the same way: throttle clipped to [0, max_throttle], steer to [-1, 1], brake to
 [0, 1], and a brake above 0.5 zeroes the throttle.
 """
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
@@ -95,40 +98,63 @@ def decode_beta_action(alpha: Sequence[float], beta: Sequence[float], rule: str 
     return Controls(*(float(v) for v in decode_actions(alpha, beta, rule)))
 
 
+def prefer_batch(loss_control, loss_waypoint, k_c: float = 1.0, k_w: float = 1.0) -> np.ndarray:
+    """Eq. 4 elementwise: the weight of the control branch, ``1 - softmax(k_c L_c, k_w L_w)[0]``,
+    computed stably as ``sigmoid(k_w L_w - k_c L_c)``: a smaller predicted control loss favours
+    the control branch."""
+    z = k_w * np.asarray(loss_waypoint, dtype=np.float64) - k_c * np.asarray(loss_control, dtype=np.float64)
+    e = np.exp(-np.abs(z))
+    return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+
 def prefer_from_losses(loss_control: float, loss_waypoint: float, k_c: float = 1.0,
                        k_w: float = 1.0) -> float:
-    """Eq. 4: the weight of the control branch, ``1 - softmax(k_c L_c, k_w L_w)[0]``, computed
-    stably as ``sigmoid(k_w L_w - k_c L_c)``: a smaller predicted control loss favours the
-    control branch."""
-    z = k_w * float(loss_waypoint) - k_c * float(loss_control)
-    if z >= 0:
-        return 1.0 / (1.0 + math.exp(-z))
-    e = math.exp(z)
-    return e / (1.0 + e)
+    """One step's Prefer (:func:`prefer_batch`)."""
+    return float(prefer_batch(float(loss_control), float(loss_waypoint), k_c, k_w))
+
+
+def finalize_batch(controls: np.ndarray, max_throttle: float) -> np.ndarray:
+    """(..., 3) [throttle, steer, brake] clipped to range; a brake above 0.5 zeroes the
+    throttle (TCP)."""
+    c = np.asarray(controls, dtype=np.float64)
+    throttle = np.clip(c[..., 0], 0.0, max_throttle)
+    brake = np.clip(c[..., 2], 0.0, 1.0)
+    throttle = np.where(brake > BRAKE_KILLS_THROTTLE, 0.0, throttle)
+    return np.stack([throttle, np.clip(c[..., 1], -1.0, 1.0), brake], axis=-1)
+
+
+def clean_trajectory_batch(traj: np.ndarray) -> np.ndarray:
+    """TCP's tidying of the tracker's (..., 3) output before mixing: a brake below 0.05 is
+    dropped, and so is any brake smaller than the throttle."""
+    t = np.array(traj, dtype=np.float64)
+    t[..., 2] = np.where((t[..., 2] < 0.05) | (t[..., 0] > t[..., 2]), 0.0, t[..., 2])
+    return t
+
+
+def blend_batch(ctrl: np.ndarray, traj: np.ndarray, w_ctrl, max_throttle: float) -> np.ndarray:
+    """``w_ctrl * ctrl + (1 - w_ctrl) * traj`` over (..., 3) controls (``w_ctrl`` broadcast over
+    the leading axes), then :func:`finalize_batch`. ``traj`` is used as given (tidy it first)."""
+    w = np.clip(np.asarray(w_ctrl, dtype=np.float64), 0.0, 1.0)[..., None]
+    return finalize_batch(w * np.asarray(ctrl, np.float64) + (1 - w) * np.asarray(traj, np.float64), max_throttle)
+
+
+def _controls(row: np.ndarray) -> Controls:
+    return Controls(*(float(v) for v in row))
 
 
 def finalize(throttle: float, steer: float, brake: float, max_throttle: float) -> Controls:
-    """Clip to range; a brake above 0.5 zeroes the throttle (TCP)."""
-    throttle = float(np.clip(throttle, 0.0, max_throttle))
-    steer = float(np.clip(steer, -1.0, 1.0))
-    brake = float(np.clip(brake, 0.0, 1.0))
-    if brake > BRAKE_KILLS_THROTTLE:
-        throttle = 0.0
-    return Controls(throttle, steer, brake)
+    """One command through :func:`finalize_batch`."""
+    return _controls(finalize_batch(np.array([throttle, steer, brake]), max_throttle))
 
 
 def clean_trajectory_controls(traj: Controls) -> Controls:
-    """TCP's tidying of the tracker's output before mixing: a brake below 0.05 is dropped, and
-    so is any brake smaller than the throttle."""
-    brake = 0.0 if traj.brake < 0.05 or traj.throttle > traj.brake else traj.brake
-    return Controls(traj.throttle, traj.steer, brake)
+    """One command through :func:`clean_trajectory_batch`."""
+    return _controls(clean_trajectory_batch(np.array(traj.as_tuple())))
 
 
 def blend(ctrl: Controls, traj: Controls, w_ctrl: float, max_throttle: float) -> Controls:
-    """``w_ctrl * ctrl + (1 - w_ctrl) * traj`` component-wise, then :func:`finalize`."""
-    w = float(np.clip(w_ctrl, 0.0, 1.0))
-    mixed = [w * c + (1 - w) * t for c, t in zip(ctrl.as_tuple(), traj.as_tuple())]
-    return finalize(*mixed, max_throttle=max_throttle)
+    """One pair of commands through :func:`blend_batch`."""
+    return _controls(blend_batch(np.array(ctrl.as_tuple()), np.array(traj.as_tuple()), w_ctrl, max_throttle))
 
 
 def mix_dynamic(ctrl: Controls, traj: Controls, prefer: float, max_throttle: float
@@ -137,6 +163,16 @@ def mix_dynamic(ctrl: Controls, traj: Controls, prefer: float, max_throttle: flo
     prefer = float(np.clip(prefer, 0.0, 1.0))
     out = blend(ctrl, clean_trajectory_controls(traj), prefer, max_throttle)
     return out, {"control_weight": prefer, "branch": "ctrl" if prefer >= 0.5 else "traj"}
+
+
+def mix_one(ctrl: Controls, traj: Controls, branch: str, max_throttle: float) -> tuple[Controls, dict]:
+    """One branch's controls alone (``branch``: "control" or "trajectory"), tidied and clipped as
+    in the mixes."""
+    if branch not in ("control", "trajectory"):
+        raise ValueError(f"branch: 'control' or 'trajectory', got {branch!r}")
+    w_ctrl = 1.0 if branch == "control" else 0.0
+    out = blend(ctrl, clean_trajectory_controls(traj), w_ctrl, max_throttle)
+    return out, {"control_weight": w_ctrl, "branch": "ctrl" if w_ctrl else "traj"}
 
 
 class TurningStatus:

@@ -8,7 +8,9 @@ One step: check the readings (present, fresh, finite, well-formed) -> position f
 given north/east position) -> route planner target and command -> target in the ego frame ->
 :func:`efficientfuser.data.features.model_inputs` -> batched model call -> check the outputs ->
 control branch (Beta decoding) and waypoint branch (TCP's tracker) -> mix by
-``control.mixing`` ("dynamic": Prefer of eq. 4; "tcp": fixed alpha with the turning status).
+``control.mixing`` ("dynamic": Prefer of eq. 4 from the predicted losses with the config's
+``model.k_c`` and ``model.k_w``, which ``calibrate-mixing`` sets; "tcp": fixed alpha with the
+turning status; "control" or "trajectory": one branch alone).
 
 Safety: a missing or stale reading (one without a time stamp counts as stale), a reading
 stamped in the future, a speed that is not a real number within [``control.min_speed``,
@@ -35,6 +37,7 @@ from efficientfuser.control.mixing import (
     TurningStatus,
     decode_beta_action,
     mix_dynamic,
+    mix_one,
     mix_tcp,
     prefer_from_losses,
 )
@@ -361,13 +364,16 @@ class DrivingPolicy:
         traj = Controls(throttle, steer, brake)
         loss_c = float(out["pred_loss_control"].reshape(-1)[0])
         loss_w = float(out["pred_loss_waypoint"].reshape(-1)[0])
-        computed = prefer_from_losses(loss_c, loss_w, cfg.model.k_c, cfg.model.k_w)
-        prefer = float(out["prefer"].reshape(-1)[0]) if "prefer" in out else computed
-        if cfg.control.mixing == "dynamic":
-            controls, info = mix_dynamic(ctrl, traj, prefer, cfg.control.max_throttle)
+        # Prefer from the config's k_c, k_w, not the network's own output: a calibration
+        # (calibrate-mixing) changes them in config.yaml without exporting the graph again
+        prefer = prefer_from_losses(loss_c, loss_w, cfg.model.k_c, cfg.model.k_w)
+        mixing, top = cfg.control.mixing, cfg.control.max_throttle
+        if mixing == "dynamic":
+            controls, info = mix_dynamic(ctrl, traj, prefer, top)
+        elif mixing == "tcp":
+            controls, info = mix_tcp(ctrl, traj, self.status.turning, cfg.control.tcp_alpha, top)
         else:
-            controls, info = mix_tcp(ctrl, traj, self.status.turning, cfg.control.tcp_alpha,
-                                     cfg.control.max_throttle)
+            controls, info = mix_one(ctrl, traj, mixing, top)
         creeping = self.creep.active(r.timestamp, speed)
         if creeping:
             controls = self.creep.apply(controls)
@@ -376,7 +382,7 @@ class DrivingPolicy:
             pred_loss_control=loss_c,
             pred_loss_waypoint=loss_w,
             prefer=prefer,
-            prefer_from_losses=computed,
+            prefer_network=float(out["prefer"].reshape(-1)[0]) if "prefer" in out else None,
             control_weight=info["control_weight"],
             branch="creep" if creeping else info["branch"],
             turning=self.status.turning,

@@ -1,19 +1,28 @@
-"""Photometric jitter of training images, deterministic from (seed, epoch, index).
+"""Augmentation of training images, deterministic from (seed, epoch, index).
 
-TCP-style colour jitter: brightness, contrast and saturation factors drawn uniformly from
-[1 - s, 1 + s] (``STRENGTH``), applied in that order to both views with the same factors, on
-(3, H, W) float32 images in [0, 1]. No geometric augmentation: it would break the labels.
+``data.augment`` picks it: ``"none"``; ``"jitter"`` (the default), this project's colour
+jitter: brightness, contrast and saturation factors drawn uniformly from [1 - s, 1 + s] (s 0.2
+each), applied in that order to both views with the same factors; or ``"tcp"``, the pipeline
+TCP trains with (:mod:`.tcp_augment`: blur, noise, dropout, brightness and contrast changes,
+grayscale, each with a probability). Images are (3, H, W) float32 in [0, 1], and stay so. No
+geometric augmentation: it would break the labels.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional, Union
 
 import numpy as np
+
+from efficientfuser.config.sections import DataConfig
+
+from .tcp_augment import TcpAugment, apply_tcp, draw_tcp, tcp_reads
 
 BRIGHTNESS = 0.2
 CONTRAST = 0.2
 SATURATION = 0.2
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32).reshape(3, 1, 1)
+MAIN_VIEW, FOCUS_VIEW = 0, 1
 
 
 @dataclass(frozen=True)
@@ -21,6 +30,9 @@ class Jitter:
     brightness: float
     contrast: float
     saturation: float
+
+
+Augmentation = Union[Jitter, TcpAugment]
 
 
 def draw_jitter(seed: int, epoch: int, index: int) -> Jitter:
@@ -39,3 +51,25 @@ def apply_jitter(image: np.ndarray, jitter: Jitter) -> np.ndarray:
     grey = (x * _LUMA).sum(axis=0, keepdims=True)
     x = grey + (x - grey) * np.float32(jitter.saturation)
     return np.clip(x, 0.0, 1.0).astype(np.float32, copy=False)
+
+
+def draw_augmentation(mode: str, data: DataConfig, seed: int, epoch: int, index: int,
+                      epoch_length: int) -> Optional[Augmentation]:
+    """The augmentation of sample ``index`` of ``epoch`` (an epoch of ``epoch_length`` samples)
+    under ``mode`` (``data.augment``); None for ``"none"``."""
+    if mode == "none":
+        return None
+    if mode == "jitter":
+        return draw_jitter(seed, epoch, index)
+    if mode == "tcp":
+        reads = tcp_reads(epoch, index, epoch_length, data.augment_schedule, data.augment_workers)
+        return draw_tcp(seed, epoch, index, reads)
+    raise ValueError(f"data.augment: must be one of {list(DataConfig.augments)}, got {mode!r}")
+
+
+def apply_augmentation(image: np.ndarray, augment: Augmentation, view: int) -> np.ndarray:
+    """``augment`` on one view (:data:`MAIN_VIEW` or :data:`FOCUS_VIEW`): the jitter's factors
+    are the same on both; TCP's ops and their values too, their pixel masks drawn per view."""
+    if isinstance(augment, Jitter):
+        return apply_jitter(image, augment)
+    return apply_tcp(image, augment, view)

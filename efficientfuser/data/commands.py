@@ -21,9 +21,10 @@ def _config(config: Optional[str], set: Optional[list[str]]) -> Config:
     return load_config(config or "paper", set or [])
 
 
-def check_command(path: Path, json: bool = False, decode_images: bool = True,
+def check_command(path: list[Path], json: bool = False, decode_images: bool = True,
                   config: Optional[str] = None, set: Optional[list[str]] = None) -> int:
-    """Scan a dataset (route folders or packed_data.npy) and report every problem.
+    """Scan a dataset (route folders or packed_data.npy; several, or .txt lists of them, as one)
+    and report every problem, and the routes and frames of each town.
 
     Exit status 1 when any problem is found, 0 when the dataset is clean.
     """
@@ -33,6 +34,8 @@ def check_command(path: Path, json: bool = False, decode_images: bool = True,
     else:
         print(f"{report.path}: {report.kind}, {report.routes} routes, {report.frames} frames, "
               f"{report.samples} samples")
+        for town, n in report.sorted_towns().items():
+            print(f"  {town}: {n['routes']} routes, {n['frames']} frames")
         for problem in report.problems:
             print(f"  [{problem.kind}] {problem}")
         summary = ", ".join(f"{k}: {n}" for k, n in report.counts.items()) or "none"

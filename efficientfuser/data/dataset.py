@@ -1,45 +1,50 @@
-"""``DrivingDataset``: TCP-layout data (route folders or a packed index) as torch samples."""
+"""``DrivingDataset``: TCP-layout data (route folders or a packed index, one root or several)
+as torch samples."""
 from __future__ import annotations
-
-from pathlib import Path
 
 import torch
 from torch.utils.data import Dataset
 
 from efficientfuser.config import Config
 
-from .augment import draw_jitter
+from .augment import draw_augmentation
 from .errors import NO_SAMPLES, DataError
+from .roots import DataSpec, data_roots, describe_roots
 from .sample import SAMPLE_KEYS, sample_arrays, to_tensors
-from .sources import RawSample, describe_empty, open_source, sample_weights, stationary_subsample
+from .sources import (RawSample, combine, describe_empty, open_source, sample_weights,
+                      stationary_subsample)
 
 __all__ = ["DrivingDataset", "SAMPLE_KEYS"]
 
 
 class DrivingDataset(Dataset):
-    """Samples of ``path`` (a ``packed_data.npy`` or a folder searched for route folders).
+    """Samples of ``path``: a ``packed_data.npy`` or a folder searched for route folders, or
+    several of them and list files of them (:mod:`.roots`), their samples one after the other.
 
     ``__getitem__`` returns a dict of float32 tensors with exactly the keys of
-    :data:`SAMPLE_KEYS`. With ``train`` and ``data.augment`` the views get photometric jitter
-    drawn from (``train.seed``, epoch, index); call :meth:`set_epoch` before each epoch.
+    :data:`SAMPLE_KEYS`. With ``train``, ``data.augment`` ("jitter" or "tcp") augments the
+    views, drawn from (``train.seed``, epoch, index); call :meth:`set_epoch` before each epoch.
     With ``train`` and ``data.stationary_keep`` < 1, only that fraction of the standing-still
     frames is used (:func:`.sources.stationary_subsample`); evaluation sees every sample.
     With ``train`` and ``data.weights``, :attr:`weights` holds each sample's sampling weight
     (:func:`.sources.sample_weights`; None otherwise), which the training sampler draws by.
+    A root without a single sample is refused by name, one of several too.
     """
 
-    def __init__(self, path: str | Path, cfg: Config, train: bool) -> None:
-        self.path = Path(path)
+    def __init__(self, path: DataSpec, cfg: Config, train: bool) -> None:
+        self.roots = data_roots(path)
+        self.path = self.roots[0]                    # the first root; :attr:`roots` holds all
         self.cfg = cfg
         self.train = bool(train)
-        self.augment = self.train and cfg.data.augment
+        self.augment = cfg.data.augment if self.train else "none"
         self.seed = cfg.train.seed
         self.epoch = 0
-        self.source = open_source(self.path, cfg)
+        sources = [open_source(root, cfg) for root in self.roots]
+        for root, source in zip(self.roots, sources):
+            if len(source) == 0:
+                raise DataError(root, None, f"no samples ({describe_empty(source, cfg)})", kind=NO_SAMPLES)
+        self.source = combine(sources)
         keep = cfg.data.stationary_keep
-        if len(self.source) == 0:
-            raise DataError(self.path, None, f"no samples ({describe_empty(self.source, cfg)})",
-                            kind=NO_SAMPLES)
         self.indices = (stationary_subsample(self.source, keep) if self.train and keep < 1.0
                         else range(len(self.source)))
         self.weights = sample_weights(self.source, self.indices, cfg.data.weights) if self.train else None
@@ -59,10 +64,10 @@ class DrivingDataset(Dataset):
     def _check_index(self, index: int) -> int:
         n = len(self)
         if not -n <= index < n:
-            raise IndexError(f"sample index {index} out of range: {self.path} has {n} samples")
+            raise IndexError(f"sample index {index} out of range: {describe_roots(self.roots)} has {n} samples")
         return index % n
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         index = self._check_index(int(index))
-        jitter = draw_jitter(self.seed, self.epoch, index) if self.augment else None
-        return to_tensors(sample_arrays(self.source.raw(self.indices[index]), self.cfg, jitter))
+        augment = draw_augmentation(self.augment, self.cfg.data, self.seed, self.epoch, index, len(self))
+        return to_tensors(sample_arrays(self.source.raw(self.indices[index]), self.cfg, augment))

@@ -12,7 +12,7 @@ import torch
 
 from efficientfuser.config import Config
 
-from .augment import Jitter, apply_jitter
+from .augment import FOCUS_VIEW, MAIN_VIEW, Augmentation, apply_augmentation
 from .errors import MISSING_FILE, DataError
 from .features import INPUT_KEYS, global_to_ego, model_inputs
 from .images import read_rgb
@@ -79,8 +79,9 @@ def _future_arrays(sups: list[Supervision], feature_dim: int) -> dict[str, np.nd
     }
 
 
-def sample_arrays(raw: RawSample, cfg: Config, jitter: Optional[Jitter] = None) -> dict[str, np.ndarray]:
-    """Read the images of ``raw`` and build every entry of :data:`SAMPLE_KEYS` as numpy."""
+def sample_arrays(raw: RawSample, cfg: Config, augment: Optional[Augmentation] = None) -> dict[str, np.ndarray]:
+    """Read the images of ``raw`` and build every entry of :data:`SAMPLE_KEYS` as numpy; with
+    ``augment`` (:mod:`.augment`), the views augmented."""
     front = read_rgb(raw.image, cfg.data.camera_size, field="rgb")
     focus = None   # without a focus camera the focus view is cut from the front image
     if cfg.agent.focus_camera:   # as the driving policy reads it: the same switch for both
@@ -92,9 +93,9 @@ def sample_arrays(raw: RawSample, cfg: Config, jitter: Optional[Jitter] = None) 
     ego_xy = np.array([ego.north, ego.east])
     target = global_to_ego(np.array([ego.target_north, ego.target_east]), ego_xy, ego.theta)
     out = model_inputs(front, ego.speed, target, ego.command, cfg, focus)
-    if jitter is not None:
-        out["main"] = apply_jitter(out["main"], jitter)
-        out["focus"] = apply_jitter(out["focus"], jitter)
+    if augment is not None:
+        out["main"] = apply_augmentation(out["main"], augment, MAIN_VIEW)
+        out["focus"] = apply_augmentation(out["focus"], augment, FOCUS_VIEW)
     dim = cfg.model.feature_dim
     sup = supervision_arrays(raw.supervision, dim)
     out.update({

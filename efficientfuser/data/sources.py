@@ -2,21 +2,26 @@
 
 Both produce :class:`RawSample` (global frame, paths to images); :mod:`.sample` turns one
 into tensors. Samples of route folders are ordered by route path, then frame number; a frame
-needs ``model.num_waypoints`` later frames in its route to be a sample.
+needs ``model.num_waypoints`` later frames in its route to be a sample. Several roots
+(:mod:`.roots`) are one :class:`MultiSource`: their samples one after the other, in the order
+the roots are given.
 """
 from __future__ import annotations
 
+import bisect
 import fnmatch
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Optional, Sequence, Union
 
 import numpy as np
 
 from efficientfuser.config import Config
 
 from .errors import BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINITE, DataError
+from .roots import describe_roots
 from .safe_pickle import load_npy
 from .tcp import (FOCUS_DIR, MEAS_DIR, Measurement, Supervision, find_routes, focus_image_path, image_path,
                   list_frames, measurement_path, parse_measurement, parse_supervision, read_measurement,
@@ -255,11 +260,74 @@ class PackedSource:
                          future_supervision=[self._supervision(i, k) for k in range(n_fut)])
 
 
+# ----------------------------------------------------------------------------------------------
+# several roots
+
+class MultiSource:
+    """The samples of several sources (one a data root), one after the other in the order
+    given; each sample's :meth:`route_name` is relative to its own root, so ``data.weights``
+    globs read the same as for one root. A route folder under two of the roots is refused (it
+    would be read twice)."""
+
+    def __init__(self, sources: Sequence[FolderSource | PackedSource]) -> None:
+        self.sources = list(sources)
+        self.starts = [0]
+        for source in self.sources:
+            self.starts.append(self.starts[-1] + len(source))
+        _refuse_shared_routes(self.sources)
+
+    @property
+    def roots(self) -> list[Path]:
+        return [_where(s) for s in self.sources]
+
+    def _locate(self, i: int) -> tuple[FolderSource | PackedSource, int]:
+        if not 0 <= i < len(self):
+            raise IndexError(f"sample {i} out of range: {len(self)} samples")
+        k = bisect.bisect_right(self.starts, i) - 1
+        return self.sources[k], i - self.starts[k]
+
+    def __len__(self) -> int:
+        return self.starts[-1]
+
+    def describe(self, i: int) -> str:
+        source, j = self._locate(i)
+        return source.describe(j)
+
+    def route_name(self, i: int) -> str:
+        source, j = self._locate(i)
+        return source.route_name(j)
+
+    def state(self, i: int) -> tuple[float, np.ndarray]:
+        source, j = self._locate(i)
+        return source.state(j)
+
+    def raw(self, i: int) -> RawSample:
+        source, j = self._locate(i)
+        return source.raw(j)
+
+
+def _refuse_shared_routes(sources: Sequence[FolderSource | PackedSource]) -> None:
+    """One real route folder under two roots (``data`` and ``data/town01``, or links) is refused."""
+    first: dict[str, tuple[Path, Path]] = {}
+    for source in sources:
+        if not isinstance(source, FolderSource):
+            continue
+        for route in source.routes:
+            real = os.path.realpath(route)
+            if real in first and first[real][1] != source.root:
+                raise DataError(route, None, f"the same route folder as {first[real][0]}: it lies under "
+                                f"two data roots ({first[real][1]} and {source.root})", kind=BAD_VALUE)
+            first.setdefault(real, (route, source.root))
+
+
+Source = Union[FolderSource, PackedSource, MultiSource]
+
+
 STATIONARY_SPEED = 0.5    # m/s: below this the ego stands
 STATIONARY_THROTTLE = 0.1  # ... and with less throttle than this the expert keeps it standing
 
 
-def stationary_subsample(source: FolderSource | PackedSource, keep: float) -> list[int]:
+def stationary_subsample(source: Source, keep: float) -> list[int]:
     """Sample indices with every ``round(1 / keep)``-th of the frames where the ego stands and
     the expert keeps it standing (in order, so a long wait stays evenly covered) and all others.
 
@@ -278,7 +346,7 @@ def stationary_subsample(source: FolderSource | PackedSource, keep: float) -> li
     return indices
 
 
-def sample_weights(source: FolderSource | PackedSource, indices: Sequence[int],
+def sample_weights(source: Source, indices: Sequence[int],
                    weights: dict[str, float]) -> Optional[np.ndarray]:
     """``data.weights`` resolved per sample: the weight of the first glob matching the sample's
     route folder, 1 where none does; None when every weight is 1. A glob that matches no route
@@ -304,12 +372,16 @@ def sample_weights(source: FolderSource | PackedSource, indices: Sequence[int],
     return None if np.all(out == 1.0) else out
 
 
-def _where(source: FolderSource | PackedSource) -> Path:
+def _where(source: Source) -> Path:
+    if isinstance(source, MultiSource):
+        return Path(describe_roots(source.roots))
     return source.root if isinstance(source, FolderSource) else source.path
 
 
-def describe_empty(source: FolderSource | PackedSource, cfg: Config) -> str:
+def describe_empty(source: Source, cfg: Config) -> str:
     """Why ``source`` has no samples, for the error that says so."""
+    if isinstance(source, MultiSource):
+        return "; ".join(f"{_where(s)}: {describe_empty(s, cfg)}" for s in source.sources if len(s) == 0)
     if isinstance(source, PackedSource):
         return "the packed index has no entries"
     if not source.routes:
@@ -327,3 +399,8 @@ def open_source(path: str | Path, cfg: Config) -> FolderSource | PackedSource:
     if path.is_dir():
         return FolderSource(path, cfg)
     raise DataError(path, None, "no such packed_data.npy or dataset folder", kind=MISSING_FILE)
+
+
+def combine(sources: Sequence[FolderSource | PackedSource]) -> Source:
+    """One source: the only one, or a :class:`MultiSource` of several."""
+    return sources[0] if len(sources) == 1 else MultiSource(sources)

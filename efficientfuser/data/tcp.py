@@ -8,8 +8,10 @@ ego frame happens in :mod:`.sample`.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -20,6 +22,8 @@ from .errors import (BAD_COMMAND, BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINI
                      UNREADABLE_FILE, DataError)
 from .features import VALID_COMMANDS
 from .safe_pickle import load_npy
+
+log = logging.getLogger(__name__)
 
 RGB_DIR, FOCUS_DIR, MEAS_DIR, SUP_DIR = "rgb", "rgb_focus", "measurements", "supervision"
 MEASUREMENT_KEYS = ("x", "y", "theta", "speed", "x_target", "y_target", "target_command")
@@ -209,25 +213,58 @@ def find_routes(root: str | Path) -> list[Path]:
     """Route folders (holding ``measurements/``) at any depth under ``root``, sorted by path.
 
     Hidden folders (``.partial-*`` among them) are skipped with everything below them. Links to
-    folders are followed (a dataset assembled from links to route folders elsewhere), each real
-    folder once, so a link cycle ends the walk there.
+    folders are followed (a dataset assembled from links to route folders elsewhere). A link
+    back into a folder on its own path (a loop) is refused, naming the link. A folder reached
+    a second time by another way (two links to one route folder) is read once, by the first
+    way the walk takes (names sorted at each level, depth first), and the other way is logged.
     """
     root = Path(root)
     if not root.is_dir():
         raise DataError(root, None, "no such folder", kind=MISSING_FILE)
-    routes = []
-    seen: set[str] = set()
-    for here, dirs, _files in os.walk(root, followlinks=True):
-        real = os.path.realpath(here)
-        if real in seen:
-            dirs[:] = []
-            continue
-        seen.add(real)
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        if MEAS_DIR in dirs:
-            routes.append(Path(here))
-            dirs[:] = []
+    routes: list[Path] = []
+    _walk(root, [os.path.realpath(root)], {os.path.realpath(root): root}, routes)
     return sorted(routes, key=lambda p: str(p))
+
+
+def _walk(here: Path, path_reals: list[str], first: dict[str, Path], routes: list[Path]) -> None:
+    """Depth first below ``here``; ``path_reals``: the real folders from the root to ``here``,
+    ``first``: every real folder met and the way it was first reached."""
+    try:
+        names = sorted(os.listdir(here))
+    except OSError as exc:
+        raise DataError(here, None, f"folder not readable ({exc.strerror or exc})", kind=UNREADABLE_FILE) from exc
+    if MEAS_DIR in names and (here / MEAS_DIR).is_dir():
+        routes.append(here)
+        return
+    for name in names:
+        child = here / name
+        if name.startswith(".") or not child.is_dir():
+            continue
+        real = os.path.realpath(child)
+        if real in path_reals:
+            raise DataError(child, None, f"symlink loop: {child} points back to {first[real]}", kind=BAD_VALUE)
+        if real in first:
+            log.warning("%s is the folder %s again (links to one folder): read once, as %s",
+                        child, real, first[real])
+            continue
+        first[real] = child
+        _walk(child, path_reals + [real], first, routes)
+
+
+TOWN = re.compile(r"(?<![a-z])town(\d+)(hd)?", re.IGNORECASE)
+NO_TOWN = "(no town)"
+
+
+def town_of(route: str | Path, root: str | Path = "") -> str:
+    """The CARLA town of a route folder: the first component of ``route`` (a path below the
+    data root) naming one (``town01``, ``routes_town05_long``, ``town05_addition``), as CARLA
+    spells it (``Town01``, ``Town10HD`` when written so); else the data root's own folder name;
+    else :data:`NO_TOWN`."""
+    for part in [*Path(route).parts, Path(root).name]:
+        match = TOWN.search(part)
+        if match:
+            return f"Town{int(match.group(1)):02d}" + ("HD" if match.group(2) else "")
+    return NO_TOWN
 
 
 def list_frames(route: Path) -> list[int]:

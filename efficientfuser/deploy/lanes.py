@@ -21,7 +21,7 @@ import torch
 import yaml
 
 from efficientfuser.atomic import atomic_path, write_text
-from efficientfuser.config import Config, config_from_dict
+from efficientfuser.config import Config, ConfigError, config_from_dict
 from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
 from efficientfuser.model import EfficientFuser, example_inputs
 
@@ -69,6 +69,9 @@ def _export(module: torch.nn.Module, args: tuple, names: list[str], out: Path, o
 
 def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path) -> Path:
     """Write the lane graphs into ``folder`` (static batch 1) with ``lanes.yaml`` describing them."""
+    if not cfg.model.focus_view:
+        raise ConfigError("--lanes: the two-lane runtime runs the two views side by side, and "
+                         "model.focus_view is false (export one graph with --onnx)")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     model = model.eval()

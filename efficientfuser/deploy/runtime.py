@@ -46,10 +46,14 @@ class OnnxModel:
         self.config: Optional[Config] = (config_from_dict(yaml.safe_load(meta[CONFIG_METADATA_KEY]))
                                          if CONFIG_METADATA_KEY in meta else None)
         self.batch = self.session.get_inputs()[0].shape[0]
+        # the graph's inputs: the exporter drops one the network does not read (the focus view
+        # of a model without one), and the caller's value for it is left out
+        graph_inputs = {i.name for i in self.session.get_inputs()}
+        self.inputs = [name for name in INPUT_NAMES if name in graph_inputs]
 
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         feeds = {}
-        for name in INPUT_NAMES:
+        for name in self.inputs:
             value = np.asarray(inputs[name], dtype=np.float32)
             if value.shape[0] != self.batch:
                 raise ValueError(f"{name}: this graph takes batch {self.batch}, got shape {value.shape}")

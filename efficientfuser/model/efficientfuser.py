@@ -2,13 +2,18 @@
 
     main (B,3,Hm,Wm) --EfficientViT-M1 stage i--+--> cross attention <--+-- stage i EfficientViT-M0-- focus (B,3,Hf,Wf)
                                                 (after each of the 3 stages, both directions)
+    image tokens --> mean --> speed (TCP's intermediate supervision: before the measurements join)
     tokens = [2 prediction | 3 measurement | focus grid | main grid]   (B, 37, 192) at 256x256
     decoder-only transformer (8 pre-norm layers, no causal mask)
     waypoint token -> GRU -> 4 waypoints (ego frame, m)      control token -> Beta(acc, steer)
+    future control steps (per-step MLP, or TCP's control GRU attending over the image tokens)
     loss estimator(GRU state, control features) -> predicted losses -> Prefer (eq. 4)
+    value and latent heads of both branches (TCP's auxiliary targets; training only)
 
 Images enter as RGB floats in [0, 1]; ImageNet normalisation happens inside the network, so
-the dataset, the agents and the ONNX graph all feed the same thing.
+the dataset, the agents and the ONNX graph all feed the same thing. ``model.focus_view: false``
+drops the focus backbone, the fusion and the focus tokens (the main camera alone); the network
+still takes a ``focus`` input, unused, so every variant has the same interface.
 """
 from __future__ import annotations
 
@@ -22,6 +27,19 @@ from efficientfuser.model.decoder import Decoder
 from efficientfuser.model.fusion import BidirectionalFusion
 from efficientfuser.model.heads import ControlHead, LossEstimator, MeasurementEncoder, WaypointGRU, mlp
 
+# parts not taken from an ImageNet backbone (fusion, decoder, heads) start from Gaussian noise
+# (paper section 3.1): linear weights from a normal truncated at 2 standard deviations
+TRUNCATE_AT = 2.0
+
+
+def init_linear(module: nn.Module, std: float) -> None:
+    """Every ``nn.Linear`` below ``module``: weights ~ truncated N(0, std), biases 0."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=std, a=-TRUNCATE_AT * std, b=TRUNCATE_AT * std)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -31,16 +49,23 @@ class EfficientFuser(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.main_backbone = EfficientVitBackbone(cfg.main_backbone, cfg.main_size, cfg.attention_window)
-        self.focus_backbone = EfficientVitBackbone(cfg.focus_backbone, cfg.focus_size, cfg.attention_window)
-        wm, wf = self.main_backbone.widths, self.focus_backbone.widths
-        self.fusions = nn.ModuleList(
-            BidirectionalFusion(wm[i], wf[i], cfg.cross_attention_heads,
-                                pool=cfg.cross_attention_pool0 if i == 0 else 1)
-            for i in range(len(wm))) if cfg.cross_attention else None
+        wm = self.main_backbone.widths
         dim = wm[-1]                                   # d_model = the last-stage width (192)
         self.dim = dim
-        self.focus_proj = nn.Linear(wf[-1], dim) if wf[-1] != dim else nn.Identity()
-        self.n_focus = self.focus_backbone.grids[-1][0] * self.focus_backbone.grids[-1][1]
+        self.focus_backbone = self.fusions = None
+        self.focus_proj = nn.Identity()
+        self.n_focus = 0
+        if cfg.focus_view:
+            self.focus_backbone = EfficientVitBackbone(cfg.focus_backbone, cfg.focus_size, cfg.attention_window)
+            wf = self.focus_backbone.widths
+            if cfg.cross_attention:
+                self.fusions = nn.ModuleList(
+                    BidirectionalFusion(wm[i], wf[i], cfg.cross_attention_heads,
+                                        pool=cfg.cross_attention_pool0 if i == 0 else 1)
+                    for i in range(len(wm)))
+            if wf[-1] != dim:
+                self.focus_proj = nn.Linear(wf[-1], dim)
+            self.n_focus = self.focus_backbone.grids[-1][0] * self.focus_backbone.grids[-1][1]
         self.n_main = self.main_backbone.grids[-1][0] * self.main_backbone.grids[-1][1]
         self.n_pred = cfg.num_pred_tokens if cfg.learnable_tokens else 0
         self.n_meas = 3
@@ -51,10 +76,18 @@ class EfficientFuser(nn.Module):
         self.pos_embed = nn.Parameter(torch.randn(1, n_tokens, dim) * 0.02)
         self.decoder = Decoder(dim, cfg.decoder_depth, dim // cfg.decoder_head_dim, cfg.mlp_ratio)
         self.waypoints = WaypointGRU(dim, cfg.gru_hidden, cfg.num_waypoints)
-        self.control = ControlHead(dim, cfg.head_hidden, cfg.gru_hidden, cfg.feature_dim)
+        self.control = ControlHead(dim, cfg.head_hidden, cfg.gru_hidden, cfg.feature_dim, cfg.future_head,
+                                   self.n_focus + self.n_main)
         self.speed_head = mlp(dim, cfg.head_hidden, 1)
         self.feature_head = nn.Linear(cfg.head_hidden, cfg.feature_dim)
+        # TCP's auxiliary heads: each branch's value (Roach's) and the waypoint branch's latent
+        self.traj_feature_head = nn.Linear(dim, cfg.feature_dim)
+        self.value_heads = nn.ModuleDict({"traj": nn.Linear(dim, 1), "ctrl": nn.Linear(cfg.head_hidden, 1)})
         self.loss_estimator = LossEstimator(cfg.head_hidden, cfg.gru_hidden, cfg.k_c, cfg.k_w)
+        if cfg.init_std > 0:
+            for part in self.children():
+                if part not in (self.main_backbone, self.focus_backbone):
+                    init_linear(part, cfg.init_std)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -75,6 +108,10 @@ class EfficientFuser(nn.Module):
     # The image path in pieces, so that a runtime can run the two views' lanes concurrently
     # (deploy/lanes.py): stem -> stage 0; then for each later stage, fuse the previous stage's
     # maps and run the stage; the last fusion happens in ``decode``'s caller.
+    def views(self) -> tuple[str, ...]:
+        """The views the network reads: ("main", "focus"), or ("main",) without a focus view."""
+        return ("main", "focus") if self.focus_backbone is not None else ("main",)
+
     def stem(self, view: str, image: torch.Tensor) -> torch.Tensor:
         backbone = self.main_backbone if view == "main" else self.focus_backbone
         return backbone.stage(0, backbone.embed((image - self.mean) / self.std))
@@ -99,16 +136,22 @@ class EfficientFuser(nn.Module):
             raise ValueError(f"the image path has {stages} stages, asked for the first {n}")
         if n == 0:
             return []
-        parts = [self.main_backbone.patch_embed, self.focus_backbone.patch_embed]
+        backbones = [self.main_backbone] + ([self.focus_backbone] if self.focus_backbone is not None else [])
+        parts = [b.patch_embed for b in backbones]
         for i in range(n):
-            parts += [self.main_backbone.stages[i], self.focus_backbone.stages[i]]
+            parts += [b.stages[i] for b in backbones]
             if self.fusions is not None:
                 parts.append(self.fusions[i])
         return parts
 
     def encode_images(self, main: torch.Tensor, focus: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Both backbones, fused after every stage; returns the last-stage token grids
-        (B, n_main, dim) and (B, n_focus, dim)."""
+        (B, n_main, dim) and (B, n_focus, dim) (n_focus 0 without a focus view)."""
+        if self.focus_backbone is None:
+            m = self.stem("main", main)
+            for i in range(1, len(self.main_backbone.stages)):
+                m = self.main_backbone.stage(i, m)
+            return m.flatten(2).transpose(1, 2), m.new_zeros(m.shape[0], 0, self.dim)
         m, f = self.stem("main", main), self.stem("focus", focus)
         for i in range(1, len(self.main_backbone.stages)):
             m, f = self.stage(i, "main", m, f), self.stage(i, "focus", f, m)
@@ -135,6 +178,9 @@ class EfficientFuser(nn.Module):
         """Decoder and heads over the image tokens and the measurements."""
         c = self.cfg
         b = main_tok.shape[0]
+        # speed from the image path alone, before the measurement tokens join (TCP): read after
+        # the decoder it could copy the speed input
+        pred_speed = self.speed_head(torch.cat([focus_tok, main_tok], dim=1).mean(dim=1))  # (B,1)
         meas_tok = self.measurements(speed, target_point, command)     # (B,3,192)
         parts = [meas_tok, focus_tok, main_tok]
         if c.learnable_tokens:
@@ -147,16 +193,19 @@ class EfficientFuser(nn.Module):
             wp_token = ctrl_token = x.mean(dim=1)
         image_tokens = x[:, self.n_pred + self.n_meas:]
         waypoints, states = self.waypoints(wp_token, target_point)      # (B,4,2), (B,4,256)
-        ctrl = self.control(ctrl_token, states[:, : c.future_steps])
+        ctrl = self.control(ctrl_token, states[:, : c.future_steps], image_tokens)
         l_c, l_w, prefer = self.loss_estimator(ctrl["x_c"], states[:, -1])
         out = {
             "waypoints": waypoints,
             "alpha": ctrl["alpha"], "beta": ctrl["beta"],
             "future_alpha": ctrl["future_alpha"], "future_beta": ctrl["future_beta"],
-            "pred_speed": self.speed_head(image_tokens.mean(dim=1)),
+            "pred_speed": pred_speed,
             "feature": self.feature_head(ctrl["x_c"]),
             "future_feature": ctrl["future_feature"],
             "pred_loss_control": l_c, "pred_loss_waypoint": l_w, "prefer": prefer,
+            # training only (not in OUTPUT_NAMES: an exported graph leaves them out)
+            "traj_feature": self.traj_feature_head(wp_token),
+            "value_traj": self.value_heads["traj"](wp_token), "value_ctrl": self.value_heads["ctrl"](ctrl["x_c"]),
         }
         if need_attention:
             out["attention"] = torch.stack(maps, dim=1)                 # (B, layers, heads, N, N)
@@ -169,7 +218,7 @@ def build_model(cfg: ModelConfig, load_pretrained: bool = True) -> EfficientFuse
     if load_pretrained and cfg.pretrained:
         model.main_backbone.load_pretrained(cfg.pretrained)
         focus_source = cfg.focus_pretrained or (cfg.pretrained if cfg.pretrained == "timm-hub" else None)
-        if focus_source:
+        if focus_source and model.focus_backbone is not None:
             model.focus_backbone.load_pretrained(focus_source)
     return model
 

@@ -1,9 +1,12 @@
-"""Heads: measurement encoders, GRU waypoints, Beta control, and the loss estimator (eq. 4)."""
+"""Heads: measurement encoders, GRU waypoints, Beta control with its future steps (a per-step
+MLP, or TCP's control GRU with waypoint-guided attention), and the loss estimator (eq. 4)."""
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from efficientfuser.config import FUTURE_HEADS
 
 
 def mlp(dim_in: int, hidden: int, dim_out: int) -> nn.Sequential:
@@ -59,22 +62,74 @@ class WaypointGRU(nn.Module):
         return torch.stack(points, dim=1), torch.stack(states, dim=1)  # (B,T,2), (B,T,hidden)
 
 
-class ControlHead(nn.Module):
-    """Control token -> features X_c -> Beta over [acc, steer]; future steps read off the
-    waypoint GRU's states together with X_c."""
+class FutureControlMLP(nn.Module):
+    """Future control features, one step at a time from X_c and the waypoint GRU's state of that
+    step: ``ReLU(Linear([X_c, h_t]))``. Cheap (0.13 M parameters at the paper's widths)."""
 
-    def __init__(self, dim: int, hidden: int, gru_hidden: int, feature_dim: int):
+    def __init__(self, hidden: int, gru_hidden: int):
+        super().__init__()
+        self.step = nn.Sequential(nn.Linear(hidden + gru_hidden, hidden), nn.ReLU(inplace=True))
+
+    def forward(self, x_c: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, gru_states: torch.Tensor,
+                tokens: torch.Tensor, dist: "BetaHead") -> torch.Tensor:
+        t = gru_states.shape[1]
+        return self.step(torch.cat([x_c[:, None].expand(-1, t, -1), gru_states], dim=-1))  # (B,T,hidden)
+
+
+class FutureControlGRU(nn.Module):
+    """TCP's future control branch, over the decoder's image tokens instead of TCP's ResNet map.
+
+    A GRU cell (hidden ``hidden``, zero start) reads [x, alpha, beta] of the step before; the
+    waypoint GRU's state of the same step and the cell's state score the image tokens (an MLP to
+    one logit a token, softmax over the tokens); the pooled token and the cell's state give the
+    update dx of x (x starts at X_c); each step's Beta comes from the shared Beta head."""
+
+    def __init__(self, hidden: int, gru_hidden: int, token_dim: int, n_tokens: int):
+        super().__init__()
+        self.cell = nn.GRUCell(hidden + 4, hidden)
+        self.attend = nn.Sequential(nn.Linear(hidden + gru_hidden, hidden), nn.ReLU(inplace=True),
+                                    nn.Linear(hidden, n_tokens))
+        self.merge = mlp(hidden + token_dim, hidden, hidden)
+        self.update = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
+                                    nn.Linear(hidden, hidden), nn.ReLU(inplace=True))
+
+    def forward(self, x_c: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, gru_states: torch.Tensor,
+                tokens: torch.Tensor, dist: "BetaHead") -> torch.Tensor:
+        x, h = x_c, torch.zeros_like(x_c)                              # (B, hidden) each
+        steps = [x_c.new_zeros(x_c.shape[0], 0, x_c.shape[1])] if gru_states.shape[1] == 0 else []
+        for t in range(gru_states.shape[1]):
+            h = self.cell(torch.cat([x, alpha, beta], dim=1), h)
+            weights = self.attend(torch.cat([h, gru_states[:, t]], dim=1)).softmax(dim=1)  # (B, N)
+            pooled = torch.einsum("bn,bnd->bd", weights, tokens)      # (B, token_dim)
+            x = x + self.update(self.merge(torch.cat([h, pooled], dim=1)))
+            alpha, beta = dist(x)
+            steps.append(x[:, None])
+        return torch.cat(steps, dim=1)                                 # (B, T, hidden)
+
+
+class ControlHead(nn.Module):
+    """Control token -> features X_c -> Beta over [acc, steer]; the future steps' features from
+    ``future`` (:class:`FutureControlMLP` or :class:`FutureControlGRU`), through the same Beta
+    head; a linear map of each step's features to the expert's latent."""
+
+    def __init__(self, dim: int, hidden: int, gru_hidden: int, feature_dim: int, future_head: str = "mlp",
+                 n_tokens: int = 0):
         super().__init__()
         self.features = nn.Sequential(mlp(dim, hidden, hidden), nn.ReLU(inplace=True))
         self.dist = BetaHead(hidden)
-        self.future = nn.Sequential(nn.Linear(hidden + gru_hidden, hidden), nn.ReLU(inplace=True))
+        if future_head == "mlp":
+            self.future = FutureControlMLP(hidden, gru_hidden)
+        elif future_head == "tcp_gru":
+            self.future = FutureControlGRU(hidden, gru_hidden, dim, n_tokens)
+        else:
+            raise ValueError(f"model.future_head: one of {FUTURE_HEADS}, got {future_head!r}")
         self.future_feature = nn.Linear(hidden, feature_dim)
 
-    def forward(self, token: torch.Tensor, gru_states: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, token: torch.Tensor, gru_states: torch.Tensor, image_tokens: torch.Tensor
+                ) -> dict[str, torch.Tensor]:
         x_c = self.features(token)                                     # (B, hidden)
         alpha, beta = self.dist(x_c)                                   # (B, 2) each
-        t = gru_states.shape[1]
-        fut = self.future(torch.cat([x_c[:, None].expand(-1, t, -1), gru_states], dim=-1))  # (B,T,hidden)
+        fut = self.future(x_c, alpha, beta, gru_states, image_tokens, self.dist)  # (B, T, hidden)
         f_alpha, f_beta = self.dist(fut)                               # (B, T, 2) each
         return {"x_c": x_c, "alpha": alpha, "beta": beta, "future_alpha": f_alpha,
                 "future_beta": f_beta, "future_feature": self.future_feature(fut)}

@@ -1,14 +1,16 @@
 """One loss function for training and validation, and TCP's validation metric.
 
-Terms (weights in ``train.loss``):
+Terms (weights in ``train.loss``; docs/method.md gives each one's source):
 - waypoint: L1 between predicted and expert waypoints (ego frame, m);
 - control: 0.5 KL(Beta_expert || Beta_pred) on acc + 0.5 on steer, as TCP; for samples without
   Beta targets, L1 between the predicted Beta mean (mapped to [-1, 1]) and the expert's
   [acc, steer], or (``action_concentration`` k > 0) the same KL against a Beta of
   concentration k whose mode is the expert's action;
 - future_control: the same over the future steps;
-- speed: L1 between predicted and measured speed / speed_scale;
-- feature / future_feature: MSE against the expert's latent, only where the data has one;
+- speed: L1 between the speed predicted from the image tokens and the measured speed / speed_scale;
+- feature / traj_feature / future_feature: MSE of the control branch's, the waypoint branch's
+  and the future steps' latents against the expert's, only where the data has one;
+- value: MSE of both branches' value heads against the expert's value, only where it has one;
 - loss_estimator: L1 between the predicted and the actual per-sample waypoint and control
   losses (the actual ones detached), which is what Prefer (eq. 4) is computed from.
 """
@@ -94,9 +96,13 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     # masked, not skipped: without features the terms are 0 but the feature heads stay in the
     # graph (DDP wants every parameter to take part in the loss)
     losses["feature"] = _masked_mean(((out["feature"] - batch["feature"]) ** 2).mean(-1), has_feature)
+    losses["traj_feature"] = _masked_mean(((out["traj_feature"] - batch["feature"]) ** 2).mean(-1), has_feature)
     f_mask = batch["future_has_feature"][:, :steps]
     losses["future_feature"] = _masked_mean(
         ((out["future_feature"] - batch["future_feature"][:, :steps]) ** 2).mean(-1), f_mask)
+    value = batch["value"].reshape(-1, 1)
+    losses["value"] = _masked_mean(((out["value_traj"] - value) ** 2 + (out["value_ctrl"] - value) ** 2)[:, 0],
+                                   batch["has_value"])
     est = ((out["pred_loss_waypoint"][:, 0] - wp_per.detach()).abs()
            + (out["pred_loss_control"][:, 0] - ctrl_per.detach()).abs())
     losses["loss_estimator"] = est.mean()

@@ -31,6 +31,7 @@ import torch
 from efficientfuser.checkpoint import load_weights, save_checkpoint
 from efficientfuser.config import Config, ConfigError, load_config
 from efficientfuser.data.dataset import DrivingDataset
+from efficientfuser.data.roots import DataSpec
 from efficientfuser.errors import CommandError
 from efficientfuser.train.module import DrivingDataModule, EfficientFuserModule, NonFiniteError
 from efficientfuser.train.resume import RESUME_FILE, AtomicCheckpointIO, ResumePoints, check_resume_point
@@ -153,16 +154,20 @@ def batch_plan(cfg: Config, world: int) -> tuple[int, int]:
     return per_device, accumulate
 
 
-def open_data(cfg: Config, data: str, val: Optional[str]) -> tuple[DrivingDataset, Optional[DrivingDataset]]:
-    """The training and validation sets; a missing path or one without samples is refused."""
-    return DrivingDataset(data, cfg, train=True), (DrivingDataset(val, cfg, train=False) if val else None)
+def open_data(cfg: Config, data: DataSpec,
+              val: Optional[DataSpec]) -> tuple[DrivingDataset, Optional[DrivingDataset]]:
+    """The training and validation sets, each of one root or several (or list files of them:
+    data/roots.py); a missing root, one given twice, or one without samples is refused."""
+    return (DrivingDataset(data, cfg, train=True),
+            DrivingDataset(val, cfg, train=False) if val is not None else None)
 
 
-def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] = None,
+def fit(cfg: Config, data: DataSpec, val: Optional[DataSpec] = None, out: Optional[Path] = None,
         devices: int = 1, num_nodes: int = 1, accelerator: str = "auto", resume: Optional[Path] = None,
         progress: bool = True, load_pretrained: bool = True, init: Optional[Path] = None) -> Path:
-    """Train ``cfg`` on ``data``; returns the output folder. ``init``: start from the weights
-    of this checkpoint (loaded strictly; a fresh optimizer and schedule, unlike ``resume``)."""
+    """Train ``cfg`` on ``data`` (a root, or several: data/roots.py), validating on ``val``;
+    returns the output folder. ``init``: start from the weights of this checkpoint (loaded
+    strictly; a fresh optimizer and schedule, unlike ``resume``)."""
     out = Path(out or Path("runs") / cfg.name)
     L.seed_everything(cfg.train.seed, workers=True, verbose=False)
     if accelerator == "cpu" or not torch.cuda.is_available():
@@ -217,11 +222,15 @@ def fit(cfg: Config, data: str, val: Optional[str] = None, out: Optional[Path] =
     return out
 
 
-def train_command(*, data: str, config: str = "paper", val: Optional[str] = None, out: Optional[Path] = None,
+def train_command(*, data: list[str], config: str = "paper", val: Optional[list[str]] = None,
+                  out: Optional[Path] = None,
                   devices: int = 1, num_nodes: int = 1, accelerator: str = "auto",
                   resume: Optional[Path] = None, init: Optional[Path] = None,
                   set: Optional[list[str]] = None) -> int:
     """Train on TCP-format data (a packed_data.npy or a folder of route folders).
+
+    --data and --val take several roots (--data town01 town01_addition town03), or .txt files
+    listing them (one a line; # comments; relative to the list file's folder), read as one set.
 
     --set dotted.key=value overrides the recipe, e.g. --set train.micro_batch_size=32
     (gradient accumulation up to train.batch_size) or --set train.precision=bf16-mixed.

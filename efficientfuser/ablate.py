@@ -1,0 +1,308 @@
+"""``efficientfuser ablate``: the paper's ablations (its Tables 2-4) in closed loop.
+
+Each variant of the network is trained the way ``efficientfuser demo`` trains its model (the
+same expert drives, collected once and shared; its own rounds of takeovers and fine-tuning;
+its mixing calibrated on the same held-out drives), on several seeds, and driven on
+``sim-short``. On one trained model (the first seed of ``--mixing-variant``) the mixing modes
+are driven too: the same weights, only ``control.mixing`` and eq. 4's k changed.
+
+Layout: ``--out`` holds the heavy part (data, checkpoints: ``data/``, ``heldout/``,
+``runs/<variant>/seed<k>/``, ``mixing/<mode>/``); ``--results`` the small one, which is what a
+sweep resumes from: ``runs/<variant>_seed<k>.json`` and ``mixing/<mode>.json`` (one record a
+finished drive, written atomically), and the tables ``ablation.md``, ``ablation.json`` and
+``ablation.png``. Interrupted, the same command goes on with what has no record.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+from efficientfuser.atomic import write_text
+from efficientfuser.config import Config, ConfigError, load_config
+
+
+@dataclass(frozen=True)
+class Variant:
+    what: str
+    overrides: tuple[str, ...]
+
+
+VARIANTS: dict[str, Variant] = {
+    "full": Variant("the full model", ()),
+    "no_focus": Variant("main camera only (no focus view, no fusion)",
+                        ("model.focus_view=false", "agent.focus_camera=false")),
+    "no_cross_attention": Variant("both views, not fused", ("model.cross_attention=false",)),
+    "no_tokens": Variant("no learnable task tokens (heads read the mean token)", ("model.learnable_tokens=false",)),
+    "depth1": Variant("decoder depth 1", ("model.decoder_depth=1",)),
+    "depth4": Variant("decoder depth 4", ("model.decoder_depth=4",)),
+    "tcp_gru": Variant("TCP's future-control GRU head", ("model.future_head=tcp_gru",)),
+}
+DEFAULT_VARIANTS = ("full", "no_focus", "no_cross_attention", "no_tokens")
+
+# mode -> (what, the changes to the checkpoint's config); "dynamic_calibrated" is the run itself
+MIXING_MODES: dict[str, tuple[str, dict[str, object]]] = {
+    "dynamic_calibrated": ("Prefer (eq. 4), k_c and k_w calibrated", {}),
+    "dynamic_k1": ("Prefer (eq. 4), k_c = k_w = 1", {"control.mixing": "dynamic", "model.k_c": 1.0, "model.k_w": 1.0}),
+    "tcp": ("TCP's fixed mix (alpha, turning status)", {"control.mixing": "tcp"}),
+    "control": ("control branch only", {"control.mixing": "control"}),
+    "trajectory": ("trajectory branch only", {"control.mixing": "trajectory"}),
+}
+RECORD_KEYS = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes",
+               "statuses")
+
+
+@dataclass
+class Sweep:
+    """Where a sweep reads and writes, and what it runs."""
+
+    recipe: str
+    overrides: list[str]
+    out: Path
+    results: Path
+    repetitions: int
+
+    def config(self, variant: str, seed: int) -> Config:
+        return load_config(self.recipe, [*self.overrides, *VARIANTS[variant].overrides, f"train.seed={seed}"])
+
+    def run_record(self, variant: str, seed: int) -> Path:
+        return self.results / "runs" / f"{variant}_seed{seed}.json"
+
+    def run_folder(self, variant: str, seed: int) -> Path:
+        return self.out / "runs" / variant / f"seed{seed}"
+
+
+def read_record(path: Path) -> Optional[dict]:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def drive_record(summary: dict) -> dict:
+    """What a record keeps of an evaluation summary."""
+    per_km = summary.get("infractions_per_km_pooled", {})
+    return {**{k: summary[k] for k in RECORD_KEYS},
+            "collisions_vehicle_per_km": per_km.get("collisions_vehicle", 0.0),
+            "red_light_per_km": per_km.get("red_light", 0.0)}
+
+
+def link_shared(link: Path, target: Path) -> None:
+    """``link`` -> ``target`` (the shared expert drives inside a run's data folder); a real folder
+    there (a run of ``efficientfuser demo`` adopted as a sweep's run) is left as it is."""
+    link.parent.mkdir(parents=True, exist_ok=True)
+    if link.exists() and not link.is_symlink():
+        return
+    if link.is_symlink() and Path(os.readlink(link)) == target.resolve():
+        return
+    if link.is_symlink():
+        link.unlink()
+    link.symlink_to(target.resolve(), target_is_directory=True)
+
+
+def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
+    """Train, calibrate and drive one (variant, seed), unless its record exists; its record."""
+    from efficientfuser.demo import calibrate_checkpoint, demo_tunes, train_and_tune
+    from efficientfuser.deploy.profile import profile_config
+    from efficientfuser.sim.commands import evaluate
+
+    path = sweep.run_record(variant, seed)
+    if (done := read_record(path)) is not None:
+        return done
+    cfg = sweep.config(variant, seed)
+    folder = sweep.run_folder(variant, seed)
+    print(f"== ablate: {variant} ({VARIANTS[variant].what}), seed {seed} -> {folder}")
+    link_shared(folder / "data" / "expert", sweep.out / "data" / "expert")
+    t0 = time.time()
+    checkpoint = train_and_tune(cfg, demo_tunes(cfg), folder)
+    calibration = calibrate_checkpoint(checkpoint, sweep.out / "heldout")
+    d = cfg.demo
+    summary = evaluate("model", "sim-short", folder / "model" / "results.json", checkpoint, d.workers,
+                       sweep.repetitions, backend=d.backend)
+    size = profile_config(cfg)
+    record = {"variant": variant, "seed": seed, "overrides": list(VARIANTS[variant].overrides),
+              **drive_record(summary), "params_m": round(size.params_m, 4), "gmacs": round(size.gmacs, 4),
+              "calibration": calibration, "checkpoint": str(checkpoint), "wall_s": round(time.time() - t0, 1)}
+    write_text(path, json.dumps(record, indent=2))
+    return record
+
+
+def mixing_checkpoint(checkpoint: Path, folder: Path, changes: dict[str, object]) -> Path:
+    """A checkpoint folder with ``checkpoint``'s weights (and graph), hard-linked, and its config
+    with ``changes`` (dotted keys) applied."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("model.safetensors", "model.onnx"):
+        source, target = checkpoint / name, folder / name
+        if source.exists() and not target.exists():
+            try:
+                os.link(source, target)
+            except OSError:                            # another file system
+                shutil.copy2(source, target)
+    load_config(checkpoint / "config.yaml", [f"{k}={v}" for k, v in changes.items()]).save(folder / "config.yaml")
+    return folder
+
+
+def run_mixing(sweep: Sweep, variant: str, base: dict) -> dict[str, dict]:
+    """Each mixing mode driven with the checkpoint of ``base`` (a run record); the records."""
+    from efficientfuser.sim.commands import evaluate
+
+    records = {}
+    for mode, (what, changes) in MIXING_MODES.items():
+        path = sweep.results / "mixing" / f"{mode}.json"
+        if (done := read_record(path)) is not None:
+            records[mode] = done
+            continue
+        if not changes:                               # the run's own drive
+            record = {k: base[k] for k in base if k not in ("calibration", "wall_s", "checkpoint")}
+        else:
+            checkpoint = Path(base["checkpoint"])
+            if not (checkpoint / "model.safetensors").exists():
+                raise ConfigError(f"mixing modes: {checkpoint} is gone; delete {sweep.run_record(variant, 0)} "
+                                  "to train it again")
+            cfg = sweep.config(variant, 0)
+            folder = mixing_checkpoint(checkpoint, sweep.out / "mixing" / mode, changes)
+            print(f"== ablate: mixing {mode} ({what}) with {checkpoint}")
+            summary = evaluate("model", "sim-short", folder / "results.json", folder, cfg.demo.workers,
+                               sweep.repetitions, backend=cfg.demo.backend)
+            record = drive_record(summary)
+        record = {"mode": mode, "what": what, "variant": variant, **record}
+        write_text(path, json.dumps(record, indent=2))
+        records[mode] = record
+    return records
+
+
+def mean_and_stderr(values: list[float]) -> tuple[float, Optional[float]]:
+    """Mean and its standard error across seeds (None with one seed)."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, None
+    var = sum((v - mean) ** 2 for v in values) / (n - 1)
+    return mean, math.sqrt(var / n)
+
+
+def variant_rows(records: list[dict]) -> list[dict]:
+    """One row a variant: DS mean ± standard error across seeds, and the means of the rest."""
+    rows = []
+    for name in dict.fromkeys(r["variant"] for r in records):
+        runs = [r for r in records if r["variant"] == name]
+        ds, se = mean_and_stderr([r["driving_score"] for r in runs])
+        row = {"variant": name, "what": VARIANTS[name].what, "seeds": sorted(r["seed"] for r in runs),
+               "driving_score": ds, "driving_score_se": se,
+               "seed_scores": [r["driving_score"] for r in sorted(runs, key=lambda r: r["seed"])]}
+        for key in ("route_completion", "infraction_penalty", "collisions_vehicle_per_km", "red_light_per_km"):
+            row[key] = mean_and_stderr([r[key] for r in runs])[0]
+        row.update(params_m=runs[0]["params_m"], gmacs=runs[0]["gmacs"],
+                   wall_s=sum(r["wall_s"] for r in runs))
+        rows.append(row)
+    return rows
+
+
+def markdown_tables(rows: list[dict], mixing: dict[str, dict], meta: dict) -> str:
+    def se(v: Optional[float]) -> str:
+        return "" if v is None else f" ± {v:.1f}"
+
+    lines = [f"Machine: {meta['machine']}. Recipe `{meta['recipe']}`, sim-short x {meta['repetitions']} "
+             f"repetitions a run; DS ± its standard error across seeds.", "",
+             "| variant | seeds | DS | per seed | RC | penalty | collisions / km | red lights / km | "
+             "params M | GMACs | wall |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['variant']} ({r['what']}) | {len(r['seeds'])} | {r['driving_score']:.1f}"
+                     f"{se(r['driving_score_se'])} | {' / '.join(f'{s:.1f}' for s in r['seed_scores'])} | "
+                     f"{r['route_completion']:.1f} | {r['infraction_penalty']:.3f} | "
+                     f"{r['collisions_vehicle_per_km']:.2f} | {r['red_light_per_km']:.2f} | {r['params_m']:.2f} | "
+                     f"{r['gmacs']:.3f} | {r['wall_s'] / 60:.0f} min |")
+    if mixing:
+        lines += ["", f"Mixing modes, one model ({next(iter(mixing.values()))['variant']}, seed 0); DS ± its "
+                  "standard error over the routes driven:", "",
+                  "| mode | DS | RC | penalty | collisions / km | red lights / km |", "|---|---|---|---|---|---|"]
+        for mode, m in mixing.items():
+            lines.append(f"| {mode} ({m['what']}) | {m['driving_score']:.1f}{se(m['driving_score_stderr'])} | "
+                         f"{m['route_completion']:.1f} | {m['infraction_penalty']:.3f} | "
+                         f"{m['collisions_vehicle_per_km']:.2f} | {m['red_light_per_km']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path) -> Path:
+    """DS per variant (bar: mean, whisker: standard error, dots: seeds) and per mixing mode."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from efficientfuser.atomic import atomic_path
+
+    fig = Figure(figsize=(10.0, 3.8), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 2, 1)
+    for i, r in enumerate(rows):
+        ax.bar(i, r["driving_score"], yerr=r["driving_score_se"] or 0.0, color="#4c72b0", capsize=4)
+        ax.plot([i] * len(r["seed_scores"]), r["seed_scores"], "o", color="#dd8452", markersize=4)
+    ax.set_xticks(range(len(rows)))
+    ax.set_xticklabels([r["variant"] for r in rows], fontsize=8, rotation=15)
+    ax.set_ylabel("driving score (sim-short)")
+    ax.set_title("variants: mean ± s.e. across seeds", fontsize=9)
+    bx = fig.add_subplot(1, 2, 2)
+    modes = list(mixing)
+    bx.bar(range(len(modes)), [mixing[m]["driving_score"] for m in modes],
+           yerr=[mixing[m]["driving_score_stderr"] or 0.0 for m in modes], color="#55a868", capsize=4)
+    bx.set_xticks(range(len(modes)))
+    bx.set_xticklabels(modes, fontsize=8, rotation=15)
+    bx.set_title("mixing modes, one model: ± s.e. over routes", fontsize=9)
+    for a in (ax, bx):
+        a.set_ylim(0, 100)
+    fig.tight_layout()
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, format="png")
+    return out_png
+
+
+def write_tables(sweep: Sweep, records: list[dict], mixing: dict[str, dict]) -> None:
+    from efficientfuser.machine import machine_name
+
+    rows = variant_rows(records)
+    meta = {"machine": machine_name(), "recipe": sweep.recipe, "overrides": sweep.overrides,
+            "repetitions": sweep.repetitions}
+    write_text(sweep.results / "ablation.json", json.dumps({"meta": meta, "variants": rows, "mixing": mixing},
+                                                           indent=2))
+    write_text(sweep.results / "ablation.md", markdown_tables(rows, mixing, meta))
+    plot_rows(rows, mixing, sweep.results / "ablation.png")
+
+
+def ablate_command(recipe: str = "sim_demo", variants: Optional[list[str]] = None, seeds: int = 3,
+                   out: Path = Path("outputs/ablate"), results: Path = Path("outputs/ablate/results"),
+                   repetitions: int = 0, mixing: bool = True, mixing_variant: str = "full",
+                   set: Optional[list[str]] = None) -> int:
+    """Train and drive the paper's ablations on the embedded simulator, as `demo` trains its model.
+
+    --variants (default: full no_focus no_cross_attention no_tokens; also depth1 depth4
+    tcp_gru), each on --seeds seeds (train.seed 0..N-1), driven on sim-short --repetitions
+    times (0: the recipe's demo.repetitions); with --mixing, the first seed of
+    --mixing-variant is also driven with each mixing mode. Seeds run in the outer loop, so a
+    sweep cut short has every variant's first seeds. Resumable: records in --results are kept
+    and skipped; the tables there are rewritten after every record."""
+    from efficientfuser.demo import HELDOUT, collect_expert, collect_heldout
+
+    names = list(variants or DEFAULT_VARIANTS)
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown:
+        raise ConfigError(f"--variants: unknown {unknown}; one of {list(VARIANTS)}")
+    if seeds < 1:
+        raise ConfigError(f"--seeds: must be >= 1, got {seeds}")
+    if mixing and mixing_variant not in names:
+        raise ConfigError(f"--mixing-variant {mixing_variant!r} is not among --variants {names}")
+    base = load_config(recipe, set or [])
+    sweep = Sweep(recipe, list(set or []), Path(out), Path(results), repetitions or base.demo.repetitions)
+    t0 = time.time()
+    collect_expert(base, recipe, set, sweep.out / "data" / "expert")
+    collect_heldout(base, sweep.out / HELDOUT)
+    records, modes = [], {}
+    for seed in range(seeds):
+        for name in names:
+            records.append(run_variant(sweep, name, seed))
+            if mixing and name == mixing_variant and seed == 0:
+                modes = run_mixing(sweep, name, records[-1])
+            write_tables(sweep, records, modes)
+    print((sweep.results / "ablation.md").read_text())
+    print(f"ablation tables in {sweep.results} ({time.time() - t0:.0f} s this call)")
+    return 0

@@ -1,0 +1,216 @@
+"""``efficientfuser calibrate-mixing``: choose eq. 4's ``k_c`` and ``k_w`` on held-out data.
+
+The loss estimator predicts each branch's loss, but the two are in different units: the
+waypoint L1 in metres, the control term in nats (a Beta KL) or in action units (the L1 of the
+Beta mean). With ``k_c = k_w = 1`` Prefer compares those numbers as they come. The paper picks
+the two "based on experience"; this module picks them by measurement:
+
+1. run the network over held-out frames, in route order;
+2. form both branches' controls as the agent does: the control branch by its Beta decoding
+   (``control.beta_decode``), the trajectory branch by TCP's tracker stepped frame by frame
+   along each route (its PID windows filled as in a drive) and tidied as before mixing;
+3. score a command by TCP's validation metric on actions, ``|d throttle| + 5 |d steer| +
+   |d brake|`` against the expert's, averaged over the frames;
+4. score each (k_c, k_w) of a log-spaced grid by the error of the dynamic mix it gives, and keep
+   the best (ties: the pair nearest 1, 1).
+
+The report also gives the control branch alone, the trajectory branch alone, TCP's fixed mix
+(alpha with the turning status, stepped along each route) and the dynamic mix at k = 1.
+"""
+from __future__ import annotations
+
+import json as jsonlib
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from efficientfuser.config import Config
+from efficientfuser.control.mixing import (
+    Controls,
+    TurningStatus,
+    blend_batch,
+    clean_trajectory_batch,
+    decode_actions,
+    mix_tcp,
+    prefer_batch,
+)
+
+ACTION_WEIGHTS = np.array([1.0, 5.0, 1.0])     # TCP's validation metric: throttle, 5 x steer, brake
+K_GRID = tuple(float(k) for k in np.round(np.logspace(-1, 2, 13), 4))   # 0.1 .. 100
+CALIBRATION_FILE = "calibration.json"
+
+
+@dataclass
+class BranchFrames:
+    """Per held-out frame (N of them, in route order): both branches' controls, the expert's,
+    the predicted losses, and where each route starts."""
+
+    ctrl: np.ndarray              # (N, 3) [throttle, steer, brake]
+    traj: np.ndarray              # (N, 3), tidied (clean_trajectory_batch)
+    expert: np.ndarray            # (N, 3)
+    loss_control: np.ndarray      # (N,)
+    loss_waypoint: np.ndarray     # (N,)
+    route_starts: np.ndarray      # (N,) bool: the first frame of a route
+
+
+@dataclass
+class Calibration:
+    k_c: float
+    k_w: float
+    frames: int
+    errors: dict[str, float]      # mode -> mean action error
+    prefer_mean: float            # the calibrated Prefer, averaged over the frames
+    branch_choice: float          # how often the calibrated Prefer >= 0.5 names the closer branch
+
+
+def action_error(controls: np.ndarray, expert: np.ndarray) -> np.ndarray:
+    """(..., 3) commands against the expert's -> (...) weighted L1 (:data:`ACTION_WEIGHTS`)."""
+    return np.abs(np.asarray(controls) - expert) @ ACTION_WEIGHTS
+
+
+def _route_keys(dataset) -> list[str]:
+    return [dataset.describe(i).rsplit(" frame ", 1)[0] for i in range(len(dataset))]
+
+
+def branch_frames(model, cfg: Config, dataset, batch_size: int = 64, progress: bool = True) -> BranchFrames:
+    """Run ``model`` (torch, eval mode) over ``dataset`` (no augmentation) and form both branches'
+    controls frame by frame (the tracker restarted at each route's first frame)."""
+    import torch
+    from tqdm import tqdm
+
+    from efficientfuser.control.pid import WaypointTracker
+    from efficientfuser.data.loader import CheckedLoader
+    from efficientfuser.model import INPUT_NAMES
+
+    keys = _route_keys(dataset)
+    starts = np.array([i == 0 or keys[i] != keys[i - 1] for i in range(len(keys))])
+    tracker = WaypointTracker(cfg.control)
+    ctrl, traj, expert, l_c, l_w = [], [], [], [], []
+    n = 0
+    loader = CheckedLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
+    with torch.inference_mode():
+        for batch in tqdm(loader, desc="calibrate: held-out frames", disable=not progress):
+            out = model(**{k: batch[k] for k in INPUT_NAMES})
+            ctrl.append(decode_actions(out["alpha"].numpy(), out["beta"].numpy(), cfg.control.beta_decode))
+            speeds = batch["speed"][:, 0].numpy() * cfg.data.speed_scale
+            for wp, speed, target in zip(out["waypoints"].numpy(), speeds, batch["target_point"].numpy()):
+                if starts[n]:
+                    tracker.reset()
+                traj.append(tracker.step(wp, float(speed), target)[:3])
+                n += 1
+            expert.append(batch["action"].numpy())
+            l_c.append(out["pred_loss_control"][:, 0].numpy())
+            l_w.append(out["pred_loss_waypoint"][:, 0].numpy())
+    return BranchFrames(np.concatenate(ctrl), clean_trajectory_batch(np.array(traj)), np.concatenate(expert),
+                        np.concatenate(l_c), np.concatenate(l_w), starts)
+
+
+def tcp_mix(frames: BranchFrames, alpha: float, max_throttle: float) -> np.ndarray:
+    """TCP's fixed mix along each route: the turning status stepped with the mixed steer."""
+    status = TurningStatus()
+    out = np.empty_like(frames.ctrl)
+    for i in range(len(out)):
+        if frames.route_starts[i]:
+            status.reset()
+        mixed, _ = mix_tcp(Controls(*frames.ctrl[i]), Controls(*frames.traj[i]), status.turning, alpha,
+                           max_throttle)
+        status.update(mixed.steer)
+        out[i] = mixed.as_tuple()
+    return out
+
+
+def dynamic_error(frames: BranchFrames, k_c: float, k_w: float, max_throttle: float) -> float:
+    w = prefer_batch(frames.loss_control, frames.loss_waypoint, k_c, k_w)
+    return float(action_error(blend_batch(frames.ctrl, frames.traj, w, max_throttle), frames.expert).mean())
+
+
+def calibrate(frames: BranchFrames, cfg: Config, grid: Sequence[float] = K_GRID) -> Calibration:
+    """The (k_c, k_w) of ``grid`` x ``grid`` whose dynamic mix errs least, and every mode's error."""
+    if len(frames.expert) == 0:
+        raise ValueError("calibrate-mixing: the held-out data has no frames")
+    top = cfg.control.max_throttle
+
+    def distance(k: tuple[float, float]) -> float:
+        return abs(math.log(k[0])) + abs(math.log(k[1]))
+
+    scored = sorted(((dynamic_error(frames, kc, kw, top), distance((kc, kw)), kc, kw)
+                     for kc in grid for kw in grid))
+    _, _, k_c, k_w = scored[0]
+    prefer = prefer_batch(frames.loss_control, frames.loss_waypoint, k_c, k_w)
+    closer = action_error(frames.ctrl, frames.expert) <= action_error(frames.traj, frames.expert)
+    errors = {
+        "control": float(action_error(finalize_rows(frames.ctrl, top), frames.expert).mean()),
+        "trajectory": float(action_error(finalize_rows(frames.traj, top), frames.expert).mean()),
+        "tcp": float(action_error(tcp_mix(frames, cfg.control.tcp_alpha, top), frames.expert).mean()),
+        "dynamic_k1": dynamic_error(frames, 1.0, 1.0, top),
+        "dynamic_calibrated": scored[0][0],
+    }
+    return Calibration(k_c, k_w, len(frames.expert), errors, float(prefer.mean()),
+                       float(((prefer >= 0.5) == closer).mean()))
+
+
+def finalize_rows(controls: np.ndarray, max_throttle: float) -> np.ndarray:
+    """One branch alone, clipped as a mix is (a blend with weight 1 on it)."""
+    return blend_batch(controls, controls, 1.0, max_throttle)
+
+
+def write_calibration(checkpoint: Path, result: Calibration) -> Path:
+    """``model.k_c`` and ``model.k_w`` into the checkpoint's ``config.yaml`` (atomically), and the
+    report beside it as ``calibration.json``; returns the config file."""
+    from efficientfuser.atomic import write_text
+    from efficientfuser.checkpoint import resolve_checkpoint
+    from efficientfuser.config import load_config
+
+    config_file = resolve_checkpoint(checkpoint)[1]
+    cfg = load_config(config_file)
+    cfg.model.k_c, cfg.model.k_w = result.k_c, result.k_w
+    cfg.save(config_file)
+    write_text(config_file.parent / CALIBRATION_FILE, jsonlib.dumps(asdict(result), indent=2))
+    return config_file
+
+
+def format_calibration(result: Calibration) -> str:
+    names = {"control": "control branch only", "trajectory": "trajectory branch only",
+             "tcp": "TCP's fixed mix", "dynamic_k1": "dynamic, k_c = k_w = 1",
+             "dynamic_calibrated": f"dynamic, k_c = {result.k_c:g}, k_w = {result.k_w:g}"}
+    lines = [f"mixing on {result.frames} held-out frames (error: |d throttle| + 5 |d steer| + |d brake|)"]
+    lines += [f"  {names[k]:<34} {v:.4f}" for k, v in result.errors.items()]
+    lines.append(f"  calibrated Prefer: mean {result.prefer_mean:.2f}; names the closer branch on "
+                 f"{result.branch_choice:.0%} of the frames")
+    return "\n".join(lines)
+
+
+def calibrate_mixing_command(*, checkpoint: Path, data: list[str], write: bool = True, json: bool = False,
+                             batch_size: int = 64, progress: bool = True) -> int:
+    """Choose eq. 4's k_c and k_w for a trained checkpoint on held-out data (TCP-format roots, not
+    trained on) and write them into the checkpoint's config.yaml (--no-write: only report).
+
+    Prints the action error (TCP's metric: throttle + 5 x steer + brake L1) of the control
+    branch alone, the trajectory branch alone, TCP's fixed mix, the dynamic mix at k = 1 and at
+    the chosen pair."""
+    from efficientfuser.checkpoint import load_checkpoint
+    from efficientfuser.data.dataset import DrivingDataset
+
+    model, cfg = load_checkpoint(checkpoint)
+    dataset = DrivingDataset(data, cfg, train=False)
+    result = calibrate(branch_frames(model, cfg, dataset, batch_size, progress), cfg)
+    if write:
+        written = write_calibration(checkpoint, result)
+    if json:
+        print(jsonlib.dumps(asdict(result), indent=2))
+    else:
+        print(format_calibration(result))
+        if write:
+            print(f"k_c = {result.k_c:g}, k_w = {result.k_w:g} written to {written}")
+    return 0
+
+
+def calibration_of(checkpoint: Path) -> Optional[dict]:
+    """The report ``calibrate-mixing`` left beside a checkpoint's config, if any."""
+    from efficientfuser.checkpoint import resolve_checkpoint
+
+    path = resolve_checkpoint(checkpoint)[1].parent / CALIBRATION_FILE
+    return jsonlib.loads(path.read_text()) if path.exists() else None

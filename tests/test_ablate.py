@@ -1,0 +1,125 @@
+"""efficientfuser ablate: the sweep's order, its records, resuming, and the tables (the training,
+the collection and the drives replaced by fakes: each is tested where it lives)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+import efficientfuser.demo as demo
+import efficientfuser.deploy.profile as profile
+import efficientfuser.sim.commands as sim_commands
+from efficientfuser.ablate import VARIANTS, ablate_command, mean_and_stderr, mixing_checkpoint, variant_rows
+from efficientfuser.config import ConfigError, load_config
+
+
+def fake_summary(ds: float) -> dict:
+    return {"driving_score": ds, "driving_score_stderr": 1.0, "route_completion": 90.0, "infraction_penalty": 0.9,
+            "routes": 32, "statuses": {"Completed": 30}, "infractions_per_km_pooled": {"collisions_vehicle": 0.5}}
+
+
+@pytest.fixture
+def fakes(monkeypatch, tmp_path):
+    calls = {"train": [], "evaluate": [], "collect": 0}
+
+    def train_and_tune(cfg, tunes, folder):
+        calls["train"].append((folder.parent.name, cfg.train.seed, cfg.model.focus_view, len(tunes)))
+        best = folder / "model_tuned_3" / "best"
+        best.mkdir(parents=True, exist_ok=True)
+        (best / "model.safetensors").write_bytes(b"weights")
+        cfg.save(best / "config.yaml")
+        return best
+
+    def evaluate(driver, suite, out, checkpoint, workers, repetitions, backend=None, **_):
+        cfg = load_config(Path(checkpoint) / "config.yaml")
+        calls["evaluate"].append((Path(checkpoint), cfg.control.mixing, repetitions))
+        return fake_summary(80.0 + cfg.train.seed + (5.0 if cfg.control.mixing == "dynamic" else 0.0))
+
+    def collect(*args, **kwargs):
+        calls["collect"] += 1
+
+    monkeypatch.setattr(demo, "train_and_tune", train_and_tune)
+    monkeypatch.setattr(demo, "calibrate_checkpoint", lambda checkpoint, heldout: {"k_c": 2.0, "k_w": 1.0})
+    monkeypatch.setattr(demo, "collect_expert", collect)
+    monkeypatch.setattr(demo, "collect_heldout", collect)
+    monkeypatch.setattr(sim_commands, "evaluate", evaluate)
+    monkeypatch.setattr(profile, "profile_config", lambda cfg: profile.ProfileRow(cfg.name, 7.2, 0.12, None, None, 0.0))
+    return calls
+
+
+def sweep(tmp_path, **kw) -> int:
+    return ablate_command(variants=["full", "no_focus"], seeds=2, out=tmp_path / "out", results=tmp_path / "res",
+                          repetitions=1, **kw)
+
+
+def test_a_sweep_runs_seeds_outermost_and_writes_every_record(fakes, tmp_path):
+    assert sweep(tmp_path) == 0
+    assert [(v, s, focus) for v, s, focus, _ in fakes["train"]] == [
+        ("full", 0, True), ("no_focus", 0, False), ("full", 1, True), ("no_focus", 1, False)]
+    assert {n for *_, n in fakes["train"]} == {3}                       # the demo's three rounds
+    runs = sorted(p.name for p in (tmp_path / "res" / "runs").iterdir())
+    assert runs == ["full_seed0.json", "full_seed1.json", "no_focus_seed0.json", "no_focus_seed1.json"]
+    record = json.loads((tmp_path / "res" / "runs" / "full_seed1.json").read_text())
+    assert record["driving_score"] == 86.0 and record["calibration"] == {"k_c": 2.0, "k_w": 1.0}
+    assert record["collisions_vehicle_per_km"] == 0.5 and record["params_m"] == 7.2
+    modes = {json.loads(p.read_text())["mode"]: json.loads(p.read_text())["driving_score"]
+             for p in (tmp_path / "res" / "mixing").iterdir()}
+    assert modes == {"dynamic_calibrated": 85.0, "dynamic_k1": 85.0, "tcp": 80.0, "control": 80.0, "trajectory": 80.0}
+    # the mixing copies drive the full model's seed-0 weights with only the mixing changed
+    copies = {mixing: ckpt for ckpt, mixing, _ in fakes["evaluate"] if "mixing" in ckpt.parts}
+    assert set(copies) == {"dynamic", "tcp", "control", "trajectory"}
+    assert (copies["tcp"] / "model.safetensors").read_bytes() == b"weights"
+    k1 = load_config(copies["dynamic"] / "config.yaml")
+    assert (k1.model.k_c, k1.model.k_w) == (1.0, 1.0)
+    table = (tmp_path / "res" / "ablation.md").read_text()
+    assert "| full (the full model) | 2 | 85.5 ± 0.5 | 85.0 / 86.0 |" in table
+    assert (tmp_path / "res" / "ablation.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "res" / "ablation.json").read_text())["meta"]["repetitions"] == 1
+
+
+def test_an_interrupted_sweep_runs_only_what_has_no_record(fakes, tmp_path):
+    sweep(tmp_path)
+    (tmp_path / "res" / "runs" / "no_focus_seed1.json").unlink()
+    (tmp_path / "res" / "mixing" / "tcp.json").unlink()
+    fakes["train"].clear()
+    fakes["evaluate"].clear()
+    sweep(tmp_path)
+    assert [(v, s) for v, s, *_ in fakes["train"]] == [("no_focus", 1)]
+    assert sorted(m for _, m, _ in fakes["evaluate"]) == ["dynamic", "tcp"]
+
+
+def test_bad_arguments_are_named(fakes, tmp_path):
+    with pytest.raises(ConfigError, match="--variants: unknown"):
+        ablate_command(variants=["full", "bigger"], out=tmp_path, results=tmp_path)
+    with pytest.raises(ConfigError, match="--mixing-variant"):
+        ablate_command(variants=["no_focus"], out=tmp_path, results=tmp_path)
+    with pytest.raises(ConfigError, match="--seeds"):
+        ablate_command(seeds=0, out=tmp_path, results=tmp_path)
+
+
+def test_rows_average_the_seeds_with_their_standard_error():
+    records = [{"variant": "full", "seed": s, "driving_score": ds, "route_completion": 90.0, "infraction_penalty": 0.9,
+                "collisions_vehicle_per_km": 1.0, "red_light_per_km": 0.0, "params_m": 7.2, "gmacs": 0.1,
+                "wall_s": 600.0} for s, ds in enumerate([80.0, 84.0, 88.0])]
+    (row,) = variant_rows(records)
+    assert row["driving_score"] == 84.0 and row["driving_score_se"] == pytest.approx(4.0 / 3 ** 0.5)
+    assert row["wall_s"] == 1800.0 and row["seed_scores"] == [80.0, 84.0, 88.0]
+    assert mean_and_stderr([5.0]) == (5.0, None)
+
+
+def test_every_variant_is_a_valid_recipe_change():
+    for name, variant in VARIANTS.items():
+        load_config("sim_demo", list(variant.overrides))
+
+
+def test_a_mixing_copy_changes_only_its_settings(tmp_path):
+    cfg = load_config("sim_demo")
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "model.safetensors").write_bytes(b"w")
+    cfg.save(tmp_path / "ckpt" / "config.yaml")
+    copy = mixing_checkpoint(tmp_path / "ckpt", tmp_path / "tcp", {"control.mixing": "tcp"})
+    changed = load_config(copy / "config.yaml")
+    assert changed.control.mixing == "tcp"
+    changed.control.mixing = cfg.control.mixing
+    assert changed.to_dict() == cfg.to_dict()

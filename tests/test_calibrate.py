@@ -1,0 +1,83 @@
+"""calibrate-mixing: eq. 4's k_c, k_w chosen on held-out frames, and written beside the weights."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from efficientfuser.checkpoint import save_checkpoint
+from efficientfuser.cli import main
+from efficientfuser.config import load_config
+from efficientfuser.data.synthetic import make_synthetic_dataset
+from efficientfuser.eval.calibrate import (CALIBRATION_FILE, BranchFrames, action_error, calibrate,
+                                           dynamic_error)
+from efficientfuser.model import build_model
+
+TINY = ["model.main_size=[64, 64]", "model.focus_size=[64, 64]", "model.decoder_depth=1",
+        "data.camera_size=[64, 144]", "data.augment=false", "train.num_workers=0"]
+
+
+def frames_where_each_branch_is_right_half_the_time(n: int = 200) -> BranchFrames:
+    """The control branch is exact where its predicted loss is the smaller, the tracker elsewhere;
+    the losses are in units (0.1 vs 1.0, 0.6 vs 0.2) that k = 1 weighs poorly."""
+    rng = np.random.default_rng(0)
+    expert = np.stack([rng.uniform(0, 0.7, n), rng.uniform(-0.5, 0.5, n), np.zeros(n)], axis=1)
+    wrong = expert + np.array([0.0, 0.3, 0.0])
+    ctrl_right = np.arange(n) % 2 == 0
+    ctrl = np.where(ctrl_right[:, None], expert, wrong)
+    traj = np.where(ctrl_right[:, None], wrong, expert)
+    l_c = np.where(ctrl_right, 0.1, 0.6)
+    l_w = np.where(ctrl_right, 1.0, 0.2)
+    return BranchFrames(ctrl, traj, expert, l_c, l_w, np.arange(n) % 50 == 0)
+
+
+def test_action_error_is_tcps_metric():
+    assert action_error(np.array([0.5, 0.1, 0.0]), np.array([0.3, 0.0, 1.0])) == pytest.approx(0.2 + 0.5 + 1.0)
+
+
+def test_calibration_picks_the_k_that_trusts_the_right_branch():
+    frames = frames_where_each_branch_is_right_half_the_time()
+    cfg = load_config("sim_demo")
+    result = calibrate(frames, cfg)
+    e = result.errors
+    assert e["control"] == pytest.approx(0.75) and e["trajectory"] == pytest.approx(0.75)   # 5 x 0.3 half the time
+    assert e["dynamic_k1"] == pytest.approx(dynamic_error(frames, 1.0, 1.0, cfg.control.max_throttle))
+    assert e["dynamic_calibrated"] < 0.1 * min(e["control"], e["trajectory"], e["tcp"], e["dynamic_k1"])
+    assert result.branch_choice == 1.0 and result.frames == 200
+    # the chosen pair separates the two cases: k_w 1.0 - k_c 0.1 >> 0 and k_w 0.2 - k_c 0.6 << 0
+    assert result.k_w - 0.1 * result.k_c > 5 and 0.2 * result.k_w - 0.6 * result.k_c < -5
+
+
+def test_equal_branches_keep_k_at_one():
+    f = frames_where_each_branch_is_right_half_the_time()
+    same = BranchFrames(f.ctrl, f.ctrl.copy(), f.expert, f.loss_control, f.loss_waypoint, f.route_starts)
+    result = calibrate(same, load_config("sim_demo"))
+    assert (result.k_c, result.k_w) == (1.0, 1.0)
+
+
+def test_empty_held_out_data_is_refused():
+    f = frames_where_each_branch_is_right_half_the_time(0)
+    with pytest.raises(ValueError, match="no frames"):
+        calibrate(f, load_config("sim_demo"))
+
+
+def test_command_writes_k_into_the_checkpoints_config(tmp_path, capsys):
+    cfg = load_config("cpu_tiny", TINY)
+    make_synthetic_dataset(tmp_path / "heldout", routes=2, frames=10, cfg=cfg, seed=5)
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model, load_pretrained=False), cfg)
+    assert main(["calibrate-mixing", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(tmp_path / "heldout"),
+                 "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    report = json.loads((tmp_path / "ckpt" / CALIBRATION_FILE).read_text())
+    saved = load_config(tmp_path / "ckpt" / "config.yaml")
+    assert (saved.model.k_c, saved.model.k_w) == (report["k_c"], report["k_w"])
+    assert report["frames"] == 2 * (10 - 4)
+    assert set(report["errors"]) == {"control", "trajectory", "tcp", "dynamic_k1", "dynamic_calibrated"}
+    assert report["errors"]["dynamic_calibrated"] <= report["errors"]["dynamic_k1"] + 1e-12
+    assert "TCP's fixed mix" in printed and f"k_c = {report['k_c']:g}" in printed
+    assert ckpt.exists()
+    assert main(["calibrate-mixing", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(tmp_path / "nowhere"),
+                 "--no-progress"]) == 2
