@@ -39,7 +39,7 @@ from efficientfuser.control.mixing import (
 )
 
 ACTION_WEIGHTS = np.array([1.0, 5.0, 1.0])     # TCP's validation metric: throttle, 5 x steer, brake
-K_GRID = tuple(float(k) for k in np.round(np.logspace(-1, 2, 13), 4))   # 0.1 .. 100
+K_GRID = tuple(float(k) for k in np.round(np.logspace(-2, 3, 21), 4))   # 0.01 .. 1000, 4 a decade
 CALIBRATION_FILE = "calibration.json"
 
 
