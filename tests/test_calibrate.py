@@ -11,7 +11,7 @@ from efficientfuser.checkpoint import save_checkpoint
 from efficientfuser.cli import main
 from efficientfuser.config import load_config
 from efficientfuser.data.synthetic import make_synthetic_dataset
-from efficientfuser.eval.calibrate import (CALIBRATION_FILE, BranchFrames, action_error, calibrate,
+from efficientfuser.eval.calibrate import (CALIBRATION_FILE, BranchFrames, action_error, calibrate, choice_loss,
                                            dynamic_error)
 from efficientfuser.model import build_model
 
@@ -50,10 +50,24 @@ def test_calibration_picks_the_k_that_trusts_the_right_branch():
     assert result.k_w - 0.1 * result.k_c > 5 and 0.2 * result.k_w - 0.6 * result.k_c < -5
 
 
-def test_equal_branches_keep_k_at_one():
+def test_branch_choice_reads_prefer_as_the_probability_of_the_closer_branch():
+    frames = frames_where_each_branch_is_right_half_the_time()
+    result = calibrate(frames, load_config("sim_demo"), objective="branch_choice")
+    assert result.objective == "branch_choice" and result.branch_choice == 1.0
+    assert choice_loss(frames, result.k_c, result.k_w) < 0.01 < choice_loss(frames, 1.0, 1.0)
+    # the control branch closer on 3 frames in 4, the losses telling nothing: Prefer ~ 0.75
+    flat = BranchFrames(frames.ctrl, frames.traj, frames.expert, np.ones(200), np.ones(200) * 2, frames.route_starts)
+    flat.ctrl[1::4] = flat.expert[1::4]
+    flat.traj[1::4] += 0.5
+    p = calibrate(flat, load_config("sim_demo"), objective="branch_choice").prefer_mean
+    assert 0.6 < p < 0.9
+
+
+@pytest.mark.parametrize("objective", ["mix_error", "branch_choice"])
+def test_equal_branches_keep_k_at_one(objective):
     f = frames_where_each_branch_is_right_half_the_time()
     same = BranchFrames(f.ctrl, f.ctrl.copy(), f.expert, f.loss_control, f.loss_waypoint, f.route_starts)
-    result = calibrate(same, load_config("sim_demo"))
+    result = calibrate(same, load_config("sim_demo"), objective=objective)
     assert (result.k_c, result.k_w) == (1.0, 1.0)
 
 
@@ -81,3 +95,5 @@ def test_command_writes_k_into_the_checkpoints_config(tmp_path, capsys):
     assert ckpt.exists()
     assert main(["calibrate-mixing", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(tmp_path / "nowhere"),
                  "--no-progress"]) == 2
+    assert main(["calibrate-mixing", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(tmp_path / "heldout"),
+                 "--objective", "guess"]) == 2

@@ -106,20 +106,36 @@ def test_tcp_future_head_attends_over_the_image_tokens():
     assert 0.5e6 < extra < 1.0e6, extra      # why the paper's size leaves it out (docs/method.md)
 
 
+def _head_linears(model) -> list[torch.nn.Linear]:
+    backbones = {id(m) for b in (model.main_backbone, model.focus_backbone) for m in b.modules()}
+    return [m for m in model.modules() if isinstance(m, torch.nn.Linear) and id(m) not in backbones]
+
+
+def _fan_in_scaled(linears, name: str) -> torch.Tensor:
+    """Every layer's ``name`` (weight or bias) over PyTorch's default std, 1 / sqrt(3 fan_in)."""
+    return torch.cat([getattr(m, name).flatten() * (3 * m.in_features) ** 0.5 for m in linears])
+
+
 def test_parts_not_from_imagenet_start_from_a_truncated_normal():
     cfg = load_config("cpu_tiny")
     torch.manual_seed(0)
-    model = build_model(cfg.model, load_pretrained=False)
-    backbones = {id(m) for b in (model.main_backbone, model.focus_backbone) for m in b.modules()}
-    linears = [m for m in model.modules() if isinstance(m, torch.nn.Linear) and id(m) not in backbones]
-    weights = torch.cat([m.weight.flatten() for m in linears])
+    linears = _head_linears(build_model(cfg.model, load_pretrained=False))
     assert len(linears) > 20
-    assert weights.abs().max() <= 0.04 + 1e-7                 # cut at 2 standard deviations
-    assert weights.std().item() == pytest.approx(0.02 * 0.880, rel=0.02)   # a normal cut at 2 sd
-    assert all(m.bias is None or not m.bias.any() for m in linears)
-    cfg.model.init_std = 0.0                                  # PyTorch's init: fan-in scaled
-    default = build_model(cfg.model, load_pretrained=False)
-    assert default.measurements.speed[0].weight.abs().max() > 0.1     # fan-in 1: U(-1, 1)
+    for name in ("weight", "bias"):         # Gaussian, cut at 2 sd, with PyTorch's variance
+        scaled = _fan_in_scaled(linears, name)
+        assert scaled.std().item() == pytest.approx(1.0, rel=0.03), name
+        assert 3 ** 0.5 < scaled.abs().max() <= 2 / 0.8796 + 1e-4, name   # past a uniform's edge
+    cfg.model.init = "normal_0.02"
+    torch.manual_seed(0)
+    fixed = _head_linears(build_model(cfg.model, load_pretrained=False))
+    weights = torch.cat([m.weight.flatten() for m in fixed])
+    assert weights.std().item() == pytest.approx(0.02, rel=0.03)
+    assert weights.abs().max() <= 2 * 0.02 / 0.8796 + 1e-6
+    assert all(m.bias is None or not m.bias.any() for m in fixed)
+    cfg.model.init = "uniform"                                # PyTorch's: U(+-1 / sqrt(fan_in))
+    torch.manual_seed(0)
+    uniform = _fan_in_scaled(_head_linears(build_model(cfg.model, load_pretrained=False)), "weight")
+    assert uniform.abs().max() <= 3 ** 0.5 + 1e-5 and uniform.std().item() == pytest.approx(1.0, rel=0.03)
 
 
 def test_seeded_construction_and_forward_are_deterministic():

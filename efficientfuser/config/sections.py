@@ -14,6 +14,7 @@ from efficientfuser.config.section import ConfigSection, _check
 IMAGE_STAGES = 3
 IMAGENET_WINDOW = 7
 FUTURE_HEADS = ("mlp", "tcp_gru")     # model.future_head (model/heads.py)
+INITS = ("normal", "normal_0.02", "uniform")   # model.init (model/efficientfuser.py: init_linear)
 
 
 @dataclass
@@ -48,9 +49,11 @@ class ModelConfig(ConfigSection):
                                              # on [X_c, waypoint GRU state]) | "tcp_gru" (TCP's
                                              # control GRU with waypoint-guided attention over
                                              # the image tokens; +0.72 M parameters)
-    init_std: float = 0.02                   # the parts not taken from ImageNet backbones (fusion,
-                                             # decoder, heads): linear weights ~ N(0, std) cut at
-                                             # 2 std, biases 0; 0: PyTorch's default init
+    init: str = "normal"                     # the linear layers not taken from ImageNet backbones
+                                             # (fusion, decoder, heads): "normal" (Gaussian, cut at
+                                             # 2 sd, with PyTorch's fan-in variance), "normal_0.02"
+                                             # (std 0.02, biases 0: trains the demo far worse) or
+                                             # "uniform" (PyTorch's default)
     k_c: float = 1.0                         # loss estimator scale of the control loss (eq. 4)
     k_w: float = 1.0                         # loss estimator scale of the waypoint loss (eq. 4)
     pretrained: Optional[str] = None         # None | "timm-hub" | path to a timm checkpoint file
@@ -75,7 +78,7 @@ class ModelConfig(ConfigSection):
                f"must be in [0, num_waypoints={self.num_waypoints}]")
         _check(self.future_head in FUTURE_HEADS, s, "future_head",
                f"must be one of {FUTURE_HEADS}, got {self.future_head!r}")
-        _check(self.init_std >= 0, s, "init_std", f"must be >= 0 (0: PyTorch's init), got {self.init_std}")
+        _check(self.init in INITS, s, "init", f"must be one of {INITS}, got {self.init!r}")
         _check(self.cross_attention_pool0 >= 1, s, "cross_attention_pool0", "must be >= 1")
         for name in ("cross_attention_heads", "gru_hidden", "head_hidden", "feature_dim"):
             _check(getattr(self, name) >= 1, s, name, f"must be >= 1, got {getattr(self, name)}")

@@ -11,8 +11,14 @@ the two "based on experience"; this module picks them by measurement:
    along each route (its PID windows filled as in a drive) and tidied as before mixing;
 3. score a command by TCP's validation metric on actions, ``|d throttle| + 5 |d steer| +
    |d brake|`` against the expert's, averaged over the frames;
-4. score each (k_c, k_w) of a log-spaced grid by the error of the dynamic mix it gives, and keep
-   the best (ties: the pair nearest 1, 1).
+4. score each (k_c, k_w) of a log-spaced grid and keep the best (ties: the pair nearest 1, 1),
+   by one of two objectives (``--objective``): ``mix_error`` (the default), the error of the
+   dynamic mix itself, or ``branch_choice``, how well Prefer predicts which branch's command is
+   the closer to the expert's (the mean log-likelihood of that label over the frames where one
+   is, Prefer read as the probability that it is the control branch).
+
+Where one branch is the closer on most frames, ``mix_error`` pins Prefer to it (the pair at the
+grid's edge); ``branch_choice`` keeps Prefer a probability and so keeps mixing.
 
 The report also gives the control branch alone, the trajectory branch alone, TCP's fixed mix
 (alpha with the turning status, stepped along each route) and the dynamic mix at k = 1.
@@ -27,7 +33,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from efficientfuser.config import Config
+from efficientfuser.config import Config, ConfigError
 from efficientfuser.control.mixing import (
     Controls,
     TurningStatus,
@@ -41,6 +47,7 @@ from efficientfuser.control.mixing import (
 ACTION_WEIGHTS = np.array([1.0, 5.0, 1.0])     # TCP's validation metric: throttle, 5 x steer, brake
 K_GRID = tuple(float(k) for k in np.round(np.logspace(-2, 3, 21), 4))   # 0.01 .. 1000, 4 a decade
 CALIBRATION_FILE = "calibration.json"
+OBJECTIVES = ("mix_error", "branch_choice")
 
 
 @dataclass
@@ -60,6 +67,7 @@ class BranchFrames:
 class Calibration:
     k_c: float
     k_w: float
+    objective: str                # what chose them (OBJECTIVES)
     frames: int
     errors: dict[str, float]      # mode -> mean action error
     prefer_mean: float            # the calibrated Prefer, averaged over the frames
@@ -127,29 +135,48 @@ def dynamic_error(frames: BranchFrames, k_c: float, k_w: float, max_throttle: fl
     return float(action_error(blend_batch(frames.ctrl, frames.traj, w, max_throttle), frames.expert).mean())
 
 
-def calibrate(frames: BranchFrames, cfg: Config, grid: Sequence[float] = K_GRID) -> Calibration:
-    """The (k_c, k_w) of ``grid`` x ``grid`` whose dynamic mix errs least, and every mode's error."""
+def control_closer(frames: BranchFrames) -> np.ndarray:
+    """(N,) bool: the control branch's command is at least as close to the expert's."""
+    return action_error(frames.ctrl, frames.expert) <= action_error(frames.traj, frames.expert)
+
+
+def choice_loss(frames: BranchFrames, k_c: float, k_w: float) -> float:
+    """The mean negative log-likelihood, under Prefer, of which branch is the closer, over the
+    frames where one is (a tie says nothing about the choice)."""
+    gap = action_error(frames.ctrl, frames.expert) - action_error(frames.traj, frames.expert)
+    decided = np.abs(gap) > 1e-9
+    if not decided.any():
+        return 0.0
+    p = np.clip(prefer_batch(frames.loss_control[decided], frames.loss_waypoint[decided], k_c, k_w), 1e-6, 1 - 1e-6)
+    return float(-np.mean(np.where(gap[decided] < 0, np.log(p), np.log(1 - p))))
+
+
+def calibrate(frames: BranchFrames, cfg: Config, objective: str = "mix_error",
+              grid: Sequence[float] = K_GRID) -> Calibration:
+    """The (k_c, k_w) of ``grid`` x ``grid`` best by ``objective``, and every mode's error."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"--objective: one of {OBJECTIVES}, got {objective!r}")
     if len(frames.expert) == 0:
         raise ValueError("calibrate-mixing: the held-out data has no frames")
     top = cfg.control.max_throttle
 
+    def score(kc: float, kw: float) -> float:
+        return dynamic_error(frames, kc, kw, top) if objective == "mix_error" else choice_loss(frames, kc, kw)
+
     def distance(k: tuple[float, float]) -> float:
         return abs(math.log(k[0])) + abs(math.log(k[1]))
 
-    scored = sorted(((dynamic_error(frames, kc, kw, top), distance((kc, kw)), kc, kw)
-                     for kc in grid for kw in grid))
-    _, _, k_c, k_w = scored[0]
+    _, _, k_c, k_w = min((score(kc, kw), distance((kc, kw)), kc, kw) for kc in grid for kw in grid)
     prefer = prefer_batch(frames.loss_control, frames.loss_waypoint, k_c, k_w)
-    closer = action_error(frames.ctrl, frames.expert) <= action_error(frames.traj, frames.expert)
     errors = {
         "control": float(action_error(finalize_rows(frames.ctrl, top), frames.expert).mean()),
         "trajectory": float(action_error(finalize_rows(frames.traj, top), frames.expert).mean()),
         "tcp": float(action_error(tcp_mix(frames, cfg.control.tcp_alpha, top), frames.expert).mean()),
         "dynamic_k1": dynamic_error(frames, 1.0, 1.0, top),
-        "dynamic_calibrated": scored[0][0],
+        "dynamic_calibrated": dynamic_error(frames, k_c, k_w, top),
     }
-    return Calibration(k_c, k_w, len(frames.expert), errors, float(prefer.mean()),
-                       float(((prefer >= 0.5) == closer).mean()))
+    return Calibration(k_c, k_w, objective, len(frames.expert), errors, float(prefer.mean()),
+                       float(((prefer >= 0.5) == control_closer(frames)).mean()))
 
 
 def finalize_rows(controls: np.ndarray, max_throttle: float) -> np.ndarray:
@@ -176,17 +203,22 @@ def format_calibration(result: Calibration) -> str:
     names = {"control": "control branch only", "trajectory": "trajectory branch only",
              "tcp": "TCP's fixed mix", "dynamic_k1": "dynamic, k_c = k_w = 1",
              "dynamic_calibrated": f"dynamic, k_c = {result.k_c:g}, k_w = {result.k_w:g}"}
-    lines = [f"mixing on {result.frames} held-out frames (error: |d throttle| + 5 |d steer| + |d brake|)"]
+    lines = [f"mixing on {result.frames} held-out frames (error: |d throttle| + 5 |d steer| + |d brake|); "
+             f"k chosen by {result.objective}"]
     lines += [f"  {names[k]:<34} {v:.4f}" for k, v in result.errors.items()]
     lines.append(f"  calibrated Prefer: mean {result.prefer_mean:.2f}; names the closer branch on "
                  f"{result.branch_choice:.0%} of the frames")
     return "\n".join(lines)
 
 
-def calibrate_mixing_command(*, checkpoint: Path, data: list[str], write: bool = True, json: bool = False,
-                             batch_size: int = 64, progress: bool = True) -> int:
+def calibrate_mixing_command(*, checkpoint: Path, data: list[str], objective: str = "mix_error",
+                             write: bool = True, json: bool = False, batch_size: int = 64,
+                             progress: bool = True) -> int:
     """Choose eq. 4's k_c and k_w for a trained checkpoint on held-out data (TCP-format roots, not
     trained on) and write them into the checkpoint's config.yaml (--no-write: only report).
+
+    --objective mix_error (default): the k whose dynamic mix errs least; branch_choice: the k
+    under which Prefer best predicts which branch's command is the closer to the expert's.
 
     Prints the action error (TCP's metric: throttle + 5 x steer + brake L1) of the control
     branch alone, the trajectory branch alone, TCP's fixed mix, the dynamic mix at k = 1 and at
@@ -194,9 +226,11 @@ def calibrate_mixing_command(*, checkpoint: Path, data: list[str], write: bool =
     from efficientfuser.checkpoint import load_checkpoint
     from efficientfuser.data.dataset import DrivingDataset
 
+    if objective not in OBJECTIVES:
+        raise ConfigError(f"--objective: one of {', '.join(OBJECTIVES)}, got {objective!r}")
     model, cfg = load_checkpoint(checkpoint)
     dataset = DrivingDataset(data, cfg, train=False)
-    result = calibrate(branch_frames(model, cfg, dataset, batch_size, progress), cfg)
+    result = calibrate(branch_frames(model, cfg, dataset, batch_size, progress), cfg, objective)
     if write:
         written = write_calibration(checkpoint, result)
     if json:

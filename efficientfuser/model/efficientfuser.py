@@ -27,21 +27,37 @@ from efficientfuser.model.decoder import Decoder
 from efficientfuser.model.fusion import BidirectionalFusion
 from efficientfuser.model.heads import ControlHead, LossEstimator, MeasurementEncoder, WaypointGRU, mlp
 
-# parts not taken from an ImageNet backbone (fusion, decoder, heads) start from Gaussian noise
-# (paper section 3.1): linear weights from a normal truncated at 2 standard deviations
-TRUNCATE_AT = 2.0
-
-
-def init_linear(module: nn.Module, std: float) -> None:
-    """Every ``nn.Linear`` below ``module``: weights ~ truncated N(0, std), biases 0."""
-    for m in module.modules():
-        if isinstance(m, nn.Linear):
-            nn.init.trunc_normal_(m.weight, std=std, a=-TRUNCATE_AT * std, b=TRUNCATE_AT * std)
-            if m.bias is not None:
-                nn.init.zeros_(m.bias)
-
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# parts not taken from an ImageNet backbone (fusion, decoder, heads) start from Gaussian noise
+# (the paper's training setup), drawn from a normal truncated at 2 standard deviations
+TRUNCATE_AT = 2.0
+TRUNCATED_STD = 0.8796            # the standard deviation of N(0, 1) truncated at +-2
+FIXED_STD = 0.02                  # model.init "normal_0.02"
+
+
+def _trunc_normal_(t: torch.Tensor, std: float) -> None:
+    """``t`` ~ N(0, s^2) truncated at +-2 s, s chosen so that the draws have ``std``."""
+    s = std / TRUNCATED_STD
+    nn.init.trunc_normal_(t, std=s, a=-TRUNCATE_AT * s, b=TRUNCATE_AT * s)
+
+
+def init_linear(module: nn.Module, scheme: str) -> None:
+    """Every ``nn.Linear`` below ``module`` as ``model.init`` says: "normal", weights and biases
+    Gaussian with PyTorch's default variance, 1 / (3 fan_in); "normal_0.02", weights Gaussian with
+    std 0.02 and biases 0 (GPT's and ViT's); "uniform" leaves PyTorch's default uniform draws."""
+    if scheme == "uniform":
+        return
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            fan_in_std = (3.0 * m.in_features) ** -0.5
+            _trunc_normal_(m.weight, fan_in_std if scheme == "normal" else FIXED_STD)
+            if m.bias is not None:
+                if scheme == "normal":
+                    _trunc_normal_(m.bias, fan_in_std)
+                else:
+                    nn.init.zeros_(m.bias)
 
 
 class EfficientFuser(nn.Module):
@@ -84,10 +100,9 @@ class EfficientFuser(nn.Module):
         self.traj_feature_head = nn.Linear(dim, cfg.feature_dim)
         self.value_heads = nn.ModuleDict({"traj": nn.Linear(dim, 1), "ctrl": nn.Linear(cfg.head_hidden, 1)})
         self.loss_estimator = LossEstimator(cfg.head_hidden, cfg.gru_hidden, cfg.k_c, cfg.k_w)
-        if cfg.init_std > 0:
-            for part in self.children():
-                if part not in (self.main_backbone, self.focus_backbone):
-                    init_linear(part, cfg.init_std)
+        for part in self.children():
+            if part not in (self.main_backbone, self.focus_backbone):
+                init_linear(part, cfg.init)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -108,10 +123,6 @@ class EfficientFuser(nn.Module):
     # The image path in pieces, so that a runtime can run the two views' lanes concurrently
     # (deploy/lanes.py): stem -> stage 0; then for each later stage, fuse the previous stage's
     # maps and run the stage; the last fusion happens in ``decode``'s caller.
-    def views(self) -> tuple[str, ...]:
-        """The views the network reads: ("main", "focus"), or ("main",) without a focus view."""
-        return ("main", "focus") if self.focus_backbone is not None else ("main",)
-
     def stem(self, view: str, image: torch.Tensor) -> torch.Tensor:
         backbone = self.main_backbone if view == "main" else self.focus_backbone
         return backbone.stage(0, backbone.embed((image - self.mean) / self.std))
