@@ -45,13 +45,21 @@ VARIANTS: dict[str, Variant] = {
 }
 DEFAULT_VARIANTS = ("full", "no_focus", "no_cross_attention", "no_tokens")
 
-# mode -> (what, the changes to the checkpoint's config); "dynamic_calibrated" is the run itself
-MIXING_MODES: dict[str, tuple[str, dict[str, object]]] = {
-    "dynamic_calibrated": ("Prefer (eq. 4), k_c and k_w calibrated", {}),
-    "dynamic_k1": ("Prefer (eq. 4), k_c = k_w = 1", {"control.mixing": "dynamic", "model.k_c": 1.0, "model.k_w": 1.0}),
-    "tcp": ("TCP's fixed mix (alpha, turning status)", {"control.mixing": "tcp"}),
-    "control": ("control branch only", {"control.mixing": "control"}),
-    "trajectory": ("trajectory branch only", {"control.mixing": "trajectory"}),
+@dataclass(frozen=True)
+class MixingMode:
+    what: str
+    changes: dict[str, object]          # to the checkpoint's config
+    objective: Optional[str] = None     # calibrate the copy's k by this (calibrate-mixing)
+
+
+# "dynamic_calibrated" is the run itself (calibrated by the recipe's demo.calibration_objective)
+MIXING_MODES: dict[str, MixingMode] = {
+    "dynamic_calibrated": MixingMode("Prefer (eq. 4), k calibrated (branch_choice)", {}),
+    "dynamic_mix_error": MixingMode("Prefer (eq. 4), k calibrated (mix_error)", {}, "mix_error"),
+    "dynamic_k1": MixingMode("Prefer (eq. 4), k_c = k_w = 1", {"model.k_c": 1.0, "model.k_w": 1.0}),
+    "tcp": MixingMode("TCP's fixed mix (alpha, turning status)", {"control.mixing": "tcp"}),
+    "control": MixingMode("control branch only", {"control.mixing": "control"}),
+    "trajectory": MixingMode("trajectory branch only", {"control.mixing": "trajectory"}),
 }
 RECORD_KEYS = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes",
                "statuses")
@@ -117,8 +125,8 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
     link_shared(folder / "data" / "expert", sweep.out / "data" / "expert")
     t0 = time.time()
     checkpoint = train_and_tune(cfg, demo_tunes(cfg), folder)
-    calibration = calibrate_checkpoint(checkpoint, sweep.out / "heldout")
     d = cfg.demo
+    calibration = calibrate_checkpoint(checkpoint, sweep.out / "heldout", d.calibration_objective)
     summary = evaluate("model", "sim-short", folder / "model" / "results.json", checkpoint, d.workers,
                        sweep.repetitions, backend=d.backend)
     size = profile_config(cfg)
@@ -146,15 +154,17 @@ def mixing_checkpoint(checkpoint: Path, folder: Path, changes: dict[str, object]
 
 def run_mixing(sweep: Sweep, variant: str, base: dict) -> dict[str, dict]:
     """Each mixing mode driven with the checkpoint of ``base`` (a run record); the records."""
+    from efficientfuser.demo import calibrate_checkpoint
     from efficientfuser.sim.commands import evaluate
 
     records = {}
-    for mode, (what, changes) in MIXING_MODES.items():
+    for mode, m in MIXING_MODES.items():
         path = sweep.results / "mixing" / f"{mode}.json"
+        what = m.what
         if (done := read_record(path)) is not None:
             records[mode] = done
             continue
-        if not changes:                               # the run's own drive
+        if not m.changes and m.objective is None:     # the run's own drive
             record = {k: base[k] for k in base if k not in ("calibration", "wall_s", "checkpoint")}
         else:
             checkpoint = Path(base["checkpoint"])
@@ -162,11 +172,13 @@ def run_mixing(sweep: Sweep, variant: str, base: dict) -> dict[str, dict]:
                 raise ConfigError(f"mixing modes: {checkpoint} is gone; delete {sweep.run_record(variant, 0)} "
                                   "to train it again")
             cfg = sweep.config(variant, 0)
-            folder = mixing_checkpoint(checkpoint, sweep.out / "mixing" / mode, changes)
+            folder = mixing_checkpoint(checkpoint, sweep.out / "mixing" / mode, m.changes)
             print(f"== ablate: mixing {mode} ({what}) with {checkpoint}")
+            calibration = (calibrate_checkpoint(folder, sweep.out / "heldout", m.objective)
+                           if m.objective else None)
             summary = evaluate("model", "sim-short", folder / "results.json", folder, cfg.demo.workers,
                                sweep.repetitions, backend=cfg.demo.backend)
-            record = drive_record(summary)
+            record = {**drive_record(summary), **({"calibration": calibration} if calibration else {})}
         record = {"mode": mode, "what": what, "variant": variant, **record}
         write_text(path, json.dumps(record, indent=2))
         records[mode] = record

@@ -47,7 +47,7 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     collect_heldout(cfg, out / HELDOUT)
     print(f"[2/4] training {cfg.name} ({cfg.train.epochs} epochs)")
     checkpoint = train_and_tune(cfg, demo_tunes(cfg), out)
-    calibration = calibrate_checkpoint(checkpoint, out / HELDOUT)
+    calibration = calibrate_checkpoint(checkpoint, out / HELDOUT, d.calibration_objective)
     print("[4/4] driving sim-short: model, expert, blind baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
@@ -107,14 +107,14 @@ def collect_heldout(cfg: Config, out: Path) -> None:
     write_text(out / DONE, "")
 
 
-def calibrate_checkpoint(checkpoint: Path, heldout: Path) -> Optional[dict]:
-    """eq. 4's ``k_c``, ``k_w`` chosen on ``heldout`` and written into the checkpoint's config
-    (``calibrate-mixing``); its report, or None without held-out drives."""
+def calibrate_checkpoint(checkpoint: Path, heldout: Path, objective: str) -> Optional[dict]:
+    """eq. 4's ``k_c``, ``k_w`` chosen on ``heldout`` by ``objective`` and written into the
+    checkpoint's config (``calibrate-mixing``); its report, or None without held-out drives."""
     from efficientfuser.eval.calibrate import calibrate_mixing_command, calibration_of
 
     if not (heldout / DONE).exists():
         return None
-    calibrate_mixing_command(checkpoint=checkpoint, data=[str(heldout)])
+    calibrate_mixing_command(checkpoint=checkpoint, data=[str(heldout)], objective=objective)
     return calibration_of(checkpoint)
 
 

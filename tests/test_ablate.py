@@ -21,7 +21,7 @@ def fake_summary(ds: float) -> dict:
 
 @pytest.fixture
 def fakes(monkeypatch, tmp_path):
-    calls = {"train": [], "evaluate": [], "collect": 0}
+    calls = {"train": [], "evaluate": [], "collect": 0, "calibrate": []}
 
     def train_and_tune(cfg, tunes, folder):
         calls["train"].append((folder.parent.name, cfg.train.seed, cfg.model.focus_view, len(tunes)))
@@ -40,7 +40,11 @@ def fakes(monkeypatch, tmp_path):
         calls["collect"] += 1
 
     monkeypatch.setattr(demo, "train_and_tune", train_and_tune)
-    monkeypatch.setattr(demo, "calibrate_checkpoint", lambda checkpoint, heldout: {"k_c": 2.0, "k_w": 1.0})
+    def calibrate_checkpoint(checkpoint, heldout, objective):
+        calls["calibrate"].append((Path(checkpoint).parent.name, objective))
+        return {"k_c": 2.0, "k_w": 1.0, "objective": objective}
+
+    monkeypatch.setattr(demo, "calibrate_checkpoint", calibrate_checkpoint)
     monkeypatch.setattr(demo, "collect_expert", collect)
     monkeypatch.setattr(demo, "collect_heldout", collect)
     monkeypatch.setattr(sim_commands, "evaluate", evaluate)
@@ -61,17 +65,24 @@ def test_a_sweep_runs_seeds_outermost_and_writes_every_record(fakes, tmp_path):
     runs = sorted(p.name for p in (tmp_path / "res" / "runs").iterdir())
     assert runs == ["full_seed0.json", "full_seed1.json", "no_focus_seed0.json", "no_focus_seed1.json"]
     record = json.loads((tmp_path / "res" / "runs" / "full_seed1.json").read_text())
-    assert record["driving_score"] == 86.0 and record["calibration"] == {"k_c": 2.0, "k_w": 1.0}
+    assert record["driving_score"] == 86.0
+    assert record["calibration"] == {"k_c": 2.0, "k_w": 1.0, "objective": "branch_choice"}
     assert record["collisions_vehicle_per_km"] == 0.5 and record["params_m"] == 7.2
     modes = {json.loads(p.read_text())["mode"]: json.loads(p.read_text())["driving_score"]
              for p in (tmp_path / "res" / "mixing").iterdir()}
-    assert modes == {"dynamic_calibrated": 85.0, "dynamic_k1": 85.0, "tcp": 80.0, "control": 80.0, "trajectory": 80.0}
+    assert modes == {"dynamic_calibrated": 85.0, "dynamic_mix_error": 85.0, "dynamic_k1": 85.0, "tcp": 80.0,
+                     "control": 80.0, "trajectory": 80.0}
     # the mixing copies drive the full model's seed-0 weights with only the mixing changed
-    copies = {mixing: ckpt for ckpt, mixing, _ in fakes["evaluate"] if "mixing" in ckpt.parts}
-    assert set(copies) == {"dynamic", "tcp", "control", "trajectory"}
-    assert (copies["tcp"] / "model.safetensors").read_bytes() == b"weights"
-    k1 = load_config(copies["dynamic"] / "config.yaml")
+    copies = {ckpt.name: (ckpt, mixing) for ckpt, mixing, _ in fakes["evaluate"] if "mixing" in ckpt.parts}
+    assert {name: mixing for name, (_, mixing) in copies.items()} == {
+        "dynamic_mix_error": "dynamic", "dynamic_k1": "dynamic", "tcp": "tcp", "control": "control",
+        "trajectory": "trajectory"}
+    assert (copies["tcp"][0] / "model.safetensors").read_bytes() == b"weights"
+    k1 = load_config(copies["dynamic_k1"][0] / "config.yaml")
     assert (k1.model.k_c, k1.model.k_w) == (1.0, 1.0)
+    # every run calibrated by the recipe's objective, the mix_error copy by its own
+    assert ("mixing", "mix_error") in fakes["calibrate"]
+    assert sum(1 for _, o in fakes["calibrate"] if o == "branch_choice") == 4
     table = (tmp_path / "res" / "ablation.md").read_text()
     assert "| full (the full model) | 2 | 85.5 ± 0.5 | 85.0 / 86.0 |" in table
     assert (tmp_path / "res" / "ablation.png").stat().st_size > 1000
@@ -86,7 +97,7 @@ def test_an_interrupted_sweep_runs_only_what_has_no_record(fakes, tmp_path):
     fakes["evaluate"].clear()
     sweep(tmp_path)
     assert [(v, s) for v, s, *_ in fakes["train"]] == [("no_focus", 1)]
-    assert sorted(m for _, m, _ in fakes["evaluate"]) == ["dynamic", "tcp"]
+    assert [c.name for c, _, _ in fakes["evaluate"]] == ["tcp", "best"]     # a copy, then the run's checkpoint
 
 
 def test_bad_arguments_are_named(fakes, tmp_path):

@@ -83,7 +83,7 @@ def test_command_writes_k_into_the_checkpoints_config(tmp_path, capsys):
     torch.manual_seed(0)
     ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model, load_pretrained=False), cfg)
     assert main(["calibrate-mixing", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(tmp_path / "heldout"),
-                 "--no-progress"]) == 0
+                 "--objective", "mix_error", "--no-progress"]) == 0
     printed = capsys.readouterr().out
     report = json.loads((tmp_path / "ckpt" / CALIBRATION_FILE).read_text())
     saved = load_config(tmp_path / "ckpt" / "config.yaml")

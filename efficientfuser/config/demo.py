@@ -10,6 +10,8 @@ from typing import ClassVar
 from efficientfuser.config.section import ConfigSection, _check
 from efficientfuser.config.sections import BACKENDS, IMAGE_STAGES
 
+OBJECTIVES = ("branch_choice", "mix_error")   # calibrate-mixing --objective (eval/calibrate.py)
+
 
 @dataclass
 class DemoConfig(ConfigSection):
@@ -34,6 +36,7 @@ class DemoConfig(ConfigSection):
     calibration_episodes: int = 8     # held-out expert drives of other training routes ...
     calibration_waiting: int = 4      # ... and waiting ones, where k_c and k_w of eq. 4 are
                                       # chosen (calibrate-mixing); 0 and 0: no calibration
+    calibration_objective: str = "branch_choice"   # calibrate-mixing --objective
     repetitions: int = 4              # sim-short driven this many times, the traffic reseeded
                                       # each time: one repetition's 32 routes leave the score's
                                       # standard error at ~5 points
@@ -53,5 +56,7 @@ class DemoConfig(ConfigSection):
         _check(0 <= self.finetune_freeze <= IMAGE_STAGES, s, "finetune_freeze",
                f"must be 0 to {IMAGE_STAGES} (the image path's stages), got {self.finetune_freeze}")
         _check(self.repetitions >= 1, s, "repetitions", f"must be >= 1, got {self.repetitions}")
+        _check(self.calibration_objective in OBJECTIVES, s, "calibration_objective",
+               f"must be one of {OBJECTIVES}, got {self.calibration_objective!r}")
         _check(self.backend in BACKENDS, s, "backend", f"must be one of {BACKENDS}, got {self.backend!r}")
         _check(self.workers >= 1, s, "workers", f"must be >= 1, got {self.workers}")

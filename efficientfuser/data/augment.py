@@ -16,12 +16,11 @@ import numpy as np
 
 from efficientfuser.config.sections import DataConfig
 
-from .tcp_augment import TcpAugment, apply_tcp, draw_tcp, tcp_reads
+from .tcp_augment import LUMA, TcpAugment, apply_tcp, draw_tcp, tcp_reads
 
 BRIGHTNESS = 0.2
 CONTRAST = 0.2
 SATURATION = 0.2
-_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32).reshape(3, 1, 1)
 MAIN_VIEW, FOCUS_VIEW = 0, 1
 
 
@@ -46,9 +45,9 @@ def draw_jitter(seed: int, epoch: int, index: int) -> Jitter:
 def apply_jitter(image: np.ndarray, jitter: Jitter) -> np.ndarray:
     """(3, H, W) float32 in [0, 1] -> jittered (3, H, W) float32 in [0, 1]."""
     x = image * np.float32(jitter.brightness)
-    grey = (x * _LUMA).sum(axis=0, keepdims=True)          # (1, H, W)
+    grey = (x * LUMA).sum(axis=0, keepdims=True)          # (1, H, W)
     x = (x - grey.mean()) * np.float32(jitter.contrast) + grey.mean()
-    grey = (x * _LUMA).sum(axis=0, keepdims=True)
+    grey = (x * LUMA).sum(axis=0, keepdims=True)
     x = grey + (x - grey) * np.float32(jitter.saturation)
     return np.clip(x, 0.0, 1.0).astype(np.float32, copy=False)
 

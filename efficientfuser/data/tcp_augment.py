@@ -62,7 +62,7 @@ COARSE_MIN_CELLS = 4               # ... and at least this many cells a side
 BLUR_MIN_SIGMA = 0.001             # imgaug blurs only above this
 BATCH = 32                         # TCP's schedule counts in batches of 32 images
 LEVEL = 1.0 / 255.0                # one 8-bit level in [0, 1]
-_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32).reshape(3, 1, 1)
+LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32).reshape(3, 1, 1)   # grey = LUMA . rgb
 
 
 @dataclass(frozen=True)
@@ -214,7 +214,7 @@ def _contrast(x: np.ndarray, step: Step, rng: np.random.Generator) -> np.ndarray
 
 def _grayscale(x: np.ndarray, step: Step, rng: np.random.Generator) -> np.ndarray:
     alpha = np.float32(step.amount[0])
-    grey = (x * _LUMA).sum(axis=0, keepdims=True)
+    grey = (x * LUMA).sum(axis=0, keepdims=True)
     return x * (1 - alpha) + grey * alpha
 
 

@@ -12,13 +12,15 @@ the two "based on experience"; this module picks them by measurement:
 3. score a command by TCP's validation metric on actions, ``|d throttle| + 5 |d steer| +
    |d brake|`` against the expert's, averaged over the frames;
 4. score each (k_c, k_w) of a log-spaced grid and keep the best (ties: the pair nearest 1, 1),
-   by one of two objectives (``--objective``): ``mix_error`` (the default), the error of the
-   dynamic mix itself, or ``branch_choice``, how well Prefer predicts which branch's command is
-   the closer to the expert's (the mean log-likelihood of that label over the frames where one
-   is, Prefer read as the probability that it is the control branch).
+   by one of two objectives (``--objective``): ``branch_choice`` (the default), how well Prefer
+   predicts which branch's command is the closer to the expert's (the mean log-likelihood of
+   that label over the frames where one is, Prefer read as the probability that it is the
+   control branch), or ``mix_error``, the error of the dynamic mix itself.
 
-Where one branch is the closer on most frames, ``mix_error`` pins Prefer to it (the pair at the
-grid's edge); ``branch_choice`` keeps Prefer a probability and so keeps mixing.
+Why the first is the default: where one branch is the closer on most frames, ``mix_error`` pins
+Prefer to it (the pair at the grid's edge) and the mix becomes that branch, which leaves the
+other's strengths out of the drive (the tracker stops at lights better than the control
+branch); ``branch_choice`` keeps Prefer a probability and so keeps mixing.
 
 The report also gives the control branch alone, the trajectory branch alone, TCP's fixed mix
 (alpha with the turning status, stepped along each route) and the dynamic mix at k = 1.
@@ -34,6 +36,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from efficientfuser.config import Config, ConfigError
+from efficientfuser.config.demo import OBJECTIVES
 from efficientfuser.control.mixing import (
     Controls,
     TurningStatus,
@@ -47,7 +50,6 @@ from efficientfuser.control.mixing import (
 ACTION_WEIGHTS = np.array([1.0, 5.0, 1.0])     # TCP's validation metric: throttle, 5 x steer, brake
 K_GRID = tuple(float(k) for k in np.round(np.logspace(-2, 3, 21), 4))   # 0.01 .. 1000, 4 a decade
 CALIBRATION_FILE = "calibration.json"
-OBJECTIVES = ("mix_error", "branch_choice")
 
 
 @dataclass
@@ -151,7 +153,7 @@ def choice_loss(frames: BranchFrames, k_c: float, k_w: float) -> float:
     return float(-np.mean(np.where(gap[decided] < 0, np.log(p), np.log(1 - p))))
 
 
-def calibrate(frames: BranchFrames, cfg: Config, objective: str = "mix_error",
+def calibrate(frames: BranchFrames, cfg: Config, objective: str = "branch_choice",
               grid: Sequence[float] = K_GRID) -> Calibration:
     """The (k_c, k_w) of ``grid`` x ``grid`` best by ``objective``, and every mode's error."""
     if objective not in OBJECTIVES:
@@ -211,14 +213,14 @@ def format_calibration(result: Calibration) -> str:
     return "\n".join(lines)
 
 
-def calibrate_mixing_command(*, checkpoint: Path, data: list[str], objective: str = "mix_error",
+def calibrate_mixing_command(*, checkpoint: Path, data: list[str], objective: str = "branch_choice",
                              write: bool = True, json: bool = False, batch_size: int = 64,
                              progress: bool = True) -> int:
     """Choose eq. 4's k_c and k_w for a trained checkpoint on held-out data (TCP-format roots, not
     trained on) and write them into the checkpoint's config.yaml (--no-write: only report).
 
-    --objective mix_error (default): the k whose dynamic mix errs least; branch_choice: the k
-    under which Prefer best predicts which branch's command is the closer to the expert's.
+    --objective branch_choice (default): the k under which Prefer best predicts which branch's
+    command is the closer to the expert's; mix_error: the k whose dynamic mix errs least.
 
     Prints the action error (TCP's metric: throttle + 5 x steer + brake L1) of the control
     branch alone, the trajectory branch alone, TCP's fixed mix, the dynamic mix at k = 1 and at
