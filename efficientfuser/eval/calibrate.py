@@ -30,6 +30,7 @@ from __future__ import annotations
 import json as jsonlib
 import math
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -43,6 +44,7 @@ from efficientfuser.control.mixing import (
     blend_batch,
     clean_trajectory_batch,
     decode_actions,
+    finalize_batch,
     mix_tcp,
     prefer_batch,
 )
@@ -63,6 +65,11 @@ class BranchFrames:
     loss_control: np.ndarray      # (N,)
     loss_waypoint: np.ndarray     # (N,)
     route_starts: np.ndarray      # (N,) bool: the first frame of a route
+
+    @cached_property
+    def gap(self) -> np.ndarray:
+        """(N,) the control branch's action error less the trajectory branch's."""
+        return action_error(self.ctrl, self.expert) - action_error(self.traj, self.expert)
 
 
 @dataclass
@@ -139,13 +146,13 @@ def dynamic_error(frames: BranchFrames, k_c: float, k_w: float, max_throttle: fl
 
 def control_closer(frames: BranchFrames) -> np.ndarray:
     """(N,) bool: the control branch's command is at least as close to the expert's."""
-    return action_error(frames.ctrl, frames.expert) <= action_error(frames.traj, frames.expert)
+    return frames.gap <= 0
 
 
 def choice_loss(frames: BranchFrames, k_c: float, k_w: float) -> float:
     """The mean negative log-likelihood, under Prefer, of which branch is the closer, over the
     frames where one is (a tie says nothing about the choice)."""
-    gap = action_error(frames.ctrl, frames.expert) - action_error(frames.traj, frames.expert)
+    gap = frames.gap
     decided = np.abs(gap) > 1e-9
     if not decided.any():
         return 0.0
@@ -171,19 +178,14 @@ def calibrate(frames: BranchFrames, cfg: Config, objective: str = "branch_choice
     _, _, k_c, k_w = min((score(kc, kw), distance((kc, kw)), kc, kw) for kc in grid for kw in grid)
     prefer = prefer_batch(frames.loss_control, frames.loss_waypoint, k_c, k_w)
     errors = {
-        "control": float(action_error(finalize_rows(frames.ctrl, top), frames.expert).mean()),
-        "trajectory": float(action_error(finalize_rows(frames.traj, top), frames.expert).mean()),
+        "control": float(action_error(finalize_batch(frames.ctrl, top), frames.expert).mean()),
+        "trajectory": float(action_error(finalize_batch(frames.traj, top), frames.expert).mean()),
         "tcp": float(action_error(tcp_mix(frames, cfg.control.tcp_alpha, top), frames.expert).mean()),
         "dynamic_k1": dynamic_error(frames, 1.0, 1.0, top),
         "dynamic_calibrated": dynamic_error(frames, k_c, k_w, top),
     }
     return Calibration(k_c, k_w, objective, len(frames.expert), errors, float(prefer.mean()),
                        float(((prefer >= 0.5) == control_closer(frames)).mean()))
-
-
-def finalize_rows(controls: np.ndarray, max_throttle: float) -> np.ndarray:
-    """One branch alone, clipped as a mix is (a blend with weight 1 on it)."""
-    return blend_batch(controls, controls, 1.0, max_throttle)
 
 
 def write_calibration(checkpoint: Path, result: Calibration) -> Path:
