@@ -153,10 +153,11 @@ def main(argv: list[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
-    kwargs = _call_arguments(func, {k: v for k, v in vars(ns).items() if k not in ("_func", "command", "subcommand")})
     # the one error path: a bad input is one line naming its file or field, exit status 2; any
     # other exception is a bug and keeps its traceback
     try:
+        # an options dataclass validates its flags as it is built
+        kwargs = _call_arguments(func, {k: v for k, v in vars(ns).items() if k not in ("_func", "command", "subcommand")})
         result = func(**kwargs)
     except (UserError, *FILE_ERRORS) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)

@@ -9,8 +9,11 @@ first run of a burst, which pays for the caches the previous candidate evicted, 
 counted), so load changes on the machine touch them alike; the median is reported.
 
 Candidates: eager PyTorch and onnxruntime, for ours (one graph, and the two-lane runtime of
-``deploy/lanes.py``) and for the reference. ``efficientfuser_onnx_ms`` is the faster of our two
-onnxruntime forms.
+``deploy/lanes.py``, both exported lean: ``deploy/lean.py``) and for the reference; and the one
+graph exported as built (``efficientfuser_onnx_as_built_ms``), so that each run measures what
+the lean rewrite gains. ``efficientfuser_onnx_ms`` is the faster of our two lean onnxruntime
+forms; ``nodes`` gives both graphs' node counts. ``--sweep`` measures the cost against the
+batch, the input and the threads instead (``deploy/sweep.py``).
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Optional
 
 import torch
 from tqdm import tqdm
@@ -28,10 +31,27 @@ from tqdm import tqdm
 from efficientfuser.config import load_config
 from efficientfuser.deploy.export import export_onnx
 from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
-from efficientfuser.deploy.runtime import OnnxModel
+from efficientfuser.deploy.runtime import OnnxModel, node_counts
+from efficientfuser.deploy.sweep import SweepPlan, sweep_command
 from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
 
 Runner = Callable[[], object]
+REFERENCE_SIZE = (256, 900)        # TCP's front camera (H, W)
+
+
+def reference_model() -> torch.nn.Module:
+    """TCP's perception backbone, untrained (timing needs no weights)."""
+    import timm
+
+    return timm.create_model("resnet34", pretrained=False).eval()
+
+
+def export_reference(ref: torch.nn.Module, out: Path, batch: int = 1, dynamo: bool = True) -> Path:
+    image = torch.rand(batch, 3, *REFERENCE_SIZE)
+    with torch.no_grad():
+        torch.onnx.export(ref, (image,), str(out), input_names=["image"], output_names=["out"],
+                          dynamo=dynamo, optimize=dynamo, verbose=False)
+    return out
 
 
 def _median_ms(fn: Runner, runs: int) -> float:
@@ -61,9 +81,9 @@ def _eager(fn: Runner, threads: int) -> Runner:
     return run
 
 
-def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int) -> dict[str, tuple[int, Runner]]:
+def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int,
+                nodes: dict[str, dict[str, int]]) -> dict[str, tuple[int, Runner]]:
     import onnxruntime as ort
-    import timm
 
     from efficientfuser.deploy.runtime import session_options
 
@@ -72,20 +92,23 @@ def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int) -> dict[str, 
     x = example_inputs(cfg.model, batch=1)
     feeds = {k: x[k].numpy() for k in INPUT_NAMES}
     graph = export_onnx(model, cfg, tmp / "efficientfuser.onnx")
+    as_built = export_onnx(model, cfg, tmp / "as_built.onnx", lean=False)
+    nodes.update(lean=node_counts(graph), as_built=node_counts(as_built))
     lanes = LaneRuntime(export_lanes(model, cfg, tmp / "lanes"))
 
-    ref = timm.create_model("resnet34", pretrained=False).eval()
-    image = torch.rand(1, 3, 256, 900)
-    with torch.no_grad():
-        torch.onnx.export(ref, (image,), str(tmp / "resnet34.onnx"), input_names=["image"],
-                          output_names=["out"], dynamo=True, optimize=True, verbose=False)
-    ref_sessions = {t: ort.InferenceSession(str(tmp / "resnet34.onnx"), session_options(t),
+    ref = reference_model()
+    image = torch.rand(1, 3, *REFERENCE_SIZE)
+    reference = export_reference(ref, tmp / "resnet34.onnx")
+    ref_sessions = {t: ort.InferenceSession(str(reference), session_options(t),
                                             providers=["CPUExecutionProvider"]) for t in range(1, cores + 1)}
     ours_sessions = {t: OnnxModel(graph, t) for t in range(1, cores + 1)}
+    built_sessions = {t: OnnxModel(as_built, t) for t in range(1, cores + 1)}
     threads = range(1, cores + 1)
     return {
         "efficientfuser_eager_ms": _best({t: _eager(lambda: model(**x), t) for t in threads}, warmup),
         "efficientfuser_onnx_single_ms": _best({t: (lambda s=ours_sessions[t]: s(feeds)) for t in threads}, warmup),
+        "efficientfuser_onnx_as_built_ms": _best({t: (lambda s=built_sessions[t]: s(feeds)) for t in threads},
+                                                 warmup),
         "efficientfuser_onnx_lanes_ms": (2, lambda: lanes(feeds)),
         "reference_eager_ms": _best({t: _eager(lambda: ref(image), t) for t in threads}, warmup),
         "reference_onnx_ms": _best({t: (lambda s=ref_sessions[t]: s.run(None, {"image": image.numpy()}))
@@ -94,11 +117,18 @@ def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int) -> dict[str, 
 
 
 def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst: int = 5,
-                  json: bool = False) -> int:
-    """Median batch-1 latency (ms) of the model and of TCP's resnet34, eager and onnxruntime."""
+                  json: bool = False, sweep: bool = False, plan: Optional[SweepPlan] = None) -> int:
+    """Median batch-1 latency (ms) of the model and of TCP's resnet34, eager and onnxruntime.
+
+    --sweep: latency, throughput and peak memory against --batches, --recipes and
+    --thread-counts for each backend, TCP's ResNet-34 beside it (up to --reference-max-batch),
+    written to --out as sweep.json, sweep.md and sweep.png."""
+    if sweep:
+        return sweep_command(plan or SweepPlan(), json)
     cores = os.cpu_count() or 1
+    nodes: dict[str, dict[str, int]] = {}
     with tempfile.TemporaryDirectory() as tmp, torch.inference_mode():
-        candidates = _candidates(config, Path(tmp), cores, warmup)
+        candidates = _candidates(config, Path(tmp), cores, warmup, nodes)
         times: dict[str, list[float]] = {k: [] for k in candidates}
         for _ in range(warmup):
             for _, fn in candidates.values():
@@ -118,6 +148,8 @@ def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst:
     result["efficientfuser_onnx_form"] = best_form
     result["ratio_onnx"] = round(result["efficientfuser_onnx_ms"] / result["reference_onnx_ms"], 4)
     result["ratio_eager"] = round(result["efficientfuser_eager_ms"] / result["reference_eager_ms"], 4)
+    result["lean_gain"] = round(result["efficientfuser_onnx_as_built_ms"] / result["efficientfuser_onnx_single_ms"], 3)
+    result["nodes"] = nodes
     result["threads"] = {k: t for k, (t, _) in candidates.items()}
     result["cores"] = cores
     result["runs"] = rounds * burst

@@ -31,14 +31,18 @@ class _TupleOutputs(torch.nn.Module):
 
 
 def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int = 1,
-                dynamo: bool = True) -> Path:
+                dynamo: bool = True, lean: bool = True) -> Path:
     """Write ``out`` for a static batch (batch 1 is the fastest for driving). ``dynamo=False``
     takes torch's TorchScript exporter: ~7 s instead of ~50 s for the 128 px demo network, the
-    same outputs (tested), for graphs written often (every checkpoint the demo drives)."""
+    same outputs (tested), for graphs written often (every checkpoint the demo drives).
+    ``lean``: export :func:`efficientfuser.deploy.lean.lean_copy` of the network (the same
+    outputs in far fewer nodes); ``False`` exports the network as built."""
     import onnx
 
+    from efficientfuser.deploy.lean import lean_copy
+
     out = Path(out)
-    model = model.eval()
+    model = lean_copy(model) if lean else model.eval()
     inputs = example_inputs(cfg.model, batch=batch)
     with warnings.catch_warnings(), torch.no_grad(), atomic_path(out) as tmp:
         warnings.simplefilter("ignore")

@@ -60,21 +60,25 @@ class _Head(torch.nn.Module):
         return tuple(out[k] for k in OUTPUT_NAMES)
 
 
-def _export(module: torch.nn.Module, args: tuple, names: list[str], out: Path, outputs: list[str]) -> None:
+def _export(module: torch.nn.Module, args: tuple, names: list[str], out: Path, outputs: list[str],
+            dynamo: bool) -> None:
     with warnings.catch_warnings(), torch.no_grad(), atomic_path(out) as tmp:
         warnings.simplefilter("ignore")
         torch.onnx.export(module, args, str(tmp), input_names=names, output_names=outputs,
-                          dynamo=True, optimize=True, verbose=False)
+                          dynamo=dynamo, optimize=dynamo, verbose=False)
 
 
-def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path) -> Path:
-    """Write the lane graphs into ``folder`` (static batch 1) with ``lanes.yaml`` describing them."""
+def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo: bool = True) -> Path:
+    """Write the lane graphs into ``folder`` (static batch 1) with ``lanes.yaml`` describing them
+    (``dynamo``: as in :func:`efficientfuser.deploy.export.export_onnx`)."""
     if not cfg.model.focus_view:
         raise ConfigError("--lanes: the two-lane runtime runs the two views side by side, and "
                          "model.focus_view is false (export one graph with --onnx)")
+    from efficientfuser.deploy.lean import lean_copy
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    model = model.eval()
+    model = lean_copy(model)
     x = example_inputs(cfg.model, batch=1)
     with torch.no_grad():
         maps = {v: [model.stem(v, x[v])] for v in VIEWS}
@@ -84,12 +88,12 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path) -> Path
             maps["focus"].append(model.stage(i, "focus", f, m))
     for v in VIEWS:
         other = "focus" if v == "main" else "main"
-        _export(_Stem(model, v), (x[v],), [v], folder / f"{v}_0.onnx", ["out"])
+        _export(_Stem(model, v), (x[v],), [v], folder / f"{v}_0.onnx", ["out"], dynamo)
         for i in range(1, STAGES):
             _export(_Stage(model, v, i), (maps[v][i - 1], maps[other][i - 1]), ["own", "other"],
-                    folder / f"{v}_{i}.onnx", ["out"])
+                    folder / f"{v}_{i}.onnx", ["out"], dynamo)
     _export(_Head(model), (maps["main"][-1], maps["focus"][-1], x["speed"], x["target_point"], x["command"]),
-            ["m", "f", "speed", "target_point", "command"], folder / "head.onnx", list(OUTPUT_NAMES))
+            ["m", "f", "speed", "target_point", "command"], folder / "head.onnx", list(OUTPUT_NAMES), dynamo)
     # written last, atomically: a folder without it is not a lanes folder (LaneRuntime says so)
     write_text(folder / "lanes.yaml", yaml.safe_dump({CONFIG_METADATA_KEY: cfg.to_dict(), "stages": STAGES},
                                                      sort_keys=False))

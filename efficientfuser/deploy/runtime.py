@@ -30,6 +30,23 @@ def session_options(threads: Optional[int] = None, spin: bool = False):
     return so
 
 
+def node_counts(path: str | Path) -> dict[str, int]:
+    """Nodes in the graph file, and in the graph onnxruntime runs after its optimisations (the
+    number that sets the per-node cost of a call)."""
+    import tempfile
+
+    import onnx
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as tmp:
+        so = session_options(1)
+        so.optimized_model_filepath = str(Path(tmp) / "optimized.onnx")
+        so.log_severity_level = 3                  # the "hardware-specific graph" warning
+        ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        optimized = len(onnx.load(so.optimized_model_filepath).graph.node)
+    return {"file": len(onnx.load(str(path)).graph.node), "onnxruntime": optimized}
+
+
 class OnnxModel:
     """Call with a dict of numpy arrays named like the network's inputs (batched); returns a
     dict of numpy outputs named like the torch network's."""

@@ -60,6 +60,19 @@ def init_linear(module: nn.Module, scheme: str) -> None:
                     nn.init.zeros_(m.bias)
 
 
+class ImageNormalize(nn.Module):
+    """RGB in [0, 1] -> the backbones' ImageNet statistics (no parameters: nothing in the state
+    dict)."""
+
+    def __init__(self, mean: tuple[float, ...], std: tuple[float, ...]):
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(mean).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, -1, 1, 1), persistent=False)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return (image - self.mean) / self.std
+
+
 class EfficientFuser(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -103,8 +116,7 @@ class EfficientFuser(nn.Module):
         for part in self.children():
             if part not in (self.main_backbone, self.focus_backbone):
                 init_linear(part, cfg.init)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.normalize = ImageNormalize(IMAGENET_MEAN, IMAGENET_STD)
 
     @property
     def token_groups(self) -> dict[str, tuple[int, int]]:
@@ -125,7 +137,7 @@ class EfficientFuser(nn.Module):
     # maps and run the stage; the last fusion happens in ``decode``'s caller.
     def stem(self, view: str, image: torch.Tensor) -> torch.Tensor:
         backbone = self.main_backbone if view == "main" else self.focus_backbone
-        return backbone.stage(0, backbone.embed((image - self.mean) / self.std))
+        return backbone.stage(0, backbone.embed(self.normalize(image)))
 
     def fuse(self, i: int, view: str, own: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
         """``own`` (this view's stage-i map) updated by cross attention to ``other``."""

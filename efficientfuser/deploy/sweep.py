@@ -1,0 +1,283 @@
+"""``efficientfuser bench --sweep``: how the cost grows with the batch, the input and the threads.
+
+For each recipe (the paper's 256x256 views, the wider 768x256 view, the demo's cameras), each
+batch size, each backend (eager PyTorch; one onnxruntime graph, exported for that batch; the
+two-lane runtime, batch 1 and two cores by design) and each thread count, it measures the
+median latency of one call, the throughput (samples/s) and the peak memory that the call
+adds; TCP's ResNet-34 (the reference of ``bench``) is measured the same way in the same run,
+up to ``--reference-max-batch``. Writes ``sweep.json``, ``sweep.md`` and ``sweep.png``.
+
+Peak memory is the rise of the process's peak resident size (``VmHWM``, reset through
+``/proc/self/clear_refs``) over its resident size before the cell was built: the graph's
+session, its arena and the activations, without the eager model's weights, which every eager
+cell of a recipe shares. None where Linux's counters are not there.
+"""
+from __future__ import annotations
+
+import gc
+import json as jsonlib
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import torch
+from tqdm import tqdm
+
+from efficientfuser.atomic import write_text
+from efficientfuser.config import ConfigError, load_config, recipe_names
+from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
+
+Runner = Callable[[], object]
+BACKENDS = ("eager", "onnx", "lanes")
+
+
+@dataclass
+class SweepPlan:
+    """What ``bench --sweep`` measures (each field a flag)."""
+
+    batches: list[int] = field(default_factory=lambda: [1, 8, 32, 128])
+    recipes: list[str] = field(default_factory=lambda: ["paper", "wider_view", "sim_demo"])
+    thread_counts: list[int] = field(default_factory=lambda: [1, 2])
+    # a ResNet-34 call on 256x900 costs 17 GMACs a sample: batch 128 takes ~30 s a call here
+    reference_max_batch: int = 8
+    min_runs: int = 3              # timed calls a cell, at least ...
+    min_seconds: float = 1.0       # ... and at least this long
+    out: Path = Path("outputs/bench_sweep")
+
+    def __post_init__(self):
+        for name in ("batches", "thread_counts"):
+            values = getattr(self, name)
+            if not values or any(int(v) < 1 for v in values):
+                raise ConfigError(f"--{name.replace('_', '-')}: give one or more integers >= 1, got {values}")
+        unknown = [r for r in self.recipes if r not in recipe_names()]
+        if not self.recipes or unknown:
+            raise ConfigError(f"--recipes: unknown {unknown or 'none given'}; one of {recipe_names()}")
+        if self.reference_max_batch < 0:
+            raise ConfigError(f"--reference-max-batch: must be >= 0 (0: no reference), got {self.reference_max_batch}")
+        if self.min_runs < 1 or self.min_seconds < 0:
+            raise ConfigError(f"--min-runs / --min-seconds: need >= 1 and >= 0, got {self.min_runs}, {self.min_seconds}")
+        self.out = Path(self.out)
+
+
+class PeakMemory:
+    """The rise of peak RSS within the block, in MB (None without Linux's /proc counters)."""
+
+    def __enter__(self) -> "PeakMemory":
+        gc.collect()
+        self.rise_mb: Optional[float] = None
+        try:
+            Path("/proc/self/clear_refs").write_text("5")        # reset VmHWM to the current RSS
+            self._start = _status_kb("VmRSS")
+        except OSError:
+            self._start = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._start is not None:
+            self.rise_mb = round((_status_kb("VmHWM") - self._start) / 1024, 1)
+
+
+def _status_kb(key: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
+    raise OSError(f"/proc/self/status has no {key}")
+
+
+def time_calls(fn: Runner, min_runs: int, min_seconds: float) -> tuple[float, int]:
+    """Median ms of one call (after one warm-up call) and the number of timed calls."""
+    fn()
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < min_runs or time.perf_counter() - start < min_seconds:
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1000)
+    times.sort()
+    return times[len(times) // 2], len(times)
+
+
+@dataclass
+class Cell:
+    model: str              # "efficientfuser" or "resnet34 (TCP)"
+    recipe: str
+    input: str              # e.g. "256x256 + 256x256"
+    backend: str
+    batch: int
+    threads: int
+    latency_ms: float = 0.0
+    throughput_per_s: float = 0.0
+    peak_mb: Optional[float] = None
+    runs: int = 0
+
+
+def _measure(cell: Cell, build: Callable[[], Runner], plan: SweepPlan) -> Cell:
+    torch.set_num_threads(cell.threads)
+    with PeakMemory() as peak, torch.inference_mode():
+        fn = build()
+        cell.latency_ms, cell.runs = time_calls(fn, plan.min_runs, plan.min_seconds)
+    del fn
+    cell.peak_mb = peak.rise_mb
+    cell.latency_ms = round(cell.latency_ms, 3)
+    cell.throughput_per_s = float(f"{cell.batch * 1000.0 / cell.latency_ms:.4g}")
+    return cell
+
+
+def _ours(recipe: str, plan: SweepPlan, tmp: Path, cores: int) -> list[tuple[Cell, Callable[[], Runner]]]:
+    from efficientfuser.deploy.export import export_onnx
+    from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
+    from efficientfuser.deploy.runtime import OnnxModel
+
+    cfg = load_config(recipe)
+    model = build_model(cfg.model, load_pretrained=False).eval()
+    m = cfg.model
+    size = f"{m.main_size[0]}x{m.main_size[1]}" + (f" + {m.focus_size[0]}x{m.focus_size[1]}" if m.focus_view else "")
+    cells = []
+    for batch in plan.batches:
+        x = example_inputs(m, batch=batch)
+        feeds = {k: x[k].numpy() for k in INPUT_NAMES}
+
+        def eager(x=x) -> Runner:
+            return lambda: model(**x)
+
+        def onnx(batch=batch, feeds=feeds, threads=1) -> Runner:
+            # the TorchScript exporter (the demo's): a graph a batch size in seconds, not a minute
+            path = tmp / f"{recipe}_b{batch}.onnx"
+            if not path.exists():
+                export_onnx(model, cfg, path, batch=batch, dynamo=False)
+            session = OnnxModel(path, threads)
+            return lambda: session(feeds)
+
+        for threads in plan.thread_counts:
+            cells.append((Cell("efficientfuser", recipe, size, "eager", batch, threads), eager))
+            cells.append((Cell("efficientfuser", recipe, size, "onnx", batch, threads),
+                          lambda onnx=onnx, threads=threads: onnx(threads=threads)))
+        if batch == 1 and m.focus_view and cores >= 2 and 2 in plan.thread_counts:
+            def lanes(feeds=feeds) -> Runner:
+                runtime = LaneRuntime(export_lanes(model, cfg, tmp / f"{recipe}_lanes", dynamo=False))
+                return lambda: runtime(feeds)
+            cells.append((Cell("efficientfuser", recipe, size, "lanes", 1, 2), lanes))
+    return cells
+
+
+def _reference(plan: SweepPlan, tmp: Path) -> list[tuple[Cell, Callable[[], Runner]]]:
+    from efficientfuser.deploy.bench import REFERENCE_SIZE, export_reference, reference_model
+    from efficientfuser.deploy.runtime import session_options
+
+    ref = reference_model()
+    size = f"{REFERENCE_SIZE[0]}x{REFERENCE_SIZE[1]}"
+    cells = []
+    for batch in [b for b in plan.batches if b <= plan.reference_max_batch]:
+        image = torch.rand(batch, 3, *REFERENCE_SIZE)
+
+        def onnx(batch=batch, image=image, threads=1) -> Runner:
+            import onnxruntime as ort
+
+            path = tmp / f"resnet34_b{batch}.onnx"
+            if not path.exists():
+                export_reference(ref, path, batch, dynamo=False)
+            session = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
+            feed = {"image": image.numpy()}
+            return lambda: session.run(None, feed)
+
+        for threads in plan.thread_counts:
+            cells.append((Cell("resnet34 (TCP)", "reference", size, "eager", batch, threads),
+                          lambda image=image: (lambda: ref(image))))
+            cells.append((Cell("resnet34 (TCP)", "reference", size, "onnx", batch, threads),
+                          lambda onnx=onnx, threads=threads: onnx(threads=threads)))
+    return cells
+
+
+def run_sweep(plan: SweepPlan, show_progress: bool = True) -> list[Cell]:
+    cores = os.cpu_count() or 1
+    rows: list[Cell] = []
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        planned: list[tuple[Cell, Callable[[], Runner]]] = []
+        for recipe in plan.recipes:
+            planned += _ours(recipe, plan, tmp, cores)
+        if plan.reference_max_batch:
+            planned += _reference(plan, tmp)
+        for cell, build in tqdm(planned, desc="bench sweep", disable=not show_progress):
+            rows.append(_measure(cell, build, plan))
+    torch.set_num_threads(cores)
+    return rows
+
+
+def markdown(rows: list[Cell], meta: dict) -> str:
+    lines = [f"Machine: {meta['machine']}; onnxruntime {meta['onnxruntime']}, torch {meta['torch']}. Median "
+             "latency of one call; throughput = batch / latency; peak = memory the cell adds.", "",
+             "| model | recipe | input | backend | threads | batch | latency ms | samples/s | peak MB |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        peak = "" if r.peak_mb is None else f"{r.peak_mb:.0f}"
+        lines.append(f"| {r.model} | {r.recipe} | {r.input} | {r.backend} | {r.threads} | {r.batch} | "
+                     f"{r.latency_ms:.2f} | {r.throughput_per_s:.1f} | {peak} |")
+    lines += ["", "What to pick:", ""]
+    for recipe in dict.fromkeys(r.recipe for r in rows if r.model == "efficientfuser"):
+        ours = [r for r in rows if r.recipe == recipe]
+        car = min((r for r in ours if r.batch == 1), key=lambda r: r.latency_ms, default=None)
+        farm = max(ours, key=lambda r: r.throughput_per_s)
+        if car is not None:
+            lines.append(f"- `{recipe}` in a car (batch 1): {car.backend} on {car.threads} thread(s), "
+                         f"{car.latency_ms:.2f} ms.")
+        lines.append(f"- `{recipe}` for throughput: {farm.backend}, batch {farm.batch}, {farm.threads} thread(s), "
+                     f"{farm.throughput_per_s:.0f} samples/s.")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[Cell], out_png: Path) -> Path:
+    """Left: batch-1 latency per recipe and backend; right: throughput against the batch."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from efficientfuser.atomic import atomic_path
+
+    fig = Figure(figsize=(11.0, 4.2), dpi=110)
+    FigureCanvasAgg(fig)
+    ax, bx = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    ones = [r for r in rows if r.batch == 1]
+    ax.barh(range(len(ones)), [r.latency_ms for r in ones], color="#4c72b0")
+    ax.set_yticks(range(len(ones)))
+    ax.set_yticklabels([f"{r.recipe} {r.backend} {r.threads}t" for r in ones], fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("batch-1 latency, ms (log)")
+    ax.invert_yaxis()
+    for key in dict.fromkeys((r.recipe, r.backend, r.threads) for r in rows):
+        series = sorted((r for r in rows if (r.recipe, r.backend, r.threads) == key), key=lambda r: r.batch)
+        if len(series) > 1:
+            bx.plot([r.batch for r in series], [r.throughput_per_s for r in series], "o-", markersize=3,
+                    label=f"{key[0]} {key[1]} {key[2]}t")
+    bx.set_xscale("log", base=2)
+    bx.set_yscale("log")
+    bx.set_xlabel("batch")
+    bx.set_ylabel("samples / s (log)")
+    bx.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, format="png")
+    return out_png
+
+
+def sweep_command(plan: SweepPlan, json: bool = False) -> int:
+    import onnxruntime
+
+    from efficientfuser.machine import machine_name
+
+    rows = run_sweep(plan, show_progress=not json)
+    meta = {"machine": machine_name(), "onnxruntime": onnxruntime.__version__, "torch": torch.__version__,
+            "plan": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(plan).items()}}
+    plan.out.mkdir(parents=True, exist_ok=True)
+    write_text(plan.out / "sweep.json", jsonlib.dumps({"meta": meta, "rows": [asdict(r) for r in rows]}, indent=2))
+    table = markdown(rows, meta)
+    write_text(plan.out / "sweep.md", table)
+    plot(rows, plan.out / "sweep.png")
+    if json:
+        print(jsonlib.dumps([asdict(r) for r in rows], indent=2))
+    else:
+        print(table)
+        print(f"wrote sweep.json, sweep.md and sweep.png in {plan.out}")
+    return 0
