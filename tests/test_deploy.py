@@ -111,9 +111,30 @@ def test_two_lane_runtime_matches_eager_and_drives(tiny_export, tmp_path):
     model, cfg, folder = tiny_export
     lanes = LaneRuntime(export_lanes(model, cfg, folder / "lanes"))
     assert lanes.config == cfg
+    assert lanes.embed_halves is not None              # 128 rows: the main embedding is split
     _assert_matches_eager(lanes, model, cfg, seed=7)
     from efficientfuser.config import load_config as load
 
     load(folder / "config.yaml", ["control.onnx_path=lanes"]).save(folder / "config.yaml")  # a lanes folder too
     policy = DrivingPolicy.from_checkpoint(folder, backend="onnx")
     assert type(policy.model).__name__ == "LaneRuntime"
+
+
+@pytest.mark.parametrize("recipe", ["paper", "wider_view", "cpu_tiny"])
+def test_the_main_embedding_split_by_rows_is_exact(recipe):
+    from efficientfuser.deploy.lanes import _EmbedRows, embed_split_rows
+    from efficientfuser.deploy.lean import lean_copy
+
+    cfg = load_config(recipe)
+    torch.manual_seed(0)
+    model = lean_copy(build_model(cfg.model, load_pretrained=False))
+    stride, rows = embed_split_rows(model), cfg.model.main_size[0]
+    assert stride == 16
+    image = example_inputs(cfg.model, seed=2)["main"]
+    with torch.no_grad():
+        whole = model.main_backbone.embed(model.normalize(image))
+        halves = torch.cat([_EmbedRows(model, 0, rows // 2, 0)(image),
+                            _EmbedRows(model, rows // 2 - stride, rows, 1)(image)], dim=2)
+    assert halves.shape == whole.shape
+    assert float((halves - whole).abs().max()) < 1e-6
+
