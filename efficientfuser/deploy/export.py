@@ -36,7 +36,7 @@ def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int 
     takes torch's TorchScript exporter: ~7 s instead of ~50 s for the 128 px demo network, the
     same outputs (tested), for graphs written often (every checkpoint the demo drives).
     ``lean``: export :func:`efficientfuser.deploy.lean.lean_copy` of the network (the same
-    outputs in far fewer nodes); ``False`` exports the network as built."""
+    outputs in fewer nodes); ``False`` exports the network as built."""
     import onnx
 
     from efficientfuser.deploy.lean import lean_copy

@@ -1,4 +1,4 @@
-"""The network rewritten for export: the same weights and outputs, far fewer graph nodes.
+"""The network rewritten for export: the same weights and outputs, fewer graph nodes.
 
 At batch 1 the ONNX graph is a long chain of small operators, and onnxruntime pays a fixed cost
 per node (dispatch, and a layout reorder around every convolution that meets a reshape), so

@@ -8,7 +8,8 @@ adds; TCP's ResNet-34 (the reference of ``bench``) is measured the same way in t
 up to ``--reference-max-batch``. Writes ``sweep.json``, ``sweep.md`` and ``sweep.png``.
 
 Peak memory is the rise of the process's peak resident size (``VmHWM``, reset through
-``/proc/self/clear_refs``) over its resident size before the cell was built: the graph's
+``/proc/self/clear_refs``) over its resident size before the cell was built, once the C
+allocator has handed the previous cells' freed memory back (``malloc_trim``): the graph's
 session, its arena and the activations, without the eager model's weights, which every eager
 cell of a recipe shares. None where Linux's counters are not there.
 """
@@ -67,6 +68,7 @@ class PeakMemory:
 
     def __enter__(self) -> "PeakMemory":
         gc.collect()
+        _trim_heap()
         self.rise_mb: Optional[float] = None
         try:
             Path("/proc/self/clear_refs").write_text("5")        # reset VmHWM to the current RSS
@@ -77,7 +79,19 @@ class PeakMemory:
 
     def __exit__(self, *exc) -> None:
         if self._start is not None:
-            self.rise_mb = round((_status_kb("VmHWM") - self._start) / 1024, 1)
+            self.rise_mb = max(0.0, round((_status_kb("VmHWM") - self._start) / 1024, 1))
+
+
+def _trim_heap() -> None:
+    """Return the freed heap to the system (glibc), so that memory an earlier cell freed is
+    not reused unseen by the next."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):            # not glibc
+        pass
 
 
 def _status_kb(key: str) -> int:
@@ -114,10 +128,20 @@ class Cell:
     runs: int = 0
 
 
-def _measure(cell: Cell, build: Callable[[], Runner], plan: SweepPlan) -> Cell:
+@dataclass
+class Planned:
+    cell: Cell
+    build: Callable[[], Runner]                        # load what runs (measured)
+    prepare: Optional[Callable[[], object]] = None     # write the graph it needs (not measured)
+
+
+def _measure(p: Planned, plan: SweepPlan) -> Cell:
+    cell = p.cell
+    if p.prepare is not None:
+        p.prepare()
     torch.set_num_threads(cell.threads)
     with PeakMemory() as peak, torch.inference_mode():
-        fn = build()
+        fn = p.build()
         cell.latency_ms, cell.runs = time_calls(fn, plan.min_runs, plan.min_seconds)
     del fn
     cell.peak_mb = peak.rise_mb
@@ -126,7 +150,16 @@ def _measure(cell: Cell, build: Callable[[], Runner], plan: SweepPlan) -> Cell:
     return cell
 
 
-def _ours(recipe: str, plan: SweepPlan, tmp: Path, cores: int) -> list[tuple[Cell, Callable[[], Runner]]]:
+def _once(path: Path, write: Callable[[Path], object]) -> Callable[[], Path]:
+    """``write(path)`` the first time it is called."""
+    def prepare() -> Path:
+        if not path.exists():
+            write(path)
+        return path
+    return prepare
+
+
+def _ours(recipe: str, plan: SweepPlan, tmp: Path, cores: int) -> list[Planned]:
     from efficientfuser.deploy.export import export_onnx
     from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
     from efficientfuser.deploy.runtime import OnnxModel
@@ -135,74 +168,64 @@ def _ours(recipe: str, plan: SweepPlan, tmp: Path, cores: int) -> list[tuple[Cel
     model = build_model(cfg.model, load_pretrained=False).eval()
     m = cfg.model
     size = f"{m.main_size[0]}x{m.main_size[1]}" + (f" + {m.focus_size[0]}x{m.focus_size[1]}" if m.focus_view else "")
-    cells = []
+    planned = []
     for batch in plan.batches:
         x = example_inputs(m, batch=batch)
         feeds = {k: x[k].numpy() for k in INPUT_NAMES}
-
-        def eager(x=x) -> Runner:
-            return lambda: model(**x)
-
-        def onnx(batch=batch, feeds=feeds, threads=1) -> Runner:
-            # the TorchScript exporter (the demo's): a graph a batch size in seconds, not a minute
-            path = tmp / f"{recipe}_b{batch}.onnx"
-            if not path.exists():
-                export_onnx(model, cfg, path, batch=batch, dynamo=False)
-            session = OnnxModel(path, threads)
-            return lambda: session(feeds)
-
+        # the TorchScript exporter (the demo's): a graph a batch size in seconds, not a minute
+        graph = _once(tmp / f"{recipe}_b{batch}.onnx",
+                      lambda path, batch=batch: export_onnx(model, cfg, path, batch=batch, dynamo=False))
         for threads in plan.thread_counts:
-            cells.append((Cell("efficientfuser", recipe, size, "eager", batch, threads), eager))
-            cells.append((Cell("efficientfuser", recipe, size, "onnx", batch, threads),
-                          lambda onnx=onnx, threads=threads: onnx(threads=threads)))
+            planned.append(Planned(Cell("efficientfuser", recipe, size, "eager", batch, threads),
+                                   lambda x=x: (lambda: model(**x))))
+            planned.append(Planned(Cell("efficientfuser", recipe, size, "onnx", batch, threads),
+                                   lambda graph=graph, feeds=feeds, threads=threads:
+                                   (lambda s=OnnxModel(graph(), threads): s(feeds)), graph))
         if batch == 1 and m.focus_view and cores >= 2 and 2 in plan.thread_counts:
-            def lanes(feeds=feeds) -> Runner:
-                runtime = LaneRuntime(export_lanes(model, cfg, tmp / f"{recipe}_lanes", dynamo=False))
-                return lambda: runtime(feeds)
-            cells.append((Cell("efficientfuser", recipe, size, "lanes", 1, 2), lanes))
-    return cells
+            folder = _once(tmp / f"{recipe}_lanes", lambda path: export_lanes(model, cfg, path, dynamo=False))
+            planned.append(Planned(Cell("efficientfuser", recipe, size, "lanes", 1, 2),
+                                   lambda folder=folder, feeds=feeds: (lambda r=LaneRuntime(folder()): r(feeds)),
+                                   folder))
+    return planned
 
 
-def _reference(plan: SweepPlan, tmp: Path) -> list[tuple[Cell, Callable[[], Runner]]]:
+def _reference(plan: SweepPlan, tmp: Path) -> list[Planned]:
+    import onnxruntime as ort
+
     from efficientfuser.deploy.bench import REFERENCE_SIZE, export_reference, reference_model
     from efficientfuser.deploy.runtime import session_options
 
     ref = reference_model()
     size = f"{REFERENCE_SIZE[0]}x{REFERENCE_SIZE[1]}"
-    cells = []
+    planned = []
     for batch in [b for b in plan.batches if b <= plan.reference_max_batch]:
         image = torch.rand(batch, 3, *REFERENCE_SIZE)
+        feed = {"image": image.numpy()}
+        graph = _once(tmp / f"resnet34_b{batch}.onnx",
+                      lambda path, batch=batch: export_reference(ref, path, batch, dynamo=False))
 
-        def onnx(batch=batch, image=image, threads=1) -> Runner:
-            import onnxruntime as ort
-
-            path = tmp / f"resnet34_b{batch}.onnx"
-            if not path.exists():
-                export_reference(ref, path, batch, dynamo=False)
-            session = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
-            feed = {"image": image.numpy()}
-            return lambda: session.run(None, feed)
+        def session(graph=graph, threads=1):
+            return ort.InferenceSession(str(graph()), session_options(threads), providers=["CPUExecutionProvider"])
 
         for threads in plan.thread_counts:
-            cells.append((Cell("resnet34 (TCP)", "reference", size, "eager", batch, threads),
-                          lambda image=image: (lambda: ref(image))))
-            cells.append((Cell("resnet34 (TCP)", "reference", size, "onnx", batch, threads),
-                          lambda onnx=onnx, threads=threads: onnx(threads=threads)))
-    return cells
+            planned.append(Planned(Cell("resnet34 (TCP)", "reference", size, "eager", batch, threads),
+                                   lambda image=image: (lambda: ref(image))))
+            planned.append(Planned(Cell("resnet34 (TCP)", "reference", size, "onnx", batch, threads),
+                                   lambda session=session, threads=threads, feed=feed:
+                                   (lambda s=session(threads=threads): s.run(None, feed)), graph))
+    return planned
 
 
 def run_sweep(plan: SweepPlan, show_progress: bool = True) -> list[Cell]:
     cores = os.cpu_count() or 1
-    rows: list[Cell] = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        planned: list[tuple[Cell, Callable[[], Runner]]] = []
+        planned: list[Planned] = []
         for recipe in plan.recipes:
             planned += _ours(recipe, plan, tmp, cores)
         if plan.reference_max_batch:
             planned += _reference(plan, tmp)
-        for cell, build in tqdm(planned, desc="bench sweep", disable=not show_progress):
-            rows.append(_measure(cell, build, plan))
+        rows = [_measure(p, plan) for p in tqdm(planned, desc="bench sweep", disable=not show_progress)]
     torch.set_num_threads(cores)
     return rows
 
