@@ -259,7 +259,7 @@ def plot(rows: list[Cell], out_png: Path) -> Path:
 
     from efficientfuser.atomic import atomic_path
 
-    fig = Figure(figsize=(11.0, 4.2), dpi=110)
+    fig = Figure(figsize=(12.0, 4.4), dpi=110)
     FigureCanvasAgg(fig)
     ax, bx = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     ones = [r for r in rows if r.batch == 1]
@@ -269,16 +269,19 @@ def plot(rows: list[Cell], out_png: Path) -> Path:
     ax.set_xscale("log")
     ax.set_xlabel("batch-1 latency, ms (log)")
     ax.invert_yaxis()
+    recipes = list(dict.fromkeys(r.recipe for r in rows))
+    colours = dict(zip(recipes, ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860")))
     for key in dict.fromkeys((r.recipe, r.backend, r.threads) for r in rows):
         series = sorted((r for r in rows if (r.recipe, r.backend, r.threads) == key), key=lambda r: r.batch)
-        if len(series) > 1:
-            bx.plot([r.batch for r in series], [r.throughput_per_s for r in series], "o-", markersize=3,
-                    label=f"{key[0]} {key[1]} {key[2]}t")
+        if len(series) > 1:               # colour: recipe; line: backend; marker: threads
+            bx.plot([r.batch for r in series], [r.throughput_per_s for r in series],
+                    "-" if key[1] == "onnx" else ":", marker="o" if key[2] == 1 else "s", markersize=4,
+                    color=colours.get(key[0], "grey"), label=f"{key[0]} {key[1]} {key[2]}t")
     bx.set_xscale("log", base=2)
     bx.set_yscale("log")
     bx.set_xlabel("batch")
     bx.set_ylabel("samples / s (log)")
-    bx.legend(fontsize=6, ncol=2)
+    bx.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp, format="png")
