@@ -1,19 +1,20 @@
 """The network rewritten for export: the same weights and outputs, fewer graph nodes.
 
 At batch 1 the ONNX graph is a long chain of small operators, and onnxruntime pays a fixed cost
-per node (dispatch, and a layout reorder around every convolution that meets a reshape), so
-nodes cost more than arithmetic. :func:`lean_copy` returns a copy of a trained network with:
+per node (dispatch, and a layout reorder around every convolution that meets a reshape).
+:func:`lean_copy` returns a copy of a trained network with:
 
 - every BatchNorm folded into its convolution (timm's ``ConvNorm.fuse``);
 - the ImageNet standard deviation folded into each backbone's first convolution (the mean
   stays a subtraction: the convolution zero-pads the *normalised* image, so folding the mean
   too would change the border pixels);
-- timm's cascaded group attention with the query scale folded into its depthwise convolution,
-  each head's bias table gathered once into a constant, and the query/key/value split taken
-  straight from the 4-D map (:class:`LeanGroupAttention`);
-- the decoder's and the fusion's attention written as plain matrix products with the scale
-  folded into the query weights (no ``scaled_dot_product_attention`` decomposition), the
-  fusion gate folded into its output projection;
+- timm's cascaded group attention on the (B, C, N) map: each head's query/key/value
+  projection one MatMul, the query scale folded into its depthwise convolution, each head's
+  bias table gathered once into a constant (:class:`LeanGroupAttention`); the heads stay one
+  after another, since each reads the previous head's output;
+- the decoder's and the fusion's attention written as plain matrix products on (B * N, C)
+  tokens with the scale folded into the query weights (no ``scaled_dot_product_attention``
+  decomposition, one Gemm a linear layer), the fusion gate folded into its output projection;
 - the decoder's last block evaluated only for the prediction tokens when nothing downstream
   reads the others (learnable tokens and the per-step MLP future head).
 
