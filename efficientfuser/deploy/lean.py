@@ -178,7 +178,7 @@ class LeanCrossAttention(nn.Module):
 
     def __init__(self, cross: CrossAttention):
         super().__init__()
-        self.heads, self.pool = cross.heads, cross.pool
+        self.heads = cross.heads
         self.pool_layer = nn.AvgPool2d(cross.pool, ceil_mode=True) if cross.pool > 1 else nn.Identity()
         dim = cross.q.out_features
         self.head_dim = dim // cross.heads
