@@ -11,8 +11,9 @@ from efficientfuser.checkpoint import save_checkpoint
 from efficientfuser.cli import main
 from efficientfuser.config import load_config
 from efficientfuser.data.synthetic import make_synthetic_dataset
-from efficientfuser.eval.calibrate import (CALIBRATION_FILE, BranchFrames, action_error, calibrate, choice_loss,
-                                           dynamic_error)
+from efficientfuser.data.dataset import DrivingDataset
+from efficientfuser.eval.calibrate import (CALIBRATION_FILE, BranchFrames, action_error, branch_frames, calibrate,
+                                           choice_loss, dynamic_error)
 from efficientfuser.model import build_model
 
 TINY = ["model.main_size=[64, 64]", "model.focus_size=[64, 64]", "model.decoder_depth=1",
@@ -75,6 +76,16 @@ def test_empty_held_out_data_is_refused():
     f = frames_where_each_branch_is_right_half_the_time(0)
     with pytest.raises(ValueError, match="no frames"):
         calibrate(f, load_config("sim_demo"))
+
+
+def test_the_tracker_restarts_at_each_routes_first_frame_across_roots(tmp_path):
+    cfg = load_config("cpu_tiny", TINY)
+    make_synthetic_dataset(tmp_path / "a", routes=2, frames=10, cfg=cfg, seed=5)
+    make_synthetic_dataset(tmp_path / "b", routes=1, frames=10, cfg=cfg, seed=6)
+    data = DrivingDataset([tmp_path / "a", tmp_path / "b"], cfg, train=False)
+    torch.manual_seed(0)
+    frames = branch_frames(build_model(cfg.model, load_pretrained=False).eval(), cfg, data, progress=False)
+    assert np.flatnonzero(frames.route_starts).tolist() == [0, 6, 12]      # 10 frames, 6 with futures
 
 
 def test_command_writes_k_into_the_checkpoints_config(tmp_path, capsys):

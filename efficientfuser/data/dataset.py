@@ -61,6 +61,10 @@ class DrivingDataset(Dataset):
     def describe(self, index: int) -> str:
         return self.source.describe(self.indices[self._check_index(index)])
 
+    def route_name(self, index: int) -> str:
+        """The route folder of sample ``index``, relative to its root (unique across roots)."""
+        return self.source.route_name(self.indices[self._check_index(index)])
+
     def _check_index(self, index: int) -> int:
         n = len(self)
         if not -n <= index < n:

@@ -88,10 +88,6 @@ def action_error(controls: np.ndarray, expert: np.ndarray) -> np.ndarray:
     return np.abs(np.asarray(controls) - expert) @ ACTION_WEIGHTS
 
 
-def _route_keys(dataset) -> list[str]:
-    return [dataset.describe(i).rsplit(" frame ", 1)[0] for i in range(len(dataset))]
-
-
 def branch_frames(model, cfg: Config, dataset, batch_size: int = 64, progress: bool = True) -> BranchFrames:
     """Run ``model`` (torch, eval mode) over ``dataset`` (no augmentation) and form both branches'
     controls frame by frame (the tracker restarted at each route's first frame)."""
@@ -102,7 +98,7 @@ def branch_frames(model, cfg: Config, dataset, batch_size: int = 64, progress: b
     from efficientfuser.data.loader import CheckedLoader
     from efficientfuser.model import INPUT_NAMES
 
-    keys = _route_keys(dataset)
+    keys = [dataset.route_name(i) for i in range(len(dataset))]
     starts = np.array([i == 0 or keys[i] != keys[i - 1] for i in range(len(keys))])
     tracker = WaypointTracker(cfg.control)
     ctrl, traj, expert, l_c, l_w = [], [], [], [], []
