@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import tempfile
-import time
 from pathlib import Path
 from typing import Callable
 
@@ -28,6 +26,7 @@ import torch
 from efficientfuser.config import load_config
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.data.synthetic import make_synthetic_dataset
+from efficientfuser.deploy import timing
 from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
 from efficientfuser.train.losses import compute_losses
 
@@ -41,13 +40,7 @@ def median_ms(fn: Callable[[], object], device: torch.device, runs: int, warmup:
     for _ in range(warmup):
         fn()
     _sync(device)
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append((time.perf_counter() - t0) * 1000)
-    return statistics.median(times)
+    return timing.median_ms(fn, runs, sync=lambda: _sync(device))
 
 
 def training_batch(recipe: str, batch: int, device: torch.device) -> dict[str, torch.Tensor]:

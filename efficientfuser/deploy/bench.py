@@ -21,9 +21,8 @@ import json as jsonlib
 import os
 import statistics
 import tempfile
-import time
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import torch
 from tqdm import tqdm
@@ -33,9 +32,9 @@ from efficientfuser.deploy.export import export_onnx
 from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
 from efficientfuser.deploy.runtime import OnnxModel, node_counts
 from efficientfuser.deploy.sweep import SweepPlan, sweep_command
+from efficientfuser.deploy.timing import Runner, call_times_ms, median_ms
 from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
 
-Runner = Callable[[], object]
 REFERENCE_SIZE = (256, 900)        # TCP's front camera (H, W)
 
 
@@ -54,22 +53,13 @@ def export_reference(ref: torch.nn.Module, out: Path, batch: int = 1, dynamo: bo
     return out
 
 
-def _median_ms(fn: Runner, runs: int) -> float:
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1000)
-    return statistics.median(times)
-
-
 def _best(options: dict[int, Runner], warmup: int, probe: int = 10) -> tuple[int, Runner]:
     """The thread count whose runner has the lowest median over a short probe."""
     scores = {}
     for threads, fn in options.items():
         for _ in range(warmup):
             fn()
-        scores[threads] = _median_ms(fn, probe)
+        scores[threads] = median_ms(fn, probe)
     threads = min(scores, key=scores.get)
     return threads, options[threads]
 
@@ -137,10 +127,7 @@ def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst:
         for _ in tqdm(range(rounds), desc="bench", disable=json):
             for name, (_, fn) in candidates.items():
                 fn()                                   # re-warm after the previous candidate
-                for _ in range(burst):
-                    t0 = time.perf_counter()
-                    fn()
-                    times[name].append((time.perf_counter() - t0) * 1000)
+                times[name] += call_times_ms(fn, burst)
     torch.set_num_threads(cores)
     result: dict[str, object] = {k: round(statistics.median(v), 3) for k, v in times.items()}
     best_form = min(("single", "lanes"), key=lambda f: result[f"efficientfuser_onnx_{f}_ms"])

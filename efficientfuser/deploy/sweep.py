@@ -18,8 +18,8 @@ from __future__ import annotations
 import gc
 import json as jsonlib
 import os
+import statistics
 import tempfile
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
@@ -29,9 +29,9 @@ from tqdm import tqdm
 
 from efficientfuser.atomic import write_text
 from efficientfuser.config import ConfigError, load_config, recipe_names
+from efficientfuser.deploy.timing import Runner, call_times_ms
 from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
 
-Runner = Callable[[], object]
 BACKENDS = ("eager", "onnx", "lanes")
 
 
@@ -101,19 +101,6 @@ def _status_kb(key: str) -> int:
     raise OSError(f"/proc/self/status has no {key}")
 
 
-def time_calls(fn: Runner, min_runs: int, min_seconds: float) -> tuple[float, int]:
-    """Median ms of one call (after one warm-up call) and the number of timed calls."""
-    fn()
-    times: list[float] = []
-    start = time.perf_counter()
-    while len(times) < min_runs or time.perf_counter() - start < min_seconds:
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1000)
-    times.sort()
-    return times[len(times) // 2], len(times)
-
-
 @dataclass
 class Cell:
     model: str              # "efficientfuser" or "resnet34 (TCP)"
@@ -142,7 +129,9 @@ def _measure(p: Planned, plan: SweepPlan) -> Cell:
     torch.set_num_threads(cell.threads)
     with PeakMemory() as peak, torch.inference_mode():
         fn = p.build()
-        cell.latency_ms, cell.runs = time_calls(fn, plan.min_runs, plan.min_seconds)
+        fn()                                                  # warm-up
+        times = call_times_ms(fn, plan.min_runs, plan.min_seconds)
+        cell.latency_ms, cell.runs = statistics.median(times), len(times)
     del fn
     cell.peak_mb = peak.rise_mb
     cell.latency_ms = round(cell.latency_ms, 3)
