@@ -152,17 +152,15 @@ def mixing_checkpoint(checkpoint: Path, folder: Path, changes: dict[str, object]
     return folder
 
 
-def run_mixing(sweep: Sweep, variant: str, base: dict) -> dict[str, dict]:
-    """Each mixing mode driven with the checkpoint of ``base`` (a run record); the records."""
+def run_mixing(sweep: Sweep, variant: str, base: dict) -> None:
+    """Each mixing mode without a record driven with the checkpoint of ``base`` (a run record)."""
     from efficientfuser.demo import calibrate_checkpoint
     from efficientfuser.sim.commands import evaluate
 
-    records = {}
     for mode, m in MIXING_MODES.items():
         path = sweep.results / "mixing" / f"{mode}.json"
         what = m.what
-        if (done := read_record(path)) is not None:
-            records[mode] = done
+        if path.exists():
             continue
         if not m.changes and m.objective is None:     # the run's own drive
             record = {k: base[k] for k in base if k not in ("calibration", "wall_s", "checkpoint")}
@@ -181,8 +179,6 @@ def run_mixing(sweep: Sweep, variant: str, base: dict) -> dict[str, dict]:
             record = {**drive_record(summary), **({"calibration": calibration} if calibration else {})}
         record = {"mode": mode, "what": what, "variant": variant, **record}
         write_text(path, json.dumps(record, indent=2))
-        records[mode] = record
-    return records
 
 
 def mean_and_stderr(values: list[float]) -> tuple[float, Optional[float]]:
@@ -269,10 +265,24 @@ def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path) -> Path:
     return out_png
 
 
-def write_tables(sweep: Sweep, records: list[dict], mixing: dict[str, dict]) -> None:
+def finished_records(sweep: Sweep) -> list[dict]:
+    """Every run record in ``--results``, by variant (in VARIANTS' order) and seed: the tables hold
+    all that was driven, whichever variants and seeds this call was given."""
+    records = [json.loads(p.read_text()) for p in (sweep.results / "runs").glob("*_seed*.json")]
+    order = list(VARIANTS)
+    return sorted(records, key=lambda r: (order.index(r["variant"]), r["seed"]))
+
+
+def finished_mixing(sweep: Sweep) -> dict[str, dict]:
+    """Every mixing-mode record in ``--results``, in MIXING_MODES' order."""
+    return {mode: done for mode in MIXING_MODES
+            if (done := read_record(sweep.results / "mixing" / f"{mode}.json")) is not None}
+
+
+def write_tables(sweep: Sweep) -> None:
     from efficientfuser.machine import machine_name
 
-    rows = variant_rows(records)
+    rows, mixing = variant_rows(finished_records(sweep)), finished_mixing(sweep)
     meta = {"machine": machine_name(), "recipe": sweep.recipe, "overrides": sweep.overrides,
             "repetitions": sweep.repetitions}
     write_text(sweep.results / "ablation.json", json.dumps({"meta": meta, "variants": rows, "mixing": mixing},
@@ -292,7 +302,8 @@ def ablate_command(recipe: str = "sim_demo", variants: Optional[list[str]] = Non
     times (0: the recipe's demo.repetitions); with --mixing, the first seed of
     --mixing-variant is also driven with each mixing mode. Seeds run in the outer loop, so a
     sweep cut short has every variant's first seeds. Resumable: records in --results are kept
-    and skipped; the tables there are rewritten after every record."""
+    and skipped; the tables there are rewritten after every record, from every record there
+    (so a call with fewer variants or seeds adds rows and drops none)."""
     from efficientfuser.demo import HELDOUT, collect_expert, collect_heldout
 
     names = list(variants or DEFAULT_VARIANTS)
@@ -308,13 +319,12 @@ def ablate_command(recipe: str = "sim_demo", variants: Optional[list[str]] = Non
     t0 = time.time()
     collect_expert(base, recipe, set, sweep.out / "data" / "expert")
     collect_heldout(base, sweep.out / HELDOUT)
-    records, modes = [], {}
     for seed in range(seeds):
         for name in names:
-            records.append(run_variant(sweep, name, seed))
+            record = run_variant(sweep, name, seed)
             if mixing and name == mixing_variant and seed == 0:
-                modes = run_mixing(sweep, name, records[-1])
-            write_tables(sweep, records, modes)
+                run_mixing(sweep, name, record)
+            write_tables(sweep)
     print((sweep.results / "ablation.md").read_text())
     print(f"ablation tables in {sweep.results} ({time.time() - t0:.0f} s this call)")
     return 0

@@ -100,6 +100,20 @@ def test_an_interrupted_sweep_runs_only_what_has_no_record(fakes, tmp_path):
     assert [c.name for c, _, _ in fakes["evaluate"]] == ["tcp", "best"]     # a copy, then the run's checkpoint
 
 
+def test_a_call_with_fewer_variants_or_seeds_keeps_every_row_already_driven(fakes, tmp_path):
+    sweep(tmp_path)
+    fakes["train"].clear()
+    ablate_command(variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res", repetitions=1,
+                   mixing=False)
+    assert [(v, s) for v, s, *_ in fakes["train"]] == [("depth1", 0)]
+    table = (tmp_path / "res" / "ablation.md").read_text()
+    assert "| full (the full model) | 2 | 85.5 ± 0.5 | 85.0 / 86.0 |" in table
+    assert "| no_focus (" in table and "| depth1 (decoder depth 1) | 1 | 85.0 | 85.0 |" in table
+    assert "| tcp (TCP's fixed mix" in table                                # the mixing table kept too
+    rows = json.loads((tmp_path / "res" / "ablation.json").read_text())["variants"]
+    assert [r["variant"] for r in rows] == ["full", "no_focus", "depth1"]
+
+
 def test_bad_arguments_are_named(fakes, tmp_path):
     with pytest.raises(ConfigError, match="--variants: unknown"):
         ablate_command(variants=["full", "bigger"], out=tmp_path, results=tmp_path)
