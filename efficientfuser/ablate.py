@@ -268,7 +268,12 @@ def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path) -> Path:
 def finished_records(sweep: Sweep) -> list[dict]:
     """Every run record in ``--results``, by variant (in VARIANTS' order) and seed: the tables hold
     all that was driven, whichever variants and seeds this call was given."""
-    records = [json.loads(p.read_text()) for p in (sweep.results / "runs").glob("*_seed*.json")]
+    records = []
+    for path in sorted((sweep.results / "runs").glob("*_seed*.json")):
+        record = json.loads(path.read_text())
+        if record.get("variant") not in VARIANTS:
+            raise ConfigError(f"{path}: variant {record.get('variant')!r} is not one of {list(VARIANTS)}")
+        records.append(record)
     order = list(VARIANTS)
     return sorted(records, key=lambda r: (order.index(r["variant"]), r["seed"]))
 

@@ -112,6 +112,10 @@ def test_a_call_with_fewer_variants_or_seeds_keeps_every_row_already_driven(fake
     assert "| tcp (TCP's fixed mix" in table                                # the mixing table kept too
     rows = json.loads((tmp_path / "res" / "ablation.json").read_text())["variants"]
     assert [r["variant"] for r in rows] == ["full", "no_focus", "depth1"]
+    (tmp_path / "res" / "runs" / "bigger_seed0.json").write_text(json.dumps({"variant": "bigger", "seed": 0}))
+    with pytest.raises(ConfigError, match="bigger_seed0.json: variant 'bigger'"):
+        ablate_command(variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res",
+                       repetitions=1, mixing=False)
 
 
 def test_bad_arguments_are_named(fakes, tmp_path):
