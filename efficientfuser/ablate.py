@@ -114,6 +114,7 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
     """Train, calibrate and drive one (variant, seed), unless its record exists; its record."""
     from efficientfuser.demo import calibrate_checkpoint, demo_tunes, train_and_tune
     from efficientfuser.deploy.profile import profile_config
+    from efficientfuser.machine import machine_name
     from efficientfuser.sim.commands import evaluate
 
     path = sweep.run_record(variant, seed)
@@ -132,7 +133,8 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
     size = profile_config(cfg)
     record = {"variant": variant, "seed": seed, "overrides": list(VARIANTS[variant].overrides),
               **drive_record(summary), "params_m": round(size.params_m, 4), "gmacs": round(size.gmacs, 4),
-              "calibration": calibration, "checkpoint": str(checkpoint), "wall_s": round(time.time() - t0, 1)}
+              "calibration": calibration, "checkpoint": str(checkpoint), "wall_s": round(time.time() - t0, 1),
+              "machine": machine_name()}
     write_text(path, json.dumps(record, indent=2))
     return record
 
@@ -285,10 +287,11 @@ def finished_mixing(sweep: Sweep) -> dict[str, dict]:
 
 
 def write_tables(sweep: Sweep) -> None:
-    from efficientfuser.machine import machine_name
-
-    rows, mixing = variant_rows(finished_records(sweep)), finished_mixing(sweep)
-    meta = {"machine": machine_name(), "recipe": sweep.recipe, "overrides": sweep.overrides,
+    records = finished_records(sweep)
+    rows, mixing = variant_rows(records), finished_mixing(sweep)
+    # the machines that trained the runs (one seed draws another network on each kind of CPU)
+    machines = "; ".join(dict.fromkeys(r.get("machine", "not recorded") for r in records))
+    meta = {"machine": machines, "recipe": sweep.recipe, "overrides": sweep.overrides,
             "repetitions": sweep.repetitions}
     write_text(sweep.results / "ablation.json", json.dumps({"meta": meta, "variants": rows, "mixing": mixing},
                                                            indent=2))

@@ -12,6 +12,7 @@ import efficientfuser.deploy.profile as profile
 import efficientfuser.sim.commands as sim_commands
 from efficientfuser.ablate import VARIANTS, ablate_command, mean_and_stderr, mixing_checkpoint, variant_rows
 from efficientfuser.config import ConfigError, load_config
+from efficientfuser.machine import machine_name
 
 
 def fake_summary(ds: float) -> dict:
@@ -68,6 +69,7 @@ def test_a_sweep_runs_seeds_outermost_and_writes_every_record(fakes, tmp_path):
     assert record["driving_score"] == 86.0
     assert record["calibration"] == {"k_c": 2.0, "k_w": 1.0, "objective": "branch_choice"}
     assert record["collisions_vehicle_per_km"] == 0.5 and record["params_m"] == 7.2
+    assert record["machine"] == machine_name()
     modes = {json.loads(p.read_text())["mode"]: json.loads(p.read_text())["driving_score"]
              for p in (tmp_path / "res" / "mixing").iterdir()}
     assert modes == {"dynamic_calibrated": 85.0, "dynamic_mix_error": 85.0, "dynamic_k1": 85.0, "tcp": 80.0,
@@ -87,6 +89,7 @@ def test_a_sweep_runs_seeds_outermost_and_writes_every_record(fakes, tmp_path):
     assert "| full (the full model) | 2 | 85.5 ± 0.5 | 85.0 / 86.0 |" in table
     assert (tmp_path / "res" / "ablation.png").stat().st_size > 1000
     assert json.loads((tmp_path / "res" / "ablation.json").read_text())["meta"]["repetitions"] == 1
+    assert table.startswith(f"Machine: {machine_name()}. ")
 
 
 def test_an_interrupted_sweep_runs_only_what_has_no_record(fakes, tmp_path):

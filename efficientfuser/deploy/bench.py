@@ -33,6 +33,7 @@ from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
 from efficientfuser.deploy.runtime import OnnxModel, node_counts
 from efficientfuser.deploy.sweep import SweepPlan, sweep_command
 from efficientfuser.deploy.timing import Runner, call_times_ms, median_ms
+from efficientfuser.machine import machine_name
 from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
 
 REFERENCE_SIZE = (256, 900)        # TCP's front camera (H, W)
@@ -139,6 +140,7 @@ def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst:
     result["nodes"] = nodes
     result["threads"] = {k: t for k, (t, _) in candidates.items()}
     result["cores"] = cores
+    result["machine"] = machine_name()
     result["runs"] = rounds * burst
     if json:
         print(jsonlib.dumps(result, indent=2))
