@@ -81,6 +81,13 @@ class Sweep:
     def run_record(self, variant: str, seed: int) -> Path:
         return self.results / "runs" / f"{variant}_seed{seed}.json"
 
+    def run_records(self) -> list[Path]:
+        """Every run record written so far (named as :meth:`run_record` names them)."""
+        return sorted((self.results / "runs").glob("*_seed*.json"))
+
+    def mixing_record(self, mode: str) -> Path:
+        return self.results / "mixing" / f"{mode}.json"
+
     def run_folder(self, variant: str, seed: int) -> Path:
         return self.out / "runs" / variant / f"seed{seed}"
 
@@ -160,7 +167,7 @@ def run_mixing(sweep: Sweep, variant: str, base: dict) -> None:
     from efficientfuser.sim.commands import evaluate
 
     for mode, m in MIXING_MODES.items():
-        path = sweep.results / "mixing" / f"{mode}.json"
+        path = sweep.mixing_record(mode)
         what = m.what
         if path.exists():
             continue
@@ -271,7 +278,7 @@ def finished_records(sweep: Sweep) -> list[dict]:
     """Every run record in ``--results``, by variant (in VARIANTS' order) and seed: the tables hold
     all that was driven, whichever variants and seeds this call was given."""
     records = []
-    for path in sorted((sweep.results / "runs").glob("*_seed*.json")):
+    for path in sweep.run_records():
         record = json.loads(path.read_text())
         if record.get("variant") not in VARIANTS:
             raise ConfigError(f"{path}: variant {record.get('variant')!r} is not one of {list(VARIANTS)}")
@@ -283,7 +290,7 @@ def finished_records(sweep: Sweep) -> list[dict]:
 def finished_mixing(sweep: Sweep) -> dict[str, dict]:
     """Every mixing-mode record in ``--results``, in MIXING_MODES' order."""
     return {mode: done for mode in MIXING_MODES
-            if (done := read_record(sweep.results / "mixing" / f"{mode}.json")) is not None}
+            if (done := read_record(sweep.mixing_record(mode))) is not None}
 
 
 def write_tables(sweep: Sweep) -> None:
