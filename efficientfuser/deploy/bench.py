@@ -12,8 +12,11 @@ Candidates: eager PyTorch and onnxruntime, for ours (one graph, and the two-lane
 ``deploy/lanes.py``, both exported lean: ``deploy/lean.py``) and for the reference; and the one
 graph exported as built (``efficientfuser_onnx_as_built_ms``), so that each run measures what
 the lean rewrite gains. ``efficientfuser_onnx_ms`` is the faster of our two lean onnxruntime
-forms; ``nodes`` gives both graphs' node counts. ``--sweep`` measures the cost against the
-batch, the input and the threads instead (``deploy/sweep.py``).
+forms; ``nodes`` gives both graphs' node counts. An onnxruntime MatMul of 512x512x512 on each
+thread count is timed in the same bursts (``matmul_peak_<t>t_ms``); ``compute`` turns it and
+both networks' MACs into rates and shares of the cores' peak (``deploy/peak.py``).
+``--sweep`` measures the cost against the batch, the input and the threads instead
+(``deploy/sweep.py``).
 """
 from __future__ import annotations
 
@@ -30,6 +33,8 @@ from tqdm import tqdm
 from efficientfuser.config import load_config
 from efficientfuser.deploy.export import export_onnx
 from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
+from efficientfuser.deploy.peak import PEAK_SIZE, compute_shares, matmul_runner
+from efficientfuser.deploy.profile import count_macs, macs_of_call
 from efficientfuser.deploy.runtime import OnnxModel, node_counts
 from efficientfuser.deploy.sweep import SweepPlan, sweep_command
 from efficientfuser.deploy.timing import Runner, call_times_ms, median_ms
@@ -72,8 +77,12 @@ def _eager(fn: Runner, threads: int) -> Runner:
     return run
 
 
-def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int,
-                nodes: dict[str, dict[str, int]]) -> dict[str, tuple[int, Runner]]:
+def _peak_key(threads: int) -> str:
+    return f"matmul_peak_{threads}t_ms"
+
+
+def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int, nodes: dict[str, dict[str, int]],
+                macs: dict[str, int]) -> dict[str, tuple[int, Runner]]:
     import onnxruntime as ort
 
     from efficientfuser.deploy.runtime import session_options
@@ -89,13 +98,15 @@ def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int,
 
     ref = reference_model()
     image = torch.rand(1, 3, *REFERENCE_SIZE)
+    macs.update(efficientfuser=count_macs(model, x), reference=macs_of_call(ref, (image,)))
     reference = export_reference(ref, tmp / "resnet34.onnx")
     ref_sessions = {t: ort.InferenceSession(str(reference), session_options(t),
                                             providers=["CPUExecutionProvider"]) for t in range(1, cores + 1)}
     ours_sessions = {t: OnnxModel(graph, t) for t in range(1, cores + 1)}
     built_sessions = {t: OnnxModel(as_built, t) for t in range(1, cores + 1)}
     threads = range(1, cores + 1)
-    return {
+    peaks = {_peak_key(t): (t, matmul_runner(t)[0]) for t in threads}
+    return peaks | {
         "efficientfuser_eager_ms": _best({t: _eager(lambda: model(**x), t) for t in threads}, warmup),
         "efficientfuser_onnx_single_ms": _best({t: (lambda s=ours_sessions[t]: s(feeds)) for t in threads}, warmup),
         "efficientfuser_onnx_as_built_ms": _best({t: (lambda s=built_sessions[t]: s(feeds)) for t in threads},
@@ -118,8 +129,9 @@ def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst:
         return sweep_command(plan or SweepPlan(), json)
     cores = os.cpu_count() or 1
     nodes: dict[str, dict[str, int]] = {}
+    macs: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as tmp, torch.inference_mode():
-        candidates = _candidates(config, Path(tmp), cores, warmup, nodes)
+        candidates = _candidates(config, Path(tmp), cores, warmup, nodes, macs)
         times: dict[str, list[float]] = {k: [] for k in candidates}
         for _ in range(warmup):
             for _, fn in candidates.values():
@@ -137,6 +149,9 @@ def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst:
     result["ratio_onnx"] = round(result["efficientfuser_onnx_ms"] / result["reference_onnx_ms"], 4)
     result["ratio_eager"] = round(result["efficientfuser_eager_ms"] / result["reference_eager_ms"], 4)
     result["lean_gain"] = round(result["efficientfuser_onnx_as_built_ms"] / result["efficientfuser_onnx_single_ms"], 3)
+    result["compute"] = compute_shares({t: result[_peak_key(t)] for t in range(1, cores + 1)}, PEAK_SIZE,
+                                       macs["efficientfuser"], result["efficientfuser_onnx_ms"],
+                                       macs["reference"], result["reference_onnx_ms"]).as_dict()
     result["nodes"] = nodes
     result["threads"] = {k: t for k, (t, _) in candidates.items()}
     result["cores"] = cores

@@ -14,7 +14,7 @@ from typing import Any, Optional
 import torch
 
 from efficientfuser.config import Config, load_config, recipe_names
-from efficientfuser.model import build_model, example_inputs
+from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
 
 # (params M, GMACs) as the paper's tables give them; None where a table has no number.
 PAPER_NUMBERS: dict[str, tuple[Optional[float], Optional[float]]] = {
@@ -51,9 +51,14 @@ def _gru_cell_macs(inputs: list[Any], outputs: list[Any]) -> int:
 
 
 def count_macs(model: torch.nn.Module, inputs: dict[str, torch.Tensor]) -> int:
+    """MACs of one call of the network on ``inputs`` (named as the model's)."""
+    return macs_of_call(model, tuple(inputs[k] for k in INPUT_NAMES))
+
+
+def macs_of_call(model: torch.nn.Module, args: tuple) -> int:
+    """MACs of ``model(*args)``: any module, such as the benchmark's reference."""
     from fvcore.nn import FlopCountAnalysis
 
-    args = tuple(inputs[k] for k in ("main", "focus", "speed", "target_point", "command"))
     analysis = FlopCountAnalysis(model, args)
     analysis.set_op_handle("aten::scaled_dot_product_attention", _sdpa_macs,
                            "aten::gru_cell", _gru_cell_macs)
