@@ -93,7 +93,14 @@ class Sweep:
 
 
 def read_record(path: Path) -> Optional[dict]:
-    return json.loads(path.read_text()) if path.exists() else None
+    """The record at ``path``, None where there is none; one that is not JSON is named."""
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not a JSON record ({exc.msg}, line {exc.lineno}); "
+                          "delete it to run it again") from exc
 
 
 def drive_record(summary: dict) -> dict:
@@ -279,7 +286,7 @@ def finished_records(sweep: Sweep) -> list[dict]:
     all that was driven, whichever variants and seeds this call was given."""
     records = []
     for path in sweep.run_records():
-        record = json.loads(path.read_text())
+        record = read_record(path)
         if record.get("variant") not in VARIANTS:
             raise ConfigError(f"{path}: variant {record.get('variant')!r} is not one of {list(VARIANTS)}")
         records.append(record)

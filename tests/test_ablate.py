@@ -119,6 +119,10 @@ def test_a_call_with_fewer_variants_or_seeds_keeps_every_row_already_driven(fake
     with pytest.raises(ConfigError, match="bigger_seed0.json: variant 'bigger'"):
         ablate_command(variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res",
                        repetitions=1, mixing=False)
+    (tmp_path / "res" / "runs" / "bigger_seed0.json").write_text('{"variant": "dep')   # cut short
+    with pytest.raises(ConfigError, match="bigger_seed0.json: not a JSON record"):
+        ablate_command(variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res",
+                       repetitions=1, mixing=False)
 
 
 def test_bad_arguments_are_named(fakes, tmp_path):
