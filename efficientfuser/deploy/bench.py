@@ -100,11 +100,11 @@ def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int, nodes: dict[s
     image = torch.rand(1, 3, *REFERENCE_SIZE)
     macs.update(efficientfuser=count_macs(model, x), reference=macs_of_call(ref, (image,)))
     reference = export_reference(ref, tmp / "resnet34.onnx")
-    ref_sessions = {t: ort.InferenceSession(str(reference), session_options(t),
-                                            providers=["CPUExecutionProvider"]) for t in range(1, cores + 1)}
-    ours_sessions = {t: OnnxModel(graph, t) for t in range(1, cores + 1)}
-    built_sessions = {t: OnnxModel(as_built, t) for t in range(1, cores + 1)}
     threads = range(1, cores + 1)
+    ref_sessions = {t: ort.InferenceSession(str(reference), session_options(t),
+                                            providers=["CPUExecutionProvider"]) for t in threads}
+    ours_sessions = {t: OnnxModel(graph, t) for t in threads}
+    built_sessions = {t: OnnxModel(as_built, t) for t in threads}
     peaks = {_peak_key(t): (t, matmul_runner(t)[0]) for t in threads}
     return peaks | {
         "efficientfuser_eager_ms": _best({t: _eager(lambda: model(**x), t) for t in threads}, warmup),
