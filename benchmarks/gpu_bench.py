@@ -23,6 +23,7 @@ from typing import Callable
 
 import torch
 
+from efficientfuser.atomic import write_text
 from efficientfuser.config import load_config
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.data.synthetic import make_synthetic_dataset
@@ -71,6 +72,19 @@ def inference_rows(recipe: str, device: torch.device, compile_: bool, runs: int)
     return {k: round(v, 3) for k, v in rows.items()}
 
 
+def _train_step(forward: Callable[..., dict], opt: torch.optim.Optimizer, data: dict[str, torch.Tensor], cfg,
+                device: torch.device) -> Callable[[], None]:
+    """One AMP training step of ``forward`` on ``data``: the recipe's losses, backward, ``opt``."""
+    def step() -> None:
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            out = forward(**{k: data[k] for k in INPUT_NAMES})
+        loss = compute_losses({k: v.float() for k, v in out.items()}, data, cfg.train.loss)["total"]
+        loss.backward()
+        opt.step()
+    return step
+
+
 def training_rows(recipe: str, batch: int, device: torch.device, compile_: bool, steps: int) -> dict[str, float]:
     cfg = load_config(recipe)
     data = training_batch(recipe, batch, device)
@@ -80,16 +94,7 @@ def training_rows(recipe: str, batch: int, device: torch.device, compile_: bool,
         model = build_model(cfg.model, load_pretrained=False).train().to(device)
         forward = torch.compile(model) if name == "compile" else model
         opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, fused=True)
-
-        def step() -> None:
-            opt.zero_grad(set_to_none=True)
-            with torch.autocast(device.type, dtype=torch.bfloat16):
-                out = forward(**{k: data[k] for k in INPUT_NAMES})
-            loss = compute_losses({k: v.float() for k, v in out.items()}, data, cfg.train.loss)["total"]
-            loss.backward()
-            opt.step()
-
-        ms = median_ms(step, device, steps, 3)
+        ms = median_ms(_train_step(forward, opt, data, cfg, device), device, steps, 3)
         rows[f"train_{name}_amp_samples_per_s"] = round(batch * 1000.0 / ms, 1)
     return rows
 
@@ -138,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         result.update(onnxruntime_cuda_row(args.recipe, args.runs))
         result["peak_gpu_memory_gb"] = round(torch.cuda.max_memory_allocated(device) / 2**30, 2)
     text = json.dumps(result, indent=2)
-    args.out.write_text(text)
+    write_text(args.out, text)
     print(text)
     return result
 

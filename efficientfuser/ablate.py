@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from efficientfuser.atomic import write_text
-from efficientfuser.config import Config, ConfigError, load_config
+from efficientfuser.atomic import atomic_path, write_text
+from efficientfuser.config import Config, ConfigError, load_config, recipe_names, recipe_overrides, recipe_summary
 
 
 @dataclass(frozen=True)
@@ -33,17 +33,21 @@ class Variant:
     overrides: tuple[str, ...]
 
 
-VARIANTS: dict[str, Variant] = {
-    "full": Variant("the full model", ()),
-    "no_focus": Variant("main camera only (no focus view, no fusion)",
-                        ("model.focus_view=false", "agent.focus_camera=false")),
-    "no_cross_attention": Variant("both views, not fused", ("model.cross_attention=false",)),
-    "no_tokens": Variant("no learnable task tokens (heads read the mean token)", ("model.learnable_tokens=false",)),
-    "depth1": Variant("decoder depth 1", ("model.decoder_depth=1",)),
-    "depth4": Variant("decoder depth 4", ("model.decoder_depth=4",)),
-    "tcp_gru": Variant("TCP's future-control GRU head", ("model.future_head=tcp_gru",)),
-}
+ABLATION_RECIPE = "ablation_"          # variant X is the recipe ablation_X
 DEFAULT_VARIANTS = ("full", "no_focus", "no_cross_attention", "no_tokens")
+
+
+def ablation_variants() -> dict[str, Variant]:
+    """One variant a recipe ``ablation_X``: its summary, and what it states beside its base (the
+    paper's recipe) as overrides, applied over the sweep's recipe. The default variants first
+    (the tables' order), then the others by name."""
+    names = [n.removeprefix(ABLATION_RECIPE) for n in recipe_names() if n.startswith(ABLATION_RECIPE)]
+    order = [*(n for n in DEFAULT_VARIANTS if n in names), *sorted(set(names) - set(DEFAULT_VARIANTS))]
+    return {n: Variant(recipe_summary(ABLATION_RECIPE + n), tuple(recipe_overrides(ABLATION_RECIPE + n)))
+            for n in order}
+
+
+VARIANTS: dict[str, Variant] = ablation_variants()
 
 @dataclass(frozen=True)
 class MixingMode:
@@ -129,7 +133,7 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
     from efficientfuser.demo import calibrate_checkpoint, demo_tunes, train_and_tune
     from efficientfuser.deploy.profile import profile_config
     from efficientfuser.machine import machine_name
-    from efficientfuser.sim.commands import evaluate
+    from efficientfuser.sim.evaluation import evaluate
 
     path = sweep.run_record(variant, seed)
     if (done := read_record(path)) is not None:
@@ -171,7 +175,7 @@ def mixing_checkpoint(checkpoint: Path, folder: Path, changes: dict[str, object]
 def run_mixing(sweep: Sweep, variant: str, base: dict) -> None:
     """Each mixing mode without a record driven with the checkpoint of ``base`` (a run record)."""
     from efficientfuser.demo import calibrate_checkpoint
-    from efficientfuser.sim.commands import evaluate
+    from efficientfuser.sim.evaluation import evaluate
 
     for mode, m in MIXING_MODES.items():
         path = sweep.mixing_record(mode)
@@ -253,8 +257,6 @@ def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path) -> Path:
     """DS per variant (bar: mean, whisker: standard error, dots: seeds) and per mixing mode."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-
-    from efficientfuser.atomic import atomic_path
 
     fig = Figure(figsize=(10.0, 3.8), dpi=110)
     FigureCanvasAgg(fig)
@@ -339,7 +341,7 @@ def ablate_command(recipe: str = "sim_demo", variants: Optional[list[str]] = Non
     base = load_config(recipe, set or [])
     sweep = Sweep(recipe, list(set or []), Path(out), Path(results), repetitions or base.demo.repetitions)
     t0 = time.time()
-    collect_expert(base, recipe, set, sweep.out / "data" / "expert")
+    collect_expert(base, sweep.out / "data" / "expert")
     collect_heldout(base, sweep.out / HELDOUT)
     for seed in range(seeds):
         for name in names:

@@ -29,7 +29,7 @@ COMMANDS: dict[str, str] = {
     "train": "efficientfuser.train.run:train_command",
     "data check": "efficientfuser.data.commands:check_command",
     "data inspect": "efficientfuser.data.commands:inspect_command",
-    "data throughput": "efficientfuser.data.commands:throughput_command",
+    "data throughput": "efficientfuser.train.throughput:throughput_command",
     "score": "efficientfuser.eval.commands:score_command",
     "attention": "efficientfuser.eval.attention:attention_command",
     "calibrate-mixing": "efficientfuser.eval.calibrate:calibrate_mixing_command",

@@ -1,6 +1,6 @@
 """``make demo``: collect expert drives, train a small EfficientFuser, let it drive under the
 expert's watch and fine-tune it on the expert's takeovers, drive it closed loop on ``sim-short``
-beside the expert and the blind baseline, and print and save the scores.
+beside the expert and the baseline (it drives blind), and print and save the scores.
 
 Everything lands under ``--out`` (default ``outputs/demo``): ``data/expert`` and
 ``data/interventions`` (TCP layout), ``heldout/`` (expert drives of other routes, never trained
@@ -32,10 +32,12 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     training routes while the expert watches, the stretches where the expert had to take over
     join the data, and the model is fine-tuned on all of it (HG-DAgger); then eq. 4's k_c and
     k_w are calibrated on held-out expert drives (calibrate-mixing); last, the model, the
-    expert and the blind baseline drive sim-short, and the scores are printed and saved.
+    expert and the baseline (it drives blind) drive sim-short, and the scores are printed and
+    saved.
     --set dotted.key=value overrides the recipe, e.g. --set demo.repetitions=2 or
     --set train.epochs=1 (the first training)."""
-    from efficientfuser.sim.commands import evaluate
+    from efficientfuser.sim.driver_factory import DriverSpec, checkpoint_config
+    from efficientfuser.sim.evaluation import evaluate
     from efficientfuser.sim.report import score_table, write_report
 
     cfg = load_config(config, set or [])
@@ -43,17 +45,16 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     t0 = time.time()
     out = Path(out)
     print(f"[1/4] collecting expert drives into {out / 'data' / 'expert'} and {out / HELDOUT}")
-    collect_expert(cfg, config, set, out / "data" / "expert")
+    collect_expert(cfg, out / "data" / "expert")
     collect_heldout(cfg, out / HELDOUT)
     print(f"[2/4] training {cfg.name} ({cfg.train.epochs} epochs)")
     checkpoint = train_and_tune(cfg, demo_tunes(cfg), out)
     calibration = calibrate_checkpoint(checkpoint, out / HELDOUT, d.calibration_objective)
-    print("[4/4] driving sim-short: model, expert, blind baseline")
+    print("[4/4] driving sim-short: model, expert, baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
-        summaries[driver] = evaluate("blind" if driver == "baseline" else driver, "sim-short",
-                                     out / driver / "results.json", checkpoint, d.workers, d.repetitions,
-                                     backend=d.backend, cfg=cfg)
+        summaries[driver] = evaluate(driver, "sim-short", out / driver / "results.json", checkpoint, d.workers,
+                                     d.repetitions, backend=d.backend, cfg=cfg)
     keys = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes")
     summary = {name: {k: s[k] for k in keys} | {"collisions_vehicle": s["infraction_counts"].get("collisions_vehicle", 0)}
                for name, s in summaries.items()}
@@ -63,7 +64,9 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     summary["model"]["calibration"] = calibration
     summary["wall_s"] = round(time.time() - t0, 1)
     write_text(out / "summary.json", json.dumps(summary, indent=2))
-    write_report(out, summaries, "sim-short", gif_driver=("model", str(checkpoint)))
+    # the GIF's model runs on its config's backend
+    gif = DriverSpec("model", checkpoint_config(checkpoint), str(checkpoint))
+    write_report(out, summaries, "sim-short", gif_driver=gif)
     print(score_table(summaries))
     # one decimal: 89.7 % must not print as the bar's 90 %
     print(f"model DS = {summary['model']['ds_fraction_of_expert']:.1%} of the expert's; "
@@ -72,37 +75,33 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
 
 
 HELDOUT = "heldout"                  # under --out: the calibration drives, outside data/
-HELDOUT_SEED0 = 70_000               # their training-route seeds (expert data 50k and 90k,
-HELDOUT_WAITING_SEED0 = 80_000       # interventions 60k and 100k)
 
 
-def collect_expert(cfg: Config, config: str, set: Optional[list[str]], out: Path) -> None:
+def collect_expert(cfg: Config, out: Path) -> None:
     """The recipe's expert drives (``demo.episodes`` + ``demo.waiting_episodes``) into ``out``,
     unless a finished collection is there."""
-    from efficientfuser.sim.commands import collect_command
+    from efficientfuser.sim.collect_routes import collect_expert_drives
 
     if (out / DONE).exists():
         print(f"  {out}: collected before")
         return
     d = cfg.demo
-    collect_command(out=out, episodes=d.episodes, waiting_episodes=d.waiting_episodes, config=config,
-                    workers=d.workers, set=set)
+    stats = collect_expert_drives("expert", cfg, out, d.episodes, d.waiting_episodes, workers=d.workers)
+    print(f"  expert drives: {stats.kept}/{stats.episodes} kept ({stats.crashed} crashed, dropped), "
+          f"{stats.frames} frames, {stats.waiting_frames} of them yielding, in {out}")
     write_text(out / DONE, "")
 
 
 def collect_heldout(cfg: Config, out: Path) -> None:
     """Expert drives of training routes on seeds no training run uses (``demo.calibration_episodes``
     and ``demo.calibration_waiting``), for :func:`calibrate_checkpoint`."""
-    from efficientfuser.data.sources import needed_future
-    from efficientfuser.sim.commands import collect_routes
-    from efficientfuser.sim.suites import training_routes
+    from efficientfuser.sim.collect_routes import collect_expert_drives
 
     d = cfg.demo
     if d.calibration_episodes + d.calibration_waiting == 0 or (out / DONE).exists():
         return
-    routes = (training_routes(d.calibration_episodes, seed0=HELDOUT_SEED0)
-              + training_routes(d.calibration_waiting, seed0=HELDOUT_WAITING_SEED0, waiting=True))
-    stats = collect_routes(routes, out, cfg, workers=d.workers, run_on=needed_future(cfg))
+    stats = collect_expert_drives("heldout", cfg, out, d.calibration_episodes, d.calibration_waiting,
+                                  workers=d.workers)
     print(f"  held-out drives: {stats.kept}/{stats.episodes} kept, {stats.frames} frames in {out}")
     write_text(out / DONE, "")
 
@@ -130,7 +129,8 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
     """Train ``cfg`` on ``out/data/expert``, then one intervention round per entry of ``tunes``,
     all driving the same training routes (round r the r-th block: ``demo.rotate_routes``),
     each fine-tuning with its config on all of ``out/data``; the checkpoint to drive."""
-    from efficientfuser.sim.commands import interventions_command
+    from efficientfuser.sim.collect import describe
+    from efficientfuser.sim.collect_routes import intervention_block
     from efficientfuser.train.run import fit
 
     d = cfg.demo
@@ -147,10 +147,11 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
             print(f"[3/4] intervention round {r}/{rounds}: the model drives, the expert takes "
                   f"over where needed; fine-tuning on all the data ({tune.train.epochs} epochs, "
                   f"weights {tune.data.weights})")
-            interventions_command(checkpoint=checkpoint, out=data / f"interventions{suffix}",
-                                  episodes=d.intervention_episodes, waiting_episodes=d.intervention_waiting,
-                                  workers=d.workers, backend=d.backend,
-                                  route_block=r - 1 if d.rotate_routes else 0)
+            stats = intervention_block(checkpoint=checkpoint, out=data / f"interventions{suffix}",
+                                       episodes=d.intervention_episodes, waiting_episodes=d.intervention_waiting,
+                                       block=r - 1 if d.rotate_routes else 0, workers=d.workers,
+                                       backend=d.backend)
+            print(f"  {describe(stats)}; in {data / f'interventions{suffix}'}")
             fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint)
         checkpoint = tuned / "best"
         prepare_checkpoint(checkpoint, d.backend)

@@ -9,7 +9,7 @@ import pytest
 
 import efficientfuser.demo as demo
 import efficientfuser.deploy.profile as profile
-import efficientfuser.sim.commands as sim_commands
+import efficientfuser.sim.evaluation as sim_evaluation
 from efficientfuser.ablate import VARIANTS, ablate_command, mean_and_stderr, mixing_checkpoint, variant_rows
 from efficientfuser.config import ConfigError, load_config
 from efficientfuser.machine import machine_name
@@ -48,7 +48,7 @@ def fakes(monkeypatch, tmp_path):
     monkeypatch.setattr(demo, "calibrate_checkpoint", calibrate_checkpoint)
     monkeypatch.setattr(demo, "collect_expert", collect)
     monkeypatch.setattr(demo, "collect_heldout", collect)
-    monkeypatch.setattr(sim_commands, "evaluate", evaluate)
+    monkeypatch.setattr(sim_evaluation, "evaluate", evaluate)
     monkeypatch.setattr(profile, "profile_config", lambda cfg: profile.ProfileRow(cfg.name, 7.2, 0.12, None, None, 0.0))
     return calls
 
@@ -145,8 +145,17 @@ def test_rows_average_the_seeds_with_their_standard_error():
 
 
 def test_every_variant_is_a_valid_recipe_change():
+    """Variant X is recipe ablation_X: its difference from the paper's recipe, applied over
+    another recipe, gives over the paper's recipe the ablation recipe itself."""
+    from efficientfuser.config import recipe_names
+
+    assert {f"ablation_{name}" for name in VARIANTS} == {n for n in recipe_names() if n.startswith("ablation_")}
+    assert list(VARIANTS)[:4] == ["full", "no_focus", "no_cross_attention", "no_tokens"]
+    assert VARIANTS["no_focus"].overrides == ("model.focus_view=false", "agent.focus_camera=false")
     for name, variant in VARIANTS.items():
         load_config("sim_demo", list(variant.overrides))
+        over_paper = load_config("paper", [*variant.overrides, f"name=ablation_{name}"])
+        assert over_paper == load_config(f"ablation_{name}")
 
 
 def test_a_mixing_copy_changes_only_its_settings(tmp_path):

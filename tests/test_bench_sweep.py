@@ -1,31 +1,69 @@
-"""``bench --sweep``: the cells it measures, what it writes, and its flags' errors."""
+"""``bench --sweep``: the cells it measures, what it writes, and its flags' errors (on a fake clock,
+with a small reference network in place of TCP's ResNet-34)."""
 from __future__ import annotations
 
 import json
+import types
 
 import pytest
+import torch
 
 from efficientfuser.cli import main
-from efficientfuser.deploy.sweep import Cell, PeakMemory, markdown
+from efficientfuser.deploy import bench, timing
+from efficientfuser.deploy.reference import Reference
+from efficientfuser.deploy.sweep import Cell, PeakMemory, SweepPlan, markdown, sweep_command
+
+TICK_S = 0.5                 # every reading of the fake clock moves it on this far: each call 500 ms
 
 
-def test_the_sweep_measures_every_cell_and_writes_its_tables(tmp_path, capsys):
+def _small_reference() -> torch.nn.Module:
+    return torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3, stride=2), torch.nn.ReLU(),
+                               torch.nn.AdaptiveAvgPool2d(1), torch.nn.Flatten()).eval()
+
+
+@pytest.fixture
+def ticking_clock(monkeypatch):
+    clock = types.SimpleNamespace(now=0.0)
+
+    def perf_counter() -> float:
+        clock.now += TICK_S
+        return clock.now
+
+    monkeypatch.setattr(timing, "time", types.SimpleNamespace(perf_counter=perf_counter))
+
+
+def test_the_sweep_measures_every_cell_and_writes_its_tables(tmp_path, ticking_clock):
     out = tmp_path / "sweep"
-    assert main(["bench", "--sweep", "--recipes", "cpu_tiny", "--batches", "1", "2", "--thread-counts", "1", "2",
-                 "--reference-max-batch", "1", "--min-runs", "1", "--min-seconds", "0", "--out", str(out)]) == 0
+    plan = SweepPlan(batches=[1, 2], recipes=["cpu_tiny"], thread_counts=[1, 2], reference_max_batch=1,
+                     min_runs=1, min_seconds=0.0, out=out)
+    assert sweep_command(plan, reference=Reference("small", (16, 24), _small_reference)) == 0
     data = json.loads((out / "sweep.json").read_text())
     rows = data["rows"]
     ours = {(r["backend"], r["batch"], r["threads"]) for r in rows if r["model"] == "efficientfuser"}
     assert ours == {(b, n, t) for b in ("eager", "onnx") for n in (1, 2) for t in (1, 2)} | {("lanes", 1, 2)}
-    reference = {(r["backend"], r["batch"], r["threads"]) for r in rows if r["model"] == "resnet34 (TCP)"}
+    reference = {(r["backend"], r["batch"], r["threads"]) for r in rows if r["model"] == "small"}
     assert reference == {(b, 1, t) for b in ("eager", "onnx") for t in (1, 2)}   # batch 2 > --reference-max-batch
-    for r in rows:
-        assert r["latency_ms"] > 0 and r["runs"] >= 1
-        assert r["throughput_per_s"] == pytest.approx(r["batch"] * 1000 / r["latency_ms"], rel=1e-2)
+    assert {r["input"] for r in rows if r["model"] == "small"} == {"16x24"}
+    for r in rows:                                     # one timed call of 500 ms each
+        assert (r["latency_ms"], r["runs"], r["throughput_per_s"]) == (500.0, 1, 2.0 * r["batch"])
     assert data["meta"]["plan"]["batches"] == [1, 2]
     table = (out / "sweep.md").read_text()
-    assert "| efficientfuser | cpu_tiny |" in table and "in a car (batch 1)" in table
+    assert "| efficientfuser | cpu_tiny | 128x128 + 128x128 | eager | 1 | 1 | 500.00 | 2.0 |" in table
+    assert "- `cpu_tiny` in a car (batch 1): eager on 1 thread(s), 500.00 ms." in table    # the first of equals
+    assert "- `cpu_tiny` for throughput: eager, batch 2, 1 thread(s), 4 samples/s." in table
     assert (out / "sweep.png").stat().st_size > 10_000
+
+
+def test_the_sweep_flags_make_its_plan(tmp_path, monkeypatch):
+    planned = []
+    monkeypatch.setattr(bench, "sweep_command", lambda plan, json: planned.append((plan, json)) or 0)
+    assert main(["bench", "--sweep", "--json", "--recipes", "cpu_tiny", "--batches", "1", "2",
+                 "--thread-counts", "1", "--reference-max-batch", "1", "--min-runs", "4", "--min-seconds", "0.5",
+                 "--out", str(tmp_path)]) == 0
+    (plan, json_flag), = planned
+    assert plan == SweepPlan(batches=[1, 2], recipes=["cpu_tiny"], thread_counts=[1], reference_max_batch=1,
+                             min_runs=4, min_seconds=0.5, out=tmp_path)
+    assert json_flag is True
 
 
 def test_peak_memory_sees_an_allocation():

@@ -1,5 +1,6 @@
 """Recipes parse; bad values are refused with the dotted field named."""
 import pytest
+import yaml
 
 from efficientfuser.config import Config, ConfigError, config_from_dict, load_config, recipe_names
 
@@ -8,7 +9,7 @@ def test_every_recipe_parses_and_round_trips(tmp_path):
     names = recipe_names()
     for expected in ("paper", "wider_view", "ablation_no_cross_attention", "ablation_m5_m4",
                      "ablation_depth1", "ablation_depth4", "ablation_depth12",
-                     "ablation_no_learnable_vector", "ablation_tcp_mixing", "cpu_tiny"):
+                     "ablation_no_tokens", "ablation_tcp_mixing", "cpu_tiny"):
         assert expected in names
     for name in names:
         cfg = load_config(name)
@@ -22,7 +23,7 @@ def test_recipes_set_what_the_paper_rows_change():
     assert load_config("ablation_no_cross_attention").model.cross_attention is False
     assert load_config("ablation_m5_m4").model.main_backbone == "efficientvit_m5"
     assert load_config("ablation_depth12").model.decoder_depth == 12
-    assert load_config("ablation_no_learnable_vector").model.learnable_tokens is False
+    assert load_config("ablation_no_tokens").model.learnable_tokens is False
     assert load_config("ablation_tcp_mixing").control.mixing == "tcp"
     train = load_config("paper").train
     assert (train.lr, train.lr_second_phase, train.second_phase_epoch, train.halve_every, train.epochs,
@@ -33,7 +34,8 @@ def test_recipes_set_what_the_paper_rows_change():
     ({"model": {"decoder_depth": 0}}, r"model.decoder_depth: must be >= 1"),
     ({"model": {"main_size": [100, 256]}}, r"model.main_size: must be \[height, width\], multiples of 32"),
     ({"model": {"dpeth": 3}}, r"model.dpeth: unknown field"),
-    ({"control": {"mixing": "average"}}, r"control.mixing: must be one of \('dynamic', 'tcp', 'control', 'trajectory'\)"),
+    ({"control": {"mixing": "average"}},
+     r"control.mixing: must be one of \('dynamic', 'tcp', 'control', 'trajectory'\)"),
     ({"model": {"attention_window": 0}}, r"model.attention_window: must be >= 1, got 0"),
     ({"model": {"attention_window": 8, "pretrained": "timm-hub"}},
      r"model.attention_window: ImageNet weights hold 7x7 attention-bias tables: keep 7"),
@@ -55,6 +57,64 @@ def test_overrides_and_unknown_recipe():
     with pytest.raises(ConfigError, match="no recipe of that name"):
         load_config("nonexistent")
     assert Config().model.decoder_depth == 8
+
+
+def test_a_recipe_states_only_what_differs_from_its_base(tmp_path, monkeypatch):
+    import efficientfuser.config.recipes as recipes
+
+    demo, bev = load_config("sim_demo"), load_config("sim_bev")
+    assert bev.name == "sim_bev" and bev.sim.views == "topdown" and demo.sim.views == "camera"
+    assert (bev.model, bev.train, bev.control, bev.demo) == (demo.model, demo.train, demo.control, demo.demo)
+    path = bev.save(tmp_path / "run" / "config.yaml")
+    assert "base" not in yaml.safe_load(path.read_text())
+    monkeypatch.setattr(recipes, "RECIPES_DIR", tmp_path / "no_recipes")
+    assert load_config(path) == bev               # the saved config stands alone
+
+
+def _recipes(folder, monkeypatch, **files):
+    import efficientfuser.config.recipes as recipes
+
+    folder.mkdir(exist_ok=True)
+    for name, text in files.items():
+        (folder / f"{name}.yaml").write_text(text)
+    monkeypatch.setattr(recipes, "RECIPES_DIR", folder)
+
+
+def test_a_base_is_merged_key_by_key(tmp_path, monkeypatch):
+    from efficientfuser.config import recipe_overrides, recipe_summary
+
+    _recipes(tmp_path, monkeypatch,
+             root="name: root\nsummary: the root\nmodel: {decoder_depth: 2, main_size: [128, 128]}\n"
+                  "train: {lr: 1.0e-3}\n",
+             mid="base: root\nmodel: {decoder_depth: 3}\ndata: {camera_size: [128, 288]}\n",
+             leaf="base: mid\nsummary: a leaf\nmodel: {future_head: tcp_gru, focus_size: [64, 64]}\n"
+                  "train: {lr: 1.0e-4}\ncontrol: {mixing: 'tcp'}\n")
+    leaf = load_config("leaf")
+    assert leaf.name == "leaf"                    # a name is not inherited, nor a summary
+    assert (leaf.model.decoder_depth, leaf.model.main_size, leaf.model.focus_size) == (3, (128, 128), (64, 64))
+    assert (leaf.model.future_head, leaf.data.camera_size, leaf.train.lr) == ("tcp_gru", (128, 288), 1e-4)
+    assert recipe_summary("leaf") == "a leaf" and recipe_summary("mid") == "mid"
+    # what a recipe states beside its base, as overrides, gives the same configuration over the base
+    overrides = recipe_overrides("leaf")
+    assert overrides[:2] == ["model.future_head=tcp_gru", "model.focus_size=[64, 64]"]
+    assert load_config("mid", [*overrides, "name=leaf"]) == leaf
+
+
+@pytest.mark.parametrize("files, message", [
+    ({"a": "base: b\n", "b": "base: a\n"}, r"b.yaml: base: 'a' makes a cycle \(a -> b -> a\)$"),
+    ({"a": "base: a\n"}, r"a.yaml: base: 'a' makes a cycle \(a -> a\)$"),
+    ({"a": "base: nope\n"}, r"a.yaml: base: no recipe 'nope' \(recipes: a\)$"),
+    ({"a": "base: [paper]\n"}, r"a.yaml: base: must be the name of a recipe, got \['paper'\]$"),
+    ({"a": "base: b\n", "b": "model: {dpeth: 3}\n"}, r"a.yaml: model.dpeth: unknown field"),
+    ({"a": "summary: 3\n"}, r"a.yaml: summary: must be one line of text"),
+])
+def test_a_bad_base_is_one_line_naming_the_file_and_field(tmp_path, monkeypatch, files, message):
+    from efficientfuser.config import recipe_summary
+
+    _recipes(tmp_path, monkeypatch, **files)
+    with pytest.raises(ConfigError, match=message) as caught:
+        recipe_summary("a") if "summary" in files["a"] else load_config("a")
+    assert "\n" not in str(caught.value)
 
 
 def test_set_flag_can_be_repeated():

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from efficientfuser.config import config_from_dict
-from efficientfuser.data.commands import inspect_command, measure_throughput
+from efficientfuser.data.commands import inspect_command
 from efficientfuser.data.dataset import SAMPLE_KEYS, DrivingDataset
 from efficientfuser.data.errors import DataError
 from efficientfuser.data.images import read_rgb
@@ -20,6 +20,7 @@ from efficientfuser.data.safe_pickle import load_npy
 from efficientfuser.data.synthetic import make_synthetic_dataset
 from efficientfuser.data.tcp import find_routes, read_measurement, read_supervision
 from efficientfuser.data.writer import EpisodeWriter
+from efficientfuser.train.throughput import measure_throughput
 
 CFG = config_from_dict({"model": {"main_size": [64, 64], "focus_size": [64, 64]},
                         "data": {"camera_size": [64, 160]}})

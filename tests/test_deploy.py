@@ -106,7 +106,8 @@ def test_policy_drives_the_same_on_torch_and_onnx(tiny_export):
 
 @pytest.mark.slow
 def test_two_lane_runtime_matches_eager_and_drives(tiny_export, tmp_path):
-    from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
+    from efficientfuser.deploy.lane_runtime import LaneRuntime
+    from efficientfuser.deploy.lanes import export_lanes
 
     model, cfg, folder = tiny_export
     lanes = LaneRuntime(export_lanes(model, cfg, folder / "lanes"))

@@ -276,7 +276,7 @@ def test_resume_refuses_malicious_foreign_and_other_networks_files(tmp_path, cap
             return (os.system, (f"touch {marker}",))
 
     evil = tmp_path / "evil.ckpt"
-    evil.write_bytes(pickle.dumps({"state_dict": Evil()}))
+    evil.write_bytes(pickle.dumps({"state_dict": Evil()}, protocol=2))    # torch.save's protocol
     refused(capsys, train_args(data, tmp_path / "r1") + ["--resume", evil], evil, "not a readable training checkpoint")
     assert not marker.exists()
     foreign = tmp_path / "weights.ckpt"

@@ -11,7 +11,8 @@ from typing import Optional
 import pytest
 
 from efficientfuser.agents import leaderboard_run as lr
-from efficientfuser.eval.records import make_record, read_checkpoint, read_results, write_results
+from efficientfuser.eval.records import make_record
+from efficientfuser.eval.results import read_checkpoint, read_results, write_results
 
 N_ROUTES = 5
 

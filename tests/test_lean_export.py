@@ -1,4 +1,5 @@
-"""The export rewrite (deploy/lean.py): the same outputs as the network as built, fewer nodes."""
+"""The export form (each module's ``prepare_export``, deploy/lean.py): the same outputs as the
+network as built, fewer nodes."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,9 +9,10 @@ from timm.models.efficientvit_msra import CascadedGroupAttention, ConvNorm
 
 from efficientfuser.config import load_config
 from efficientfuser.deploy.export import export_onnx
-from efficientfuser.deploy.lean import LeanGroupAttention, lean_copy
+from efficientfuser.deploy.lean import lean_copy
 from efficientfuser.deploy.runtime import OnnxModel, node_counts
 from efficientfuser.model import INPUT_NAMES, OUTPUT_NAMES, build_model, example_inputs
+from efficientfuser.model.group_attention import ExportGroupAttention
 
 
 def _trained_like(recipe: str, overrides: tuple[str, ...] = ()) -> torch.nn.Module:
@@ -54,7 +56,7 @@ def test_the_lean_copy_computes_what_the_network_computes(recipe, overrides):
         diff = _max_difference(model(**x), lean(**x))
     assert max(diff.values()) < 1e-5, diff
     assert not any(isinstance(m, (ConvNorm, CascadedGroupAttention)) for m in lean.modules())
-    assert any(isinstance(m, LeanGroupAttention) for m in lean.modules())
+    assert any(isinstance(m, ExportGroupAttention) for m in lean.modules())
 
 
 def test_the_lean_copy_leaves_the_network_as_it_was():
@@ -87,3 +89,16 @@ def test_the_lean_decoder_refuses_attention_maps():
     lean = lean_copy(_trained_like("cpu_tiny"))
     with pytest.raises(ValueError, match="attention maps"):
         lean(**example_inputs(lean.cfg), need_attention=True)
+
+
+def test_the_export_form_is_made_once_and_prunes_the_last_block_where_nothing_reads_the_rest():
+    model = _trained_like("cpu_tiny")
+    lean = lean_copy(model)
+    assert lean.decoder.keep_last == model.n_pred > 0
+    x = example_inputs(model.cfg, seed=3)
+    with torch.no_grad():
+        once = lean(**x)
+        lean.prepare_export()
+        twice = lean(**x)
+    assert all(torch.equal(once[k], twice[k]) for k in OUTPUT_NAMES)
+    assert lean_copy(_trained_like("cpu_tiny", ("model.future_head=tcp_gru",))).decoder.keep_last is None

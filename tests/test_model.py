@@ -15,8 +15,26 @@ PAPER_RECIPES = list(PAPER_NUMBERS)
 
 
 @pytest.mark.parametrize("name", PAPER_RECIPES)
+def test_every_configuration_has_the_papers_parameter_count(name):
+    """Counted on the meta device: the recipe's full-size network, no memory, no forward."""
+    with torch.device("meta"):
+        model = build_model(load_config(name).model, load_pretrained=False)
+    params_m = sum(p.numel() for p in model.parameters()) / 1e6
+    paper_params, _ = PAPER_NUMBERS[name]
+    assert abs(params_m - paper_params) / paper_params < 0.03, params_m
+
+
+def _quarter_size(name: str) -> list[str]:
+    """Overrides that shrink a recipe's images four times a side (its widths and depths kept)."""
+    m = load_config(name).model
+    return [f"model.{key}=[{h // 4}, {w // 4}]" for key, (h, w) in
+            (("main_size", m.main_size), ("focus_size", m.focus_size))]
+
+
+@pytest.mark.parametrize("name", PAPER_RECIPES)
 def test_every_configuration_runs_forward_and_backward(name):
-    cfg = load_config(name)
+    """At a quarter of the recipe's image size: the outputs' shapes do not depend on it."""
+    cfg = load_config(name, _quarter_size(name))
     torch.manual_seed(0)
     model = build_model(cfg.model, load_pretrained=False)
     out = model(**example_inputs(cfg.model, batch=2))
@@ -35,9 +53,6 @@ def test_every_configuration_runs_forward_and_backward(name):
     loss.backward()
     no_grad = [n for n, p in model.named_parameters() if p.grad is None]
     assert no_grad == []
-    params_m = sum(p.numel() for p in model.parameters()) / 1e6
-    paper_params, _ = PAPER_NUMBERS[name]
-    assert abs(params_m - paper_params) / paper_params < 0.03, params_m
 
 
 # the model options that are not a paper recipe of their own, at the tiny recipe's size
@@ -172,9 +187,10 @@ def test_wrong_input_shape_names_the_expected_shape():
 
 
 def test_token_groups_follow_the_paper_order():
-    model = build_model(load_config("paper").model, load_pretrained=False)
+    with torch.device("meta"):                     # the token counts need no weights
+        model = build_model(load_config("paper").model, load_pretrained=False)
+        wide = build_model(load_config("wider_view").model, load_pretrained=False)
     assert model.token_groups == {"prediction": (0, 2), "measurement": (2, 5), "focus": (5, 21), "main": (21, 37)}
-    wide = build_model(load_config("wider_view").model, load_pretrained=False)
     assert wide.token_groups["main"] == (53, 101)  # 4 x 12 tokens per view
 
 

@@ -7,12 +7,8 @@ import math
 import pytest
 
 from efficientfuser.eval import records as R
-from efficientfuser.eval.scoring import (
-    leaderboard_global_record,
-    merge_results,
-    summarize,
-    summarize_files,
-)
+from efficientfuser.eval.results import merge_results, read_results, summarize_files, write_results
+from efficientfuser.eval.scoring import driven_km, leaderboard_global_record, route_km, route_multipliers, summarize
 
 # Route 0: 400 m, completed, one vehicle collision and one red light:
 #   penalty 0.60 * 0.70 = 0.42, composed 100 * 0.42 = 42, driven 0.4 km.
@@ -67,7 +63,7 @@ def hand_file(tmp_path):
 
 
 def test_summary_of_hand_made_file(hand_file):
-    s = summarize(R.read_results(hand_file))
+    s = summarize(read_results(hand_file))
     assert s["routes"] == 2 and s["completed"] == 1
     assert s["driving_score"] == pytest.approx(30.0)          # (42 + 18) / 2
     assert s["route_completion"] == pytest.approx(70.0)       # (100 + 40) / 2
@@ -141,6 +137,20 @@ def test_repeated_infractions_multiply_and_status_override():
     assert rec["status"] == "Failed - Simulation crashed"
 
 
+@pytest.mark.parametrize("message", [None, "Agent went outside its route lanes"])
+def test_the_multipliers_scoring_reads_back_are_the_ones_the_record_applied(message):
+    rec = R.make_record("r", 0, {"collisions_layout": ["a", "b"], "red_light": ["r"], "route_dev": ["d"]},
+                        62.5, 640.0, 1.0, 1.0, outside_lanes_percent=7.5)
+    if message is not None:                  # no percentage in the message: read from score_penalty
+        rec["infractions"]["outside_route_lanes"] = [message]
+    multipliers = route_multipliers(rec)
+    assert multipliers == pytest.approx({"collisions_pedestrian": 1.0, "collisions_vehicle": 1.0,
+                                         "collisions_layout": 0.65 ** 2, "red_light": 0.70,
+                                         "stop_infraction": 1.0, "outside_route_lanes": 0.925})
+    assert math.prod(multipliers.values()) == pytest.approx(rec["scores"]["score_penalty"], rel=1e-12)
+    assert route_km(rec) == 0.4 and driven_km(rec) == 0.4
+
+
 def test_make_record_rejects_bad_input():
     with pytest.raises(ValueError, match="unknown infraction key 'collisions_bike'"):
         R.make_record("r", 0, {"collisions_bike": []}, 50.0, 100.0, 1.0, 1.0)
@@ -151,8 +161,8 @@ def test_make_record_rejects_bad_input():
 
 
 def test_write_then_read_round_trip(tmp_path):
-    recs = R.read_results(_write(tmp_path / "hand.json", HAND_FILE))
-    out = R.write_results(tmp_path / "out" / "written.json", recs, total_routes=3)
+    recs = read_results(_write(tmp_path / "hand.json", HAND_FILE))
+    out = write_results(tmp_path / "out" / "written.json", recs, total_routes=3)
     data = json.loads(out.read_text())
     ckpt = data["_checkpoint"]
     assert ckpt["progress"] == [2, 3]
@@ -163,8 +173,8 @@ def test_write_then_read_round_trip(tmp_path):
     assert g["infractions"]["collisions_vehicle"] == pytest.approx(2.5)
     assert g["meta"]["exceptions"] == [["RouteScenario_1", 1, "Failed - Agent deviated from the route"]]
     assert data["values"][0] == "20.000" and len(data["values"]) == len(data["labels"]) == 12
-    assert R.read_results(out) == recs
-    full = json.loads(R.write_results(tmp_path / "full.json", recs).read_text())
+    assert read_results(out) == recs
+    full = json.loads(write_results(tmp_path / "full.json", recs).read_text())
     assert full["entry_status"] == "Finished with agent errors"   # "Agent" in a status
     assert full["_checkpoint"]["progress"] == [2, 2]
 
@@ -216,7 +226,7 @@ def _broken(mutate):
 def test_malformed_records_name_file_and_record(tmp_path, mutate, match):
     path = _write(tmp_path / "bad.json", _broken(mutate))
     with pytest.raises(R.ResultsError, match=match) as info:
-        R.read_results(path)
+        read_results(path)
     assert str(path) in str(info.value)
 
 
@@ -225,12 +235,12 @@ def test_truncated_and_foreign_files(tmp_path):
     cut = tmp_path / "cut.json"
     cut.write_text(text[: len(text) // 2])
     with pytest.raises(R.ResultsError, match="cut.json: not valid JSON"):
-        R.read_results(cut)
+        read_results(cut)
     other = _write(tmp_path / "other.json", {"records": []})
     with pytest.raises(R.ResultsError, match="other.json: _checkpoint: missing"):
-        R.read_results(other)
+        read_results(other)
     with pytest.raises(R.ResultsError, match="nope.json: no such results file"):
-        R.read_results(tmp_path / "nope.json")
+        read_results(tmp_path / "nope.json")
 
 
 def test_plot_is_written(tmp_path, hand_file):

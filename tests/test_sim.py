@@ -12,10 +12,10 @@ from efficientfuser.config import Config, ConfigError, config_from_dict
 from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, OUTSIDE_ROUTE_LANES, ROUTE_DEV,
                                          ROUTE_TIMEOUT, VEHICLE_BLOCKED)
 from efficientfuser.road_option import LANEFOLLOW, LEFT, RIGHT, STRAIGHT
-from efficientfuser.sim import render
+from efficientfuser.sim import topdown
 from efficientfuser.sim.collect import collect
 from efficientfuser.config import SimConfig
-from efficientfuser.sim.drivers import BlindDriver, Expert
+from efficientfuser.sim.drivers import BaselineDriver, Expert
 from efficientfuser.sim.suites import Route, Traffic, get_suite, training_routes
 from efficientfuser.sim.world import SimWorld, run_episode
 from tests.sim_drivers import ScriptedDriver
@@ -124,10 +124,10 @@ def test_views_have_configured_shapes_and_offroad_differs():
     img = obs.front_rgb
     road_px = img[10, 160 // 2 - 3]          # ahead, on the ego's own lane
     grass_px = img[10, 2]
-    assert tuple(road_px) == render.ROAD
-    assert tuple(grass_px) == render.OFFROAD
+    assert tuple(road_px) == topdown.ROAD
+    assert tuple(grass_px) == topdown.OFFROAD
     # the ego itself is drawn below the centre (view centred ahead of it)
-    ego_rows = np.nonzero(np.all(img == render.EGO, axis=-1))[0]
+    ego_rows = np.nonzero(np.all(img == topdown.EGO, axis=-1))[0]
     assert len(ego_rows) and ego_rows.min() > 48
     w.close()
 
@@ -160,7 +160,7 @@ def test_same_seed_and_actions_give_the_same_episode():
     assert a.route_completion == b.route_completion
     for (fa, ca), (fb, cb) in zip(a.frames, b.frames):
         assert np.array_equal(fa, fb) and np.array_equal(ca, cb)
-    others = [np.any(np.all(f == render.OTHER, axis=-1)) for f, _ in a.frames]
+    others = [np.any(np.all(f == topdown.OTHER, axis=-1)) for f, _ in a.frames]
     assert any(others)                        # traffic was there and was identical
 
 
@@ -192,7 +192,7 @@ def test_trail_shows_where_a_moving_car_was(speed):
         for _ in range(4):
             obs = w.step((0.0, 0.0, 1.0))              # the ego stands; the other car drives on
         w.close()
-        return int(np.all(obs.front_rgb == render.TRAIL, axis=-1).sum())
+        return int(np.all(obs.front_rgb == topdown.TRAIL, axis=-1).sum())
 
     assert SimConfig(trail_s=0.5).trail_steps == 2 and SimConfig().trail_steps == 0
     assert trail_pixels(0.0) == 0
@@ -225,10 +225,10 @@ def test_timeout_and_blocked():
     assert res.to_record()["status"] == "Failed - Agent got blocked"
 
 
-def test_blind_baseline_fails_turns_but_not_straights(world):
+def test_baseline_fails_turns_but_not_straights(world):
     by = {r.scenario: r for r in SHORT}
-    turn = run_episode(_empty(by["intersection-left"]), BlindDriver(), world=world)
-    straight = run_episode(_empty(by["intersection-straight"]), BlindDriver(), world=world)
+    turn = run_episode(_empty(by["intersection-left"]), BaselineDriver(), world=world)
+    straight = run_episode(_empty(by["intersection-straight"]), BaselineDriver(), world=world)
     assert not turn.completed and turn.infractions[ROUTE_DEV]
     assert straight.completed
 

@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from efficientfuser.config import ConfigError, load_config
-from efficientfuser.sim.commands import (EvalJob, collect_routes, episode_seed, evaluate, evaluate_routes,
-                                         sim_config_of)
-from efficientfuser.config import SimConfig
-from efficientfuser.sim.suites import get_suite, training_routes
+from efficientfuser.config import Config, ConfigError, load_config
+from efficientfuser.config.sim_checks import checked_sim_config
+from efficientfuser.sim.collect_routes import collect_routes, episode_seed
+from efficientfuser.sim.driver_factory import DriverSpec
+from efficientfuser.sim.evaluation import evaluate, evaluate_routes
+from efficientfuser.sim.suites import TRAFFIC_SEED0, data_routes, get_suite, repeated, training_routes
 
 WALL_CLOCK = ("duration_system",)
 
@@ -32,9 +33,9 @@ def _tree(folder: Path) -> dict[str, bytes]:
 
 def test_evaluate_workers_match_one_process():
     routes = get_suite("sim-short")[:3]
-    job = EvalJob("blind", None, SimConfig(), None)
-    one = evaluate_routes(job, routes, workers=1, progress=False)
-    two = evaluate_routes(job, routes, workers=2, progress=False)
+    spec = DriverSpec("baseline", Config())
+    one = evaluate_routes(spec, routes, workers=1, progress=False)
+    two = evaluate_routes(spec, routes, workers=2, progress=False)
     assert [r["route_id"] for r in two] == [r.route_id for r in routes]
     assert _strip(one) == _strip(two)
     assert all("duration_system" in r["meta"] for r in one)
@@ -81,8 +82,9 @@ def test_collect_resumes_without_redoing_episodes(tmp_path):
 
 def test_model_checkpoint_evaluates_scores_and_reports(tmp_path):
     from efficientfuser.checkpoint import save_checkpoint
-    from efficientfuser.eval.scoring import summarize_files
+    from efficientfuser.eval.results import summarize_files
     from efficientfuser.model import build_model
+    from efficientfuser.sim.driver_factory import checkpoint_config
     from efficientfuser.sim.report import write_report
 
     # a short timeout keeps the untrained model's drive (and its GIF) short
@@ -96,7 +98,8 @@ def test_model_checkpoint_evaluates_scores_and_reports(tmp_path):
     assert scored["routes"] == 1
     assert scored["driving_score"] == pytest.approx(summary["driving_score"])
 
-    report = write_report(out.parent, {"model": summary}, "sim-short", gif_driver=("model", str(ckpt)))
+    gif = DriverSpec("model", checkpoint_config(ckpt), str(ckpt))
+    report = write_report(out.parent, {"model": summary}, "sim-short", gif_driver=gif)
     text = report.read_text()
     assert report.name == "report.md" and "| model |" in text
     png, gif = out.parent / "infractions_model.png", out.parent / "route.gif"
@@ -139,19 +142,19 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
         assert runs["onnx"][key] == pytest.approx(runs["torch"][key], abs=1e-3), key
 
 
-def test_sim_config_of_refuses_mismatched_camera():
+def test_checked_sim_config_refuses_mismatched_camera():
     cfg = load_config("sim_bev", ["sim.main_size=[96,96]"])
     with pytest.raises(ConfigError) as err:
-        sim_config_of(cfg)
+        checked_sim_config(cfg)
     assert "sim.main_size" in str(err.value) and "data.camera_size" in str(err.value)
-    assert sim_config_of(load_config("sim_demo")).main_size == (128, 128)
+    assert checked_sim_config(load_config("sim_demo")).main_size == (128, 128)
 
 
-def test_sim_config_of_refuses_a_waypoint_interval_other_than_the_sim_step():
+def test_checked_sim_config_refuses_a_waypoint_interval_other_than_the_sim_step():
     # TCP's 0.5 s would make the tracker read 0.4 s waypoints as a slower plan and brake
     with pytest.raises(ConfigError, match=r"control.waypoint_dt 0.5 must equal data.waypoint_stride 2 .* 0.4 s"):
-        sim_config_of(load_config("sim_demo", ["control.waypoint_dt=0.5"]))
-    assert sim_config_of(load_config("sim_demo", ["data.waypoint_stride=1", "control.waypoint_dt=0.2"]))
+        checked_sim_config(load_config("sim_demo", ["control.waypoint_dt=0.5"]))
+    assert checked_sim_config(load_config("sim_demo", ["data.waypoint_stride=1", "control.waypoint_dt=0.2"]))
 
 
 def test_evaluate_rejects_bad_arguments(tmp_path):
@@ -160,7 +163,9 @@ def test_evaluate_rejects_bad_arguments(tmp_path):
     with pytest.raises(ConfigError, match="--checkpoint"):
         evaluate("model", "sim-short", tmp_path / "r.json")
     with pytest.raises(ConfigError, match="--limit"):
-        evaluate("blind", "sim-short", tmp_path / "r.json", limit=-1)
+        evaluate("baseline", "sim-short", tmp_path / "r.json", limit=-1)
+    with pytest.raises(ConfigError, match="--driver: must be one of model, expert, baseline, tracker"):
+        evaluate("blind", "sim-short", tmp_path / "r.json")
 
 
 def test_demo_fine_tunes_at_half_then_the_second_phase_rate():
@@ -197,7 +202,8 @@ def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
 
 def test_tracker_driver_follows_the_experts_plan_with_the_recipes_tracker(tmp_path):
     # the sim recipe's tracker on perfect waypoints drives the first routes without a fault
-    summary = evaluate("tracker", "sim-short", tmp_path / "r.json", limit=2, progress=False, config="sim_demo")
+    summary = evaluate("tracker", "sim-short", tmp_path / "r.json", limit=2, progress=False,
+                       cfg=load_config("sim_demo"))
     assert summary["routes"] == 2 and summary["driving_score"] == pytest.approx(100.0)
 
 
@@ -208,7 +214,7 @@ def test_onnx_and_expert_workers_import_no_torch():
     import sys
 
     code = ("import sys\n"
-            "import efficientfuser.sim.commands, efficientfuser.sim.drivers, efficientfuser.sim.collect\n"
+            "import efficientfuser.sim.commands, efficientfuser.sim.evaluation, efficientfuser.sim.collect_routes\n"
             "import efficientfuser.agents.sim_agent, efficientfuser.deploy.runtime, efficientfuser.checkpoint\n"
             "print(sorted(m for m in ('torch', 'timm', 'lightning') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -219,13 +225,13 @@ def test_onnx_and_expert_workers_import_no_torch():
 def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_path, monkeypatch):
     # round r drives the r-th block: other traffic each round, and over three rounds of 24 every
     # scenario of sim-short (the first 24 routes are intersections and roundabouts, no merge)
-    from efficientfuser.sim import commands
+    from efficientfuser.sim import collect_routes, commands
     from efficientfuser.demo import round_configs, train_and_tune
     from efficientfuser.sim.collect import InterventionStats
     from efficientfuser.train import run
 
     driven = []
-    monkeypatch.setattr(commands, "intervention_routes",
+    monkeypatch.setattr(collect_routes, "intervention_routes",
                         lambda routes, out, *a, **kw: driven.append(routes) or InterventionStats())
     commands.interventions_command(checkpoint=tmp_path, out=tmp_path / "i", episodes=24, waiting_episodes=8,
                                    route_block=2)
@@ -233,7 +239,7 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     assert [r.route_id for r in block] == ([f"train_{i:04d}" for i in range(48, 72)]
                                            + [f"train-wait_{i:04d}" for i in range(16, 24)])
     assert [(r.seed, r.density) for r in block[:24]] == [(r.seed, r.density) for r in
-                                                        training_routes(72, seed0=commands.INTERVENTION_SEED0)[48:]]
+                                                        training_routes(72, seed0=TRAFFIC_SEED0["interventions"])[48:]]
     with pytest.raises(ConfigError, match="--route-block: must be >= 0, got -1$"):
         commands.interventions_command(checkpoint=tmp_path, out=tmp_path / "i", route_block=-1)
     assert not (tmp_path / "i").exists()
@@ -242,8 +248,9 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     assert scenarios(0) | scenarios(24) | scenarios(48) == {r.scenario for r in get_suite("sim-short")}
 
     calls = []
-    monkeypatch.setattr(commands, "interventions_command",
-                        lambda **kw: calls.append((kw["out"].name, kw["route_block"], kw["checkpoint"].parent.name)))
+    monkeypatch.setattr(collect_routes, "intervention_block",
+                        lambda **kw: calls.append((kw["out"].name, kw["block"], kw["checkpoint"].parent.name))
+                        or InterventionStats())
     monkeypatch.setattr(run, "fit", lambda cfg, data, val, out, **kw: None)
     tunes = round_configs(load_config("sim_demo"), 3, 1, 2, {})
     demo = ["demo.backend=torch", "demo.workers=1"]
@@ -254,3 +261,20 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     calls.clear()
     train_and_tune(load_config("sim_demo", demo), tunes, tmp_path / "demo")     # the default
     assert [block for _, block, _ in calls] == [0, 0, 0]
+
+
+def test_the_traffic_seed_blocks_keep_their_values_and_do_not_overlap():
+    assert TRAFFIC_SEED0 == {"sim-short": 1000, "sim-long": 2000, "expert": 50_000, "expert-waiting": 90_000,
+                             "interventions": 60_000, "interventions-waiting": 100_000, "heldout": 70_000,
+                             "heldout-waiting": 80_000}
+    assert [r.seed for r in get_suite("sim-short")] == list(range(1000, 1032))
+    assert [r.seed for r in get_suite("sim-long")] == list(range(2000, 2010))
+    assert [r.seed for r in repeated(get_suite("sim-long")[:2], 2)] == [2000, 2001, 2000 + 7919, 2001 + 7919]
+    expert = data_routes("expert", 3, 2)
+    assert [r.route_id for r in expert] == ["train_0000", "train_0001", "train_0002", "train-wait_0000",
+                                            "train-wait_0001"]
+    assert [r.seed for r in expert] == [50_000, 50_001, 50_002, 90_000, 90_001]
+    assert [r.seed for r in data_routes("heldout", 1, 1)] == [70_000, 80_000]
+    assert [r.seed for r in data_routes("interventions", 2, 1, block=1)] == [60_002, 60_003, 100_001]
+    firsts = sorted(TRAFFIC_SEED0.values())
+    assert all(b - a >= 1000 for a, b in zip(firsts, firsts[1:]))

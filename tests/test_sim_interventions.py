@@ -9,14 +9,17 @@ import numpy as np
 import pytest
 
 from efficientfuser.config import load_config
+from efficientfuser.config.sim_checks import checked_sim_config
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.data.sources import needed_future
 from efficientfuser.sim.collect import (HEADING, LATERAL, NO_YIELD, STALL, TakeoverRule, collect_interventions,
                                         takeover_reason)
-from efficientfuser.sim.commands import intervention_routes, sim_config_of
+from efficientfuser.sim.collect_routes import intervention_routes
 from efficientfuser.sim.routes import Projection
-from efficientfuser.sim.suites import training_routes
+from efficientfuser.sim.suites import TRAFFIC_SEED0, training_routes
 from tests.sim_drivers import ScriptedDriver
+
+TAKEOVER_ROUTE = training_routes(1, seed0=TRAFFIC_SEED0["interventions"])
 
 
 def _obs(lateral=0.0, heading=0.0):
@@ -47,8 +50,8 @@ def test_takeover_reasons():
 def test_takeovers_are_written_as_expert_episodes(tmp_path, control, reasons):
     cfg = load_config("sim_demo")
     rule, need = TakeoverRule(hold_steps=12), needed_future(cfg)   # a sample needs `need` later frames
-    stats = collect_interventions(training_routes(1, seed0=60_000), tmp_path, ScriptedDriver([control]),
-                                  sim_config_of(cfg), rule, min_frames=need + 1)
+    stats = collect_interventions(TAKEOVER_ROUTE, tmp_path, ScriptedDriver([control]),
+                                  checked_sim_config(cfg), rule, min_frames=need + 1)
     assert stats.routes == 1 and stats.takeovers >= 1
     assert set(stats.reasons) <= reasons and stats.reasons
     episodes = sorted(p for p in tmp_path.iterdir() if p.is_dir())
@@ -60,8 +63,8 @@ def test_takeovers_are_written_as_expert_episodes(tmp_path, control, reasons):
     assert len(data) == sum(c - need for c in counts)
     actions = np.stack([data.raw(i).supervision.action for i in range(len(data))])
     assert not np.allclose(actions, np.array(control)), "labels must be the expert's, not the driver's"
-    again = collect_interventions(training_routes(1, seed0=60_000), tmp_path, ScriptedDriver([control]),
-                                  sim_config_of(cfg), rule, min_frames=need + 1)
+    again = collect_interventions(TAKEOVER_ROUTE, tmp_path, ScriptedDriver([control]),
+                                  checked_sim_config(cfg), rule, min_frames=need + 1)
     assert again.routes == 0 and sorted(p for p in tmp_path.iterdir() if p.is_dir()) == episodes
 
 
@@ -72,7 +75,7 @@ def test_intervention_collection_is_independent_of_workers(tmp_path):
     cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=10",
                                    "sim.timeout_per_m_s=0.02"])
     ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
-    routes = training_routes(2, seed0=60_000)
+    routes = training_routes(2, seed0=TRAFFIC_SEED0["interventions"])
     one = intervention_routes(routes, tmp_path / "w1", ckpt, workers=1, progress=False)
     two = intervention_routes(routes, tmp_path / "w2", ckpt, workers=2, progress=False)
     assert one.routes == two.routes == 2 and one.takeovers == two.takeovers >= 1

@@ -4,9 +4,9 @@ from __future__ import annotations
 import dataclasses
 
 import os
+import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -337,19 +337,13 @@ def test_a_training_killed_mid_epoch_resumes_to_the_uninterrupted_weights(tmp_pa
     straight = fit(cfg, str(data), None, tmp_path / "straight", accelerator="cpu", progress=False)
     out = tmp_path / "killed"
     point = out / "checkpoints" / "last.ckpt"
-    child = subprocess.Popen([sys.executable, "-m", "efficientfuser.cli", "train", "--config", "cpu_tiny",
-                              "--data", str(data), "--accelerator", "cpu", "--out", str(out),
-                              "--set", *settings], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 300
-    while not point.exists():                 # kill -9 as soon as the first point is there
-        assert child.poll() is None, child.stderr.read().decode()[-2000:]
-        assert time.monotonic() < deadline
-        time.sleep(0.005)
-    child.kill()
-    child.wait()
-    child.stderr.close()
-    step = torch.load(point, weights_only=True)["global_step"]
-    assert 0 < step < 12 and step % 6, step                     # killed mid-epoch, mid-run
+    # kill -9 right after step 9 of 12, the child itself (tests/fakes/killed_training.py), so
+    # the kill lands at the same step on every machine: the last point is step 8, mid-epoch 2
+    child = subprocess.run([sys.executable, "-m", "tests.fakes.killed_training", str(data), str(out), "9",
+                            *settings], cwd=Path(__file__).resolve().parents[1], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True)
+    assert child.returncode == -signal.SIGKILL, child.stderr[-2000:]
+    assert torch.load(point, weights_only=True)["global_step"] == 8
     fit(cfg, str(data), None, out, accelerator="cpu", progress=False, resume=point)
     a, b = _weights(straight / "last"), _weights(out / "last")
     for k in a:

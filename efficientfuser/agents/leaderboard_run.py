@@ -15,7 +15,7 @@ its server dies, its evaluator exits early, or nothing is written for ``stall_ti
 seconds, both processes are stopped, the server is started again and the evaluator resumes
 from the results file (``--resume``); after ``max_restarts`` failures in a row without a new
 route finished, the shard is given up. When every shard is finished or given up, the shard
-results are merged and scored with :mod:`efficientfuser.eval.scoring`: ``OUT/summary.json``
+results are merged and scored with :mod:`efficientfuser.eval.results`: ``OUT/summary.json``
 and a leaderboard-style ``OUT/merged_results.json``.
 
 Running the command again with ``--resume`` (the default) continues where the shards stopped
@@ -263,8 +263,8 @@ class Runner:
 
 def score_shards(plan: EvalPlan, states: Sequence[ShardState]) -> dict:
     """Merge and score the shard results; writes ``summary.json`` and ``merged_results.json``."""
-    from efficientfuser.eval.records import write_results
-    from efficientfuser.eval.scoring import merge_results, summarize
+    from efficientfuser.eval.results import merge_results, write_results
+    from efficientfuser.eval.scoring import summarize
 
     files = [st.shard.results_file for st in states if st.shard.results_file.exists()]
     expected = sum(s.expected for s in plan.shards) * plan.repetitions

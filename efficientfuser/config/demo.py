@@ -7,8 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-from efficientfuser.config.section import ConfigSection, _check
 from efficientfuser.config.sections import BACKENDS, IMAGE_STAGES
+from efficientfuser.config.validation import ConfigSection, _check
 
 OBJECTIVES = ("branch_choice", "mix_error")   # calibrate-mixing --objective (eval/calibrate.py)
 

@@ -1,4 +1,4 @@
-"""The whole configuration (``Config``), and YAML in and out: recipes, ``--set`` overrides and
+"""The whole configuration (``Config``), and YAML in and out: a recipe's fields, ``--set`` overrides and
 the ``config.yaml`` saved beside each checkpoint (older checkpoints' ``extra.sim`` is read as
 the ``sim`` section)."""
 from __future__ import annotations
@@ -15,12 +15,10 @@ import yaml
 
 from efficientfuser.atomic import write_text
 from efficientfuser.config.demo import DemoConfig
-from efficientfuser.config.section import ConfigError
+from efficientfuser.config.recipes import recipe_data, resolve_recipe
 from efficientfuser.config.sections import AgentConfig, ControlConfig, DataConfig, ModelConfig, TrainConfig
 from efficientfuser.config.sim import TOPDOWN_FIELDS, SimConfig
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-RECIPES_DIR = REPO_ROOT / "configs"
+from efficientfuser.config.validation import ConfigError
 
 
 @dataclass
@@ -170,28 +168,6 @@ def _set_dotted(data: dict, dotted: str, value: Any) -> None:
     node[keys[-1]] = value
 
 
-def resolve_recipe(name_or_path: str | Path) -> Path:
-    """A recipe name (``paper``), a path to a YAML file, or a run or checkpoint folder (its
-    ``config.yaml``)."""
-    path = Path(name_or_path)
-    if path.is_dir():
-        if (path / "config.yaml").is_file():
-            return path / "config.yaml"
-        raise ConfigError(f"--config {path}: a folder without a config.yaml (give a recipe name, "
-                          "a YAML file, or a run or checkpoint folder)")
-    if path.suffix in (".yaml", ".yml") and path.is_file():
-        return path
-    candidate = RECIPES_DIR / f"{name_or_path}.yaml"
-    if candidate.exists():
-        return candidate
-    known = ", ".join(recipe_names())
-    raise ConfigError(f"--config: no file {str(name_or_path)!r} and no recipe of that name (recipes: {known})")
-
-
-def recipe_names() -> list[str]:
-    return sorted(p.stem for p in RECIPES_DIR.glob("*.yaml"))
-
-
 _FLOAT = re.compile(r"^\s*[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+\s*$")
 
 
@@ -208,16 +184,10 @@ def _override_value(item: str, raw: str):
 
 
 def load_config(name_or_path: str | Path, overrides: list[str] | None = None) -> Config:
-    """Load a recipe or a saved ``config.yaml``; ``overrides`` are ``dotted.key=yaml_value``."""
+    """Load a recipe (its base merged in, :mod:`~efficientfuser.config.recipes`) or a saved
+    ``config.yaml``; ``overrides`` are ``dotted.key=yaml_value``."""
     path = resolve_recipe(name_or_path)
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot be read as text ({exc})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: must hold a mapping of sections")
+    data = recipe_data(path)
     data.setdefault("name", path.stem if path.name != "config.yaml" else path.parent.name)
     for item in overrides or []:
         if "=" not in item:

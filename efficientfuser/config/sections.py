@@ -6,8 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import ClassVar, Optional
 
-from efficientfuser.config.section import ConfigSection, _check
-
+from efficientfuser.config.validation import ConfigSection, _check
 
 # every EfficientViT (MSRA) variant: three stages after the patch embedding, local attention in
 # 7x7 windows at ImageNet's 224 (the size of the attention-bias tables in timm's weights)

@@ -9,7 +9,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from efficientfuser.config.section import ConfigSection, _check
+from efficientfuser.config.validation import ConfigSection, _check
 
 
 def _sim_check(ok: bool, name: str, message: str) -> None:

@@ -50,9 +50,6 @@ class Controls:
         return {"throttle": self.throttle, "steer": self.steer, "brake": self.brake}
 
 
-FULL_BRAKE = Controls(0.0, 0.0, 1.0)
-
-
 # control.beta_decode -> the point rule of [acc, steer]
 DECODE_RULES = {"tcp": ("tcp", "tcp"), "mean": ("mean", "mean"), "mean_steer": ("tcp", "mean")}
 assert set(DECODE_RULES) == set(BETA_DECODES)

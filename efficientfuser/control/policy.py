@@ -50,7 +50,6 @@ log = logging.getLogger(__name__)
 __all__ = ["SensorReadings", "Controls", "DrivingPolicy", "TorchModel", "SafetyStop"]
 
 REQUIRED_OUTPUTS = ("waypoints", "alpha", "beta", "pred_loss_control", "pred_loss_waypoint")
-SENSOR_NAMES = ("front_rgb", "focus_rgb", "speed", "gps", "position", "compass")
 
 
 @dataclass

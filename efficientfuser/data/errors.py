@@ -19,9 +19,6 @@ BAD_COMMAND = "bad_command"
 UNSAFE_PICKLE = "unsafe_pickle"
 NO_SAMPLES = "no_samples"
 
-KINDS = (MISSING_FILE, UNREADABLE_FILE, UNREADABLE_IMAGE, IMAGE_SIZE, IMAGE_FORMAT, MISSING_KEY,
-         NON_FINITE, BAD_VALUE, BAD_COMMAND, UNSAFE_PICKLE, NO_SAMPLES)
-
 
 class DataError(UserError, ValueError):
     """Bad or missing data. ``str(err)`` reads ``<file>: <field>: <message>``."""

@@ -9,12 +9,13 @@ first run of a burst, which pays for the caches the previous candidate evicted, 
 counted), so load changes on the machine touch them alike; the median is reported.
 
 Candidates: eager PyTorch and onnxruntime, for ours (one graph, and the two-lane runtime of
-``deploy/lanes.py``, both exported lean: ``deploy/lean.py``) and for the reference; and the one
-graph exported as built (``efficientfuser_onnx_as_built_ms``), so that each run measures what
-the lean rewrite gains. ``efficientfuser_onnx_ms`` is the faster of our two lean onnxruntime
-forms; ``nodes`` gives both graphs' node counts. An onnxruntime MatMul of 512x512x512 on each
-thread count is timed in the same bursts (``matmul_peak_<t>t_ms``); ``compute`` turns it and
-both networks' MACs into rates and shares of the cores' peak (``deploy/peak.py``).
+``deploy/lane_runtime.py``, both exported lean: ``deploy/lean.py``) and for the reference
+(``deploy/reference.py``); and the one graph exported as built
+(``efficientfuser_onnx_as_built_ms``), so that each run measures what the lean rewrite gains.
+``efficientfuser_onnx_ms`` is the faster of our two lean onnxruntime forms; ``nodes`` gives
+both graphs' node counts. An onnxruntime MatMul of 512x512x512 on each thread count is timed
+in the same bursts (``matmul_peak_<t>t_ms``); ``compute`` turns it and both networks' MACs
+into rates and shares of the cores' peak (``deploy/peak.py``).
 ``--sweep`` measures the cost against the batch, the input and the threads instead
 (``deploy/sweep.py``).
 """
@@ -32,31 +33,17 @@ from tqdm import tqdm
 
 from efficientfuser.config import load_config
 from efficientfuser.deploy.export import export_onnx
-from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
+from efficientfuser.deploy.lane_runtime import LaneRuntime
+from efficientfuser.deploy.lanes import export_lanes
 from efficientfuser.deploy.peak import PEAK_SIZE, compute_shares, matmul_runner
 from efficientfuser.deploy.profile import count_macs, macs_of_call
+from efficientfuser.deploy.reference import REFERENCE_SIZE, export_reference, reference_model
 from efficientfuser.deploy.runtime import OnnxModel, node_counts
+from efficientfuser.deploy.session import cpu_session
 from efficientfuser.deploy.sweep import SweepPlan, sweep_command
 from efficientfuser.deploy.timing import Runner, call_times_ms, median_ms
 from efficientfuser.machine import machine_name
 from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
-
-REFERENCE_SIZE = (256, 900)        # TCP's front camera (H, W)
-
-
-def reference_model() -> torch.nn.Module:
-    """TCP's perception backbone, untrained (timing needs no weights)."""
-    import timm
-
-    return timm.create_model("resnet34", pretrained=False).eval()
-
-
-def export_reference(ref: torch.nn.Module, out: Path, batch: int = 1, dynamo: bool = True) -> Path:
-    image = torch.rand(batch, 3, *REFERENCE_SIZE)
-    with torch.no_grad():
-        torch.onnx.export(ref, (image,), str(out), input_names=["image"], output_names=["out"],
-                          dynamo=dynamo, optimize=dynamo, verbose=False)
-    return out
 
 
 def _best(options: dict[int, Runner], warmup: int, probe: int = 10) -> tuple[int, Runner]:
@@ -83,10 +70,6 @@ def _peak_key(threads: int) -> str:
 
 def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int, nodes: dict[str, dict[str, int]],
                 macs: dict[str, int]) -> dict[str, tuple[int, Runner]]:
-    import onnxruntime as ort
-
-    from efficientfuser.deploy.runtime import session_options
-
     cfg = load_config(cfg_name)
     model = build_model(cfg.model, load_pretrained=False).eval()
     x = example_inputs(cfg.model, batch=1)
@@ -101,8 +84,7 @@ def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int, nodes: dict[s
     macs.update(efficientfuser=count_macs(model, x), reference=macs_of_call(ref, (image,)))
     reference = export_reference(ref, tmp / "resnet34.onnx")
     threads = range(1, cores + 1)
-    ref_sessions = {t: ort.InferenceSession(str(reference), session_options(t),
-                                            providers=["CPUExecutionProvider"]) for t in threads}
+    ref_sessions = {t: cpu_session(reference, t) for t in threads}
     ours_sessions = {t: OnnxModel(graph, t) for t in threads}
     built_sessions = {t: OnnxModel(as_built, t) for t in threads}
     peaks = {_peak_key(t): (t, matmul_runner(t)[0]) for t in threads}

@@ -1,4 +1,5 @@
-"""The two-lane runtime: the main and the focus backbone run concurrently, one core each.
+"""The two-lane export: the graphs that let the main and the focus backbone run concurrently,
+one core each (run by ``deploy/lane_runtime.py``).
 
 A single ONNX graph of EfficientFuser is a long chain of small operators (window attention,
 depthwise convolutions) that two threads barely speed up. The two views, however, only meet
@@ -16,25 +17,22 @@ split by rows: the main lane embeds the top half of the image while the focus la
 bottom half before its own stem. The split is exact without a halo on the top half: at stride
 S the last output row of the top half reads input rows up to H/2 - 1. The bottom half starts S
 rows early and drops its first output row, the only one that read the zero padding at the cut.
+The folder's ``lanes.yaml``, written last, holds the config and says whether the split is used.
 """
 from __future__ import annotations
 
-import time
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
 import torch
 import yaml
 
 from efficientfuser.atomic import atomic_path, write_text
-from efficientfuser.config import Config, ConfigError, config_from_dict
-from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
+from efficientfuser.config import Config, ConfigError
+from efficientfuser.deploy.lane_runtime import LANES_META, STAGES, VIEWS
+from efficientfuser.deploy.lean import lean_copy
+from efficientfuser.interface import CONFIG_METADATA_KEY, OUTPUT_NAMES
 from efficientfuser.model import EfficientFuser, example_inputs
-
-STAGES = 3
-VIEWS = ("main", "focus")
 
 
 class _Stem(torch.nn.Module):
@@ -95,7 +93,7 @@ class _Head(torch.nn.Module):
 
     def forward(self, m, f, speed, target_point, command):
         model, last = self.model, STAGES - 1
-        m2, f2 = model.fuse(last, "main", m, f), model.fuse(last, "focus", f, m)
+        m2, f2 = model.cross_attend(last, "main", m, f), model.cross_attend(last, "focus", f, m)
         out = model.decode(m2.flatten(2).transpose(1, 2), model.focus_proj(f2.flatten(2).transpose(1, 2)),
                            speed, target_point, command)
         return tuple(out[k] for k in OUTPUT_NAMES)
@@ -115,8 +113,6 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
     if not cfg.model.focus_view:
         raise ConfigError("--lanes: the two-lane runtime runs the two views side by side, and "
                          "model.focus_view is false (export one graph with --onnx)")
-    from efficientfuser.deploy.lean import lean_copy
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     model = lean_copy(model)
@@ -146,94 +142,9 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
     _export(_Head(model), (maps["main"][-1], maps["focus"][-1], x["speed"], x["target_point"], x["command"]),
             ["m", "f", "speed", "target_point", "command"], folder / "head.onnx", list(OUTPUT_NAMES), dynamo)
     # written last, atomically: a folder without it is not a lanes folder (LaneRuntime says so)
-    write_text(folder / "lanes.yaml", yaml.safe_dump({CONFIG_METADATA_KEY: cfg.to_dict(), "stages": STAGES,
+    write_text(folder / LANES_META, yaml.safe_dump({CONFIG_METADATA_KEY: cfg.to_dict(), "stages": STAGES,
                                                       "split_main_embed": stride is not None}, sort_keys=False))
     return folder
 
 
-class _Handover:
-    """The maps the two lanes hand each other within one call. A lane that waits for the
-    other's map spins (``time.sleep(0)`` releases the GIL and keeps the core awake) instead of
-    sleeping on a lock: waking a halted core costs more than a stage's hand-over on a VM."""
-
-    def __init__(self):
-        self.maps: dict[object, np.ndarray] = {}
-        self.error: BaseException | None = None
-
-    def put(self, key: object, value: np.ndarray) -> None:
-        self.maps[key] = value
-
-    def get(self, key: object) -> np.ndarray:
-        while key not in self.maps:
-            if self.error is not None:
-                raise RuntimeError("the focus lane failed") from self.error
-            time.sleep(0)
-        return self.maps[key]
-
-
-class LaneRuntime:
-    """Same call as :class:`efficientfuser.deploy.runtime.OnnxModel`, on a lanes folder."""
-
-    def __init__(self, folder: str | Path):
-        import onnxruntime as ort
-
-        from efficientfuser.deploy.runtime import session_options
-
-        self.folder = Path(folder)
-        meta_file = self.folder / "lanes.yaml"
-        if not meta_file.exists():
-            raise FileNotFoundError(f"{meta_file}: not a lanes folder (export it with --lanes)")
-        meta = yaml.safe_load(meta_file.read_text())
-        self.config: Config = config_from_dict(meta[CONFIG_METADATA_KEY])
-
-        def session(name: str):
-            return ort.InferenceSession(str(self.folder / name), session_options(threads=1),
-                                        providers=["CPUExecutionProvider"])
-
-        self.lanes = {v: [session(f"{v}_{i}.onnx") for i in range(STAGES)] for v in VIEWS}
-        self.embed_halves = ((session("main_embed_top.onnx"), session("main_embed_bottom.onnx"))
-                             if meta.get("split_main_embed", False) else None)
-        self.head = ort.InferenceSession(str(self.folder / "head.onnx"), session_options(spin=True),
-                                         providers=["CPUExecutionProvider"])   # both cores
-        self.pool = ThreadPoolExecutor(max_workers=1)   # the focus lane; main runs in the caller
-
-    def _focus_lane(self, feeds: dict[str, np.ndarray], hand: "_Handover") -> None:
-        """The focus core's part of a call: the bottom half of the main embedding (if split),
-        then the focus view's stages, each after the main view's previous one."""
-        try:
-            if self.embed_halves is not None:
-                hand.put("main_bottom", self.embed_halves[1].run(None, {"main": feeds["main"]})[0])
-            lf = self.lanes["focus"]
-            f = lf[0].run(None, {"focus": feeds["focus"]})[0]
-            hand.put(("focus", 0), f)
-            for i in range(1, STAGES):
-                f = lf[i].run(None, {"own": f, "other": hand.get(("main", i - 1))})[0]
-                hand.put(("focus", i), f)
-        except BaseException as exc:                    # the main lane must not wait for ever
-            hand.error = exc
-            raise
-
-    def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        feeds = {k: np.asarray(inputs[k], dtype=np.float32) for k in INPUT_NAMES}
-        if feeds["main"].shape[0] != 1:
-            raise ValueError(f"main: the lane runtime takes batch 1, got shape {feeds['main'].shape}")
-        hand = _Handover()
-        job = self.pool.submit(self._focus_lane, feeds, hand)
-        lm = self.lanes["main"]
-        if self.embed_halves is None:
-            m = lm[0].run(None, {"main": feeds["main"]})[0]
-        else:
-            m_top = self.embed_halves[0].run(None, {"main": feeds["main"]})[0]
-            m = lm[0].run(None, {"embedded": np.concatenate([m_top, hand.get("main_bottom")], axis=2)})[0]
-        hand.put(("main", 0), m)
-        for i in range(1, STAGES):
-            m = lm[i].run(None, {"own": m, "other": hand.get(("focus", i - 1))})[0]
-            hand.put(("main", i), m)
-        f = hand.get(("focus", STAGES - 1))
-        job.result()
-        outs = self.head.run(None, {"m": m, "f": f, "speed": feeds["speed"],
-                                    "target_point": feeds["target_point"], "command": feeds["command"]})
-        return dict(zip(OUTPUT_NAMES, outs))
-
-
-__all__ = ["export_lanes", "LaneRuntime"]
+__all__ = ["export_lanes", "embed_split_rows"]

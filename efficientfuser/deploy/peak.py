@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from efficientfuser.deploy.session import cpu_session
 from efficientfuser.deploy.timing import Runner
 
 PEAK_SIZE = 512                 # large enough for the core's peak, small enough for its caches
@@ -22,10 +23,7 @@ PEAK_OPSET = 17                 # any released opset with MatMul; onnxruntime re
 def matmul_runner(threads: int, size: int = PEAK_SIZE, seed: int = 0) -> tuple[Runner, np.ndarray, np.ndarray]:
     """A call of one ``size``-cube float32 MatMul in onnxruntime on ``threads`` threads (pool
     threads spinning within the call, as the lanes' head runs), and its two operands."""
-    import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
-
-    from efficientfuser.deploy.runtime import session_options
 
     rng = np.random.default_rng(seed)
     x = rng.random((size, size), dtype=np.float32)
@@ -35,8 +33,7 @@ def matmul_runner(threads: int, size: int = PEAK_SIZE, seed: int = 0) -> tuple[R
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT, [size, size])],
                               [numpy_helper.from_array(w, "w")])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", PEAK_OPSET)])
-    session = ort.InferenceSession(model.SerializeToString(), session_options(threads, spin=threads > 1),
-                                   providers=["CPUExecutionProvider"])
+    session = cpu_session(model.SerializeToString(), threads, spin=threads > 1)
     return (lambda: session.run(None, {"x": x})[0]), x, w
 
 

@@ -1,7 +1,6 @@
 """onnxruntime inference of an exported graph, with the same call as the torch network."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -9,25 +8,9 @@ import numpy as np
 import yaml
 
 from efficientfuser.config import Config, config_from_dict
+from efficientfuser.deploy.lane_runtime import LaneRuntime
+from efficientfuser.deploy.session import cpu_session, session_options
 from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
-
-
-def session_options(threads: Optional[int] = None, spin: bool = False):
-    """``spin``: pool threads spin between the operators of a run (a wake-up costs more than a
-    small matrix product) and stop the moment the run returns. Without it they sleep: idle
-    threads spinning after a run steal the cores from whatever runs next (another lane, the
-    simulator, a second model)."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.intra_op_num_threads = threads or os.cpu_count() or 1
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-    if spin:
-        so.add_session_config_entry("session.force_spinning_stop", "1")
-    return so
 
 
 def node_counts(path: str | Path) -> dict[str, int]:
@@ -36,13 +19,12 @@ def node_counts(path: str | Path) -> dict[str, int]:
     import tempfile
 
     import onnx
-    import onnxruntime as ort
 
     with tempfile.TemporaryDirectory() as tmp:
         so = session_options(1)
         so.optimized_model_filepath = str(Path(tmp) / "optimized.onnx")
         so.log_severity_level = 3                  # the "hardware-specific graph" warning
-        ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        cpu_session(path, options=so)
         optimized = len(onnx.load(so.optimized_model_filepath).graph.node)
     return {"file": len(onnx.load(str(path)).graph.node), "onnxruntime": optimized}
 
@@ -52,13 +34,10 @@ class OnnxModel:
     dict of numpy outputs named like the torch network's."""
 
     def __init__(self, path: str | Path, threads: Optional[int] = None):
-        import onnxruntime as ort
-
         self.path = Path(path)
         if not self.path.exists():
             raise FileNotFoundError(f"{self.path}: no such ONNX file")
-        self.session = ort.InferenceSession(str(self.path), session_options(threads),
-                                            providers=["CPUExecutionProvider"])
+        self.session = cpu_session(self.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.config: Optional[Config] = (config_from_dict(yaml.safe_load(meta[CONFIG_METADATA_KEY]))
                                          if CONFIG_METADATA_KEY in meta else None)
@@ -83,7 +62,5 @@ def open_onnx(path: str | Path, threads: Optional[int] = None):
     two-lane folder (deploy/lanes.py, which takes two cores by design)."""
     path = Path(path)
     if path.is_dir():
-        from efficientfuser.deploy.lanes import LaneRuntime
-
         return LaneRuntime(path)
     return OnnxModel(path, threads)

@@ -27,9 +27,16 @@ from typing import Callable, Optional
 import torch
 from tqdm import tqdm
 
-from efficientfuser.atomic import write_text
+from efficientfuser.atomic import atomic_path, write_text
 from efficientfuser.config import ConfigError, load_config, recipe_names
+from efficientfuser.deploy.export import export_onnx
+from efficientfuser.deploy.lane_runtime import LaneRuntime
+from efficientfuser.deploy.lanes import export_lanes
+from efficientfuser.deploy.reference import Reference, export_reference
+from efficientfuser.deploy.runtime import OnnxModel
+from efficientfuser.deploy.session import cpu_session
 from efficientfuser.deploy.timing import Runner, call_times_ms
+from efficientfuser.machine import machine_name
 from efficientfuser.model import INPUT_NAMES, build_model, example_inputs
 
 BACKENDS = ("eager", "onnx", "lanes")
@@ -57,9 +64,11 @@ class SweepPlan:
         if not self.recipes or unknown:
             raise ConfigError(f"--recipes: unknown {unknown or 'none given'}; one of {recipe_names()}")
         if self.reference_max_batch < 0:
-            raise ConfigError(f"--reference-max-batch: must be >= 0 (0: no reference), got {self.reference_max_batch}")
+            raise ConfigError("--reference-max-batch: must be >= 0 (0: no reference), "
+                              f"got {self.reference_max_batch}")
         if self.min_runs < 1 or self.min_seconds < 0:
-            raise ConfigError(f"--min-runs / --min-seconds: need >= 1 and >= 0, got {self.min_runs}, {self.min_seconds}")
+            raise ConfigError("--min-runs / --min-seconds: need >= 1 and >= 0, "
+                              f"got {self.min_runs}, {self.min_seconds}")
         self.out = Path(self.out)
 
 
@@ -148,11 +157,31 @@ def _once(path: Path, write: Callable[[Path], object]) -> Callable[[], Path]:
     return prepare
 
 
-def _ours(recipe: str, plan: SweepPlan, tmp: Path, cores: int) -> list[Planned]:
-    from efficientfuser.deploy.export import export_onnx
-    from efficientfuser.deploy.lanes import LaneRuntime, export_lanes
-    from efficientfuser.deploy.runtime import OnnxModel
+def _graph_runner(graph: Callable[[], Path], feeds: dict, threads: int) -> Callable[[], Runner]:
+    """Opens our graph on ``threads`` threads; the runner calls it on ``feeds``."""
+    def build() -> Runner:
+        model = OnnxModel(graph(), threads)
+        return lambda: model(feeds)
+    return build
 
+
+def _lanes_runner(folder: Callable[[], Path], feeds: dict) -> Callable[[], Runner]:
+    """Opens the lanes folder; the runner calls it on ``feeds``."""
+    def build() -> Runner:
+        runtime = LaneRuntime(folder())
+        return lambda: runtime(feeds)
+    return build
+
+
+def _session_runner(graph: Callable[[], Path], feed: dict, threads: int) -> Callable[[], Runner]:
+    """Opens a plain graph (the reference's) on ``threads`` threads; the runner runs it on ``feed``."""
+    def build() -> Runner:
+        session = cpu_session(graph(), threads)
+        return lambda: session.run(None, feed)
+    return build
+
+
+def _ours(recipe: str, plan: SweepPlan, tmp: Path, cores: int) -> list[Planned]:
     cfg = load_config(recipe)
     model = build_model(cfg.model, load_pretrained=False).eval()
     m = cfg.model
@@ -168,44 +197,34 @@ def _ours(recipe: str, plan: SweepPlan, tmp: Path, cores: int) -> list[Planned]:
             planned.append(Planned(Cell("efficientfuser", recipe, size, "eager", batch, threads),
                                    lambda x=x: (lambda: model(**x))))
             planned.append(Planned(Cell("efficientfuser", recipe, size, "onnx", batch, threads),
-                                   lambda graph=graph, feeds=feeds, threads=threads:
-                                   (lambda s=OnnxModel(graph(), threads): s(feeds)), graph))
+                                   _graph_runner(graph, feeds, threads), graph))
         if batch == 1 and m.focus_view and cores >= 2 and 2 in plan.thread_counts:
             folder = _once(tmp / f"{recipe}_lanes", lambda path: export_lanes(model, cfg, path, dynamo=False))
             planned.append(Planned(Cell("efficientfuser", recipe, size, "lanes", 1, 2),
-                                   lambda folder=folder, feeds=feeds: (lambda r=LaneRuntime(folder()): r(feeds)),
-                                   folder))
+                                   _lanes_runner(folder, feeds), folder))
     return planned
 
 
-def _reference(plan: SweepPlan, tmp: Path) -> list[Planned]:
-    import onnxruntime as ort
-
-    from efficientfuser.deploy.bench import REFERENCE_SIZE, export_reference, reference_model
-    from efficientfuser.deploy.runtime import session_options
-
-    ref = reference_model()
-    size = f"{REFERENCE_SIZE[0]}x{REFERENCE_SIZE[1]}"
+def _reference(plan: SweepPlan, tmp: Path, reference: Reference) -> list[Planned]:
+    ref = reference.build()
+    size = f"{reference.size[0]}x{reference.size[1]}"
     planned = []
     for batch in [b for b in plan.batches if b <= plan.reference_max_batch]:
-        image = torch.rand(batch, 3, *REFERENCE_SIZE)
+        image = torch.rand(batch, 3, *reference.size)
         feed = {"image": image.numpy()}
-        graph = _once(tmp / f"resnet34_b{batch}.onnx",
-                      lambda path, batch=batch: export_reference(ref, path, batch, dynamo=False))
-
-        def session(graph=graph, threads=1):
-            return ort.InferenceSession(str(graph()), session_options(threads), providers=["CPUExecutionProvider"])
-
+        graph = _once(tmp / f"reference_b{batch}.onnx",
+                      lambda path, batch=batch: export_reference(ref, path, batch, dynamo=False, size=reference.size))
         for threads in plan.thread_counts:
-            planned.append(Planned(Cell("resnet34 (TCP)", "reference", size, "eager", batch, threads),
+            planned.append(Planned(Cell(reference.name, "reference", size, "eager", batch, threads),
                                    lambda image=image: (lambda: ref(image))))
-            planned.append(Planned(Cell("resnet34 (TCP)", "reference", size, "onnx", batch, threads),
-                                   lambda session=session, threads=threads, feed=feed:
-                                   (lambda s=session(threads=threads): s.run(None, feed)), graph))
+            planned.append(Planned(Cell(reference.name, "reference", size, "onnx", batch, threads),
+                                   _session_runner(graph, feed, threads), graph))
     return planned
 
 
-def run_sweep(plan: SweepPlan, show_progress: bool = True) -> list[Cell]:
+def run_sweep(plan: SweepPlan, show_progress: bool = True, reference: Optional[Reference] = None) -> list[Cell]:
+    """Every cell of ``plan``, measured in turn; ``reference``: the network timed beside ours
+    (default: TCP's ResNet-34)."""
     cores = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
@@ -213,7 +232,7 @@ def run_sweep(plan: SweepPlan, show_progress: bool = True) -> list[Cell]:
         for recipe in plan.recipes:
             planned += _ours(recipe, plan, tmp, cores)
         if plan.reference_max_batch:
-            planned += _reference(plan, tmp)
+            planned += _reference(plan, tmp, reference or Reference())
         rows = [_measure(p, plan) for p in tqdm(planned, desc="bench sweep", disable=not show_progress)]
     torch.set_num_threads(cores)
     return rows
@@ -246,8 +265,6 @@ def plot(rows: list[Cell], out_png: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from efficientfuser.atomic import atomic_path
-
     fig = Figure(figsize=(12.0, 4.4), dpi=110)
     FigureCanvasAgg(fig)
     ax, bx = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
@@ -277,12 +294,12 @@ def plot(rows: list[Cell], out_png: Path) -> Path:
     return out_png
 
 
-def sweep_command(plan: SweepPlan, json: bool = False) -> int:
+def sweep_command(plan: SweepPlan, json: bool = False, reference: Optional[Reference] = None) -> int:
+    """Measure ``plan`` (:func:`run_sweep`) and write ``sweep.json``, ``sweep.md`` and ``sweep.png``
+    into ``plan.out``."""
     import onnxruntime
 
-    from efficientfuser.machine import machine_name
-
-    rows = run_sweep(plan, show_progress=not json)
+    rows = run_sweep(plan, show_progress=not json, reference=reference)
     meta = {"machine": machine_name(), "onnxruntime": onnxruntime.__version__, "torch": torch.__version__,
             "plan": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(plan).items()}}
     plan.out.mkdir(parents=True, exist_ok=True)

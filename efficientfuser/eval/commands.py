@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Optional
 
 from efficientfuser.eval.records import INFRACTION_KEYS, INFRACTION_LABELS
-from efficientfuser.eval.scoring import summarize_files
+from efficientfuser.eval.results import summarize_files
 
 
 def format_table(summary: dict) -> str:

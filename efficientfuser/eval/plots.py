@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from efficientfuser.atomic import atomic_path
 from efficientfuser.eval.records import INFRACTION_LABELS, PENALISED_KEYS
 
 _SHORT_LABELS = {
@@ -48,6 +49,6 @@ def plot_infraction_penalties(summary: dict, out_png: str | Path, title: str | N
                            if routes is not None else "Penalties incurred for infractions"))
     fig.tight_layout()
     out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, format="png")
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png")
     return out

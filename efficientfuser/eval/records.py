@@ -1,4 +1,4 @@
-"""CARLA leaderboard 1.0 results files: one record per route run, and the ``_checkpoint`` JSON.
+"""CARLA leaderboard 1.0 route records: the vocabulary, building one, checking one.
 
 The layout and the arithmetic follow ``leaderboard/utils/statistics_manager.py`` of leaderboard
 1.0 (the CARLA 0.9.10.1 version TCP and the paper were scored with):
@@ -12,19 +12,16 @@ The layout and the arithmetic follow ``leaderboard/utils/statistics_manager.py``
 * ``score_route`` is the percentage of the route completed (100 when completed) and
   ``score_composed = max(score_route * score_penalty, 0)``.
 
-The embedded simulator builds its records with :func:`make_record` and writes them with
-:func:`write_results`, so its files read exactly like the leaderboard's; :func:`read_results`
-reads either and checks every record, naming the file, the record and the field at fault.
+The embedded simulator builds its records with :func:`make_record`; :func:`validate_record`
+checks a record of either, naming the source, the record and the field at fault. The results
+files that hold them are read, written and merged in :mod:`efficientfuser.eval.results`.
 """
 from __future__ import annotations
 
-import json
 import math
 import re
-from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
-from efficientfuser.atomic import write_text
 from efficientfuser.errors import UserError
 
 # ----------------------------------------------------------------------------------------------
@@ -238,71 +235,7 @@ def _outside_percent_or_fail(messages: Sequence[str], where: str) -> float:
 
 
 # ----------------------------------------------------------------------------------------------
-# the _checkpoint file
-
-def entry_status(records: Sequence[dict], total_routes: int) -> tuple[str, bool]:
-    """The leaderboard's ``(entry_status, eligible)`` for a finished run.
-
-    ``Finished with missing data`` (not eligible) when routes are missing; otherwise
-    ``Finished with agent errors`` when any status mentions the agent (note: the leaderboard's
-    test is the substring "Agent", so a route deviation or timeout counts too), else
-    ``Finished``.
-    """
-    if len(records) != total_routes:
-        return "Finished with missing data", False
-    if any("Agent" in str(r.get("status", "")) for r in records):
-        return "Finished with agent errors", True
-    return "Finished", True
-
-
-def write_results(path: str | Path, records: Sequence[dict], total_routes: Optional[int] = None,
-                  sensors: Optional[list] = None, entry_status_override: Optional[str] = None
-                  ) -> Path:
-    """Write a leaderboard-style results JSON (``_checkpoint`` with global_record, progress and
-    records; ``values``/``labels``; ``entry_status``/``eligible``; ``sensors``).
-
-    ``total_routes`` defaults to ``len(records)``; fewer records than that is a partial run
-    (``progress`` says so and the entry is ``Finished with missing data``).
-    """
-    from efficientfuser.eval.scoring import leaderboard_global_record  # no import cycle
-
-    path = Path(path)
-    records = [validate_record(r, str(path), i) for i, r in enumerate(records)]
-    total = len(records) if total_routes is None else int(total_routes)
-    if total < len(records):
-        raise ValueError(f"{path}: total_routes={total} is less than the {len(records)} records")
-    global_record = leaderboard_global_record(records, total) if records else {}
-    status, eligible = entry_status(records, total)
-    if entry_status_override is not None:
-        status = entry_status_override
-    data: dict[str, Any] = {
-        "_checkpoint": {
-            "global_record": global_record,
-            "progress": [len(records), total],
-            "records": records,
-        },
-        "entry_status": status,
-        "eligible": eligible,
-        "sensors": list(sensors or []),
-        "labels": ["Avg. driving score", "Avg. route completion", "Avg. infraction penalty"]
-                  + [INFRACTION_LABELS[k] for k in INFRACTION_KEYS],
-        "values": _values(global_record),
-    }
-    write_text(path, json.dumps(data, indent=4, sort_keys=True))
-    return path
-
-
-def _values(global_record: dict) -> list[str]:
-    if not global_record:
-        return []
-    scores, infractions = global_record["scores"], global_record["infractions"]
-    numbers = [scores["score_composed"], scores["score_route"], scores["score_penalty"]]
-    numbers += [infractions[k] for k in INFRACTION_KEYS]
-    return [f"{v:.3f}" for v in numbers]
-
-
-# ----------------------------------------------------------------------------------------------
-# reading and checking
+# checking
 
 def validate_record(record: Any, source: str, index: int) -> dict:
     """Check one record; return a normalised copy (missing infraction keys become [], ints
@@ -388,42 +321,3 @@ def _checked_meta(meta: Any, fail: Callable[[str, str], ResultsError]) -> dict:
     if clean_meta["route_length"] < 0:
         raise fail("meta.route_length", f"must be >= 0, got {clean_meta['route_length']}")
     return clean_meta
-
-
-def read_checkpoint(path: str | Path) -> dict:
-    """The whole results file, with every record checked (see :func:`read_results`)."""
-    path = Path(path)
-    if not path.exists():
-        raise ResultsError(f"{path}: no such results file")
-    if not path.is_file():
-        raise ResultsError(f"{path}: not a file (give the results JSON files, e.g. {path}/*.json)")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise ResultsError(f"{path}: not UTF-8 text, so not a results JSON ({exc.reason} at byte {exc.start})") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ResultsError(f"{path}: not valid JSON (truncated or partial file?): {exc}") from None
-    if not isinstance(data, dict) or not isinstance(data.get("_checkpoint"), dict):
-        raise ResultsError(f"{path}: _checkpoint: missing; not a leaderboard results file")
-    checkpoint = data["_checkpoint"]
-    records = checkpoint.get("records")
-    if not isinstance(records, list):
-        raise ResultsError(f"{path}: _checkpoint.records: missing or not a list")
-    checkpoint["records"] = [validate_record(r, str(path), i) for i, r in enumerate(records)]
-    progress = checkpoint.get("progress", [])
-    if progress and (not isinstance(progress, list) or len(progress) != 2
-                     or not all(isinstance(v, int) for v in progress)):
-        raise ResultsError(f"{path}: _checkpoint.progress: must be [done, total], got {progress!r}")
-    return data
-
-
-def read_results(path: str | Path) -> list[dict]:
-    """The checked route records of one leaderboard (or embedded simulator) results file.
-
-    Raises :class:`ResultsError` for invalid JSON, a missing ``_checkpoint.records``, or a
-    record with a missing key, a wrong type, a NaN/inf score or an unfinished (``Started``)
-    status; the message names the file, the record index and route id, and the field.
-    """
-    return read_checkpoint(path)["_checkpoint"]["records"]

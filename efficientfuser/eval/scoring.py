@@ -12,15 +12,11 @@ rate; it grows with the number of routes, and a route driven only a few metres d
 leaderboard's number as ``infractions_per_km`` so our files compare with published ones, and
 also give the pooled rate ``infractions_per_km_pooled`` = total count / total km driven.
 
-Merging several files (parallel shards, repetitions): all records are kept, in file order;
-records sharing a ``route_id`` (the leaderboard's repetitions, or the same route run on
-different shards) are all counted, so every mean is over all records. Giving the same file
-twice is refused, since it would silently double every route.
+Reading, writing and merging results files: :mod:`efficientfuser.eval.results`.
 """
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Optional, Sequence
 
 from efficientfuser.eval.records import (
@@ -30,9 +26,8 @@ from efficientfuser.eval.records import (
     PENALTY_FACTORS,
     SCORE_KEYS,
     STATUS_COMPLETED,
-    ResultsError,
     parse_outside_lanes_percent,
-    read_results,
+    penalty_multiplier,
 )
 
 MIN_KM = 0.001   # the leaderboard's floor on a route's driven distance
@@ -43,10 +38,14 @@ def _mean(values: Sequence[float], n: Optional[int] = None) -> float:
     return float(sum(values) / n) if n else 0.0
 
 
+def route_km(record: dict) -> float:
+    """Kilometres driven on one route: the completed share of its length (not floored)."""
+    return record["scores"]["score_route"] / 100.0 * record["meta"]["route_length"] / 1000.0
+
+
 def driven_km(record: dict) -> float:
     """Kilometres driven on one route, as the leaderboard counts them (floored at 1 m)."""
-    return max(record["scores"]["score_route"] / 100.0 * record["meta"]["route_length"] / 1000.0,
-               MIN_KM)
+    return max(route_km(record), MIN_KM)
 
 
 def infraction_counts(records: Sequence[dict]) -> dict[str, int]:
@@ -62,9 +61,7 @@ def infractions_per_km(records: Sequence[dict]) -> dict[str, float]:
 
 def infractions_per_km_pooled(records: Sequence[dict]) -> dict[str, float]:
     """Total infractions / total km driven (each route's km unfloored; the total floored at 1 m)."""
-    total_km = sum(r["scores"]["score_route"] / 100.0 * r["meta"]["route_length"] / 1000.0
-                   for r in records)
-    total_km = max(total_km, MIN_KM)
+    total_km = max(sum(route_km(r) for r in records), MIN_KM)
     return {key: count / total_km for key, count in infraction_counts(records).items()}
 
 
@@ -79,21 +76,23 @@ def outside_lanes_multiplier(record: dict) -> float:
         return 1.0
     percent = parse_outside_lanes_percent(messages)
     if percent is not None:
-        return max(1.0 - percent / 100.0, 0.0)
+        return max(penalty_multiplier(OUTSIDE_ROUTE_LANES, len(messages), percent), 0.0)
     fixed = 1.0
-    for key, factor in PENALTY_FACTORS.items():
-        fixed *= factor ** len(record["infractions"].get(key, []))
+    for key in PENALTY_FACTORS:
+        fixed *= _count_multiplier(record, key)
     return min(record["scores"]["score_penalty"] / fixed, 1.0) if fixed > 0 else 1.0
+
+
+def _count_multiplier(record: dict, key: str) -> float:
+    """The factor of this route's infractions of one fixed-factor kind."""
+    return penalty_multiplier(key, len(record["infractions"].get(key, [])))
 
 
 def route_multipliers(record: dict) -> dict[str, float]:
     """Per penalised infraction kind, the factor it applied to this route's penalty."""
     out = {}
     for key in PENALISED_KEYS:
-        if key == OUTSIDE_ROUTE_LANES:
-            out[key] = outside_lanes_multiplier(record)
-        else:
-            out[key] = PENALTY_FACTORS[key] ** len(record["infractions"].get(key, []))
+        out[key] = outside_lanes_multiplier(record) if key == OUTSIDE_ROUTE_LANES else _count_multiplier(record, key)
     return out
 
 
@@ -145,8 +144,7 @@ def summarize(records: Sequence[dict]) -> dict:
         "infraction_penalty": _mean([r["scores"]["score_penalty"] for r in records]),
         "routes": len(records),
         "completed": sum(1 for r in records if r["status"] == STATUS_COMPLETED),
-        "km_driven": float(sum(r["scores"]["score_route"] / 100.0 * r["meta"]["route_length"]
-                               / 1000.0 for r in records)),
+        "km_driven": float(sum(route_km(r) for r in records)),
         "infraction_counts": infraction_counts(records),
         "infractions_per_km": infractions_per_km(records),
         "infractions_per_km_pooled": infractions_per_km_pooled(records),
@@ -180,25 +178,3 @@ def leaderboard_global_record(records: Sequence[dict], total_routes: Optional[in
         "scores_std_dev": {k: ("NaN" if math.isnan(v) else v) for k, v in std.items()},
         "meta": {"exceptions": exceptions} if failed else {},
     }
-
-
-def merge_results(paths: Sequence[str | Path]) -> list[dict]:
-    """All records of several results files, in order (see the module docstring for the rule)."""
-    seen: set[Path] = set()
-    records: list[dict] = []
-    for p in paths:
-        resolved = Path(p).resolve()
-        if resolved in seen:
-            raise ResultsError(f"{p}: given twice; its routes would be counted twice")
-        seen.add(resolved)
-        records.extend(read_results(p))
-    if not records:
-        raise ResultsError(f"{', '.join(str(p) for p in paths) or 'files'}: no route records to score")
-    return records
-
-
-def summarize_files(paths: Sequence[str | Path]) -> dict:
-    """:func:`summarize` of the merged records of ``paths``, with ``files`` added."""
-    summary = summarize(merge_results(paths))
-    summary["files"] = [str(p) for p in paths]
-    return summary

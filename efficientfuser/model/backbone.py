@@ -11,6 +11,12 @@ arithmetic, with the windows reassembled by two transposes that onnxruntime runs
 than the single six-dimensional one timm's reverse becomes after graph optimisation. Each 1x1
 convolution is a :class:`PointwiseConv`: the same parameter, trained on the CPU as a matrix
 product over the pixels (mkldnn's 1x1 backward on the 2x2 and 4x4 maps costs twice that).
+
+:meth:`EfficientVitBackbone.prepare_export` rewrites a backbone in place into its export form
+(the same outputs to float rounding, fewer graph nodes): every BatchNorm folded into its
+convolution (timm's ``ConvNorm.fuse``), each window's attention in the form of
+:class:`~efficientfuser.model.group_attention.ExportGroupAttention`, and the input's standard
+deviation folded into the first convolution.
 """
 from __future__ import annotations
 
@@ -19,10 +25,11 @@ from pathlib import Path
 import timm
 import torch
 import torch.nn.functional as F
-from timm.models.efficientvit_msra import LocalWindowAttention
+from timm.models.efficientvit_msra import ConvNorm, LocalWindowAttention
 from torch import nn
 
 from efficientfuser.config import IMAGE_STAGES, IMAGENET_WINDOW
+from efficientfuser.model.group_attention import ExportGroupAttention
 from efficientfuser.weights import WeightsError, load_strict, read_state_dict
 
 HUB_IDS = {f"efficientvit_m{i}": f"timm/efficientvit_m{i}.r224_in1k" for i in range(6)}
@@ -40,6 +47,9 @@ class WindowAttention(nn.Module):
     def __init__(self, local: LocalWindowAttention):
         super().__init__()
         self.attn = local.attn                          # CascadedGroupAttention on one window
+
+    def prepare_export(self) -> None:
+        self.attn = ExportGroupAttention(self.attn)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, h, w = x.shape
@@ -95,6 +105,13 @@ def _use_pointwise_products(net: nn.Module) -> None:
                 setattr(parent, name, PointwiseConv.from_conv(child))
 
 
+def _fold_conv_norms(net: nn.Module) -> None:
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, ConvNorm):
+                setattr(parent, name, child.fuse())
+
+
 def _use_window_attention(net: nn.Module) -> None:
     for block in list(net.modules()):              # a list: the loop replaces modules
         mixer = getattr(block, "mixer", None)
@@ -124,6 +141,18 @@ class EfficientVitBackbone(nn.Module):
             if i > 0:
                 h, w = (h - 1) // 2 + 1, (w - 1) // 2 + 1
             self.grids.append((h, w))
+
+    def prepare_export(self, input_std: torch.Tensor) -> None:
+        """The export form (module docstring), in eval mode; the first convolution then reads
+        ``image - mean`` where it read ``(image - mean) / input_std`` (per channel). The mean
+        stays a subtraction: the convolution zero-pads the normalised image, so folding the
+        mean too would change the border pixels."""
+        for block in list(self.modules()):
+            if isinstance(block, WindowAttention):
+                block.prepare_export()
+        _fold_conv_norms(self)
+        with torch.no_grad():
+            self.patch_embed.conv1.weight.div_(input_std.view(1, -1, 1, 1))
 
     def embed(self, x: torch.Tensor) -> torch.Tensor:
         return self.patch_embed(x)

@@ -14,6 +14,10 @@ Images enter as RGB floats in [0, 1]; ImageNet normalisation happens inside the 
 the dataset, the agents and the ONNX graph all feed the same thing. ``model.focus_view: false``
 drops the focus backbone, the fusion and the focus tokens (the main camera alone); the network
 still takes a ``focus`` input, unused, so every variant has the same interface.
+
+:meth:`EfficientFuser.prepare_export` rewrites a network in place into its export form, each
+part by its own ``prepare_export`` (the same outputs to float rounding, fewer graph nodes:
+``deploy/lean.py``); training and eager inference run the network as built.
 """
 from __future__ import annotations
 
@@ -62,14 +66,18 @@ def init_linear(module: nn.Module, scheme: str) -> None:
 
 class ImageNormalize(nn.Module):
     """RGB in [0, 1] -> the backbones' ImageNet statistics (no parameters: nothing in the state
-    dict)."""
+    dict). In the export form the division by ``std`` is folded into the backbones' first
+    convolutions, and only the mean is subtracted here."""
 
     def __init__(self, mean: tuple[float, ...], std: tuple[float, ...]):
         super().__init__()
         self.register_buffer("mean", torch.tensor(mean).view(1, -1, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, -1, 1, 1), persistent=False)
+        self.std_folded = False
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
+        if self.std_folded:
+            return image - self.mean
         return (image - self.mean) / self.std
 
 
@@ -128,18 +136,38 @@ class EfficientFuser(nn.Module):
             start += n
         return groups
 
+    def prepare_export(self) -> None:
+        """Rewrite this network in place, in eval mode, into its export form (for ONNX export
+        only: BatchNorm folded, it can no longer be trained): the backbones (BatchNorm folded,
+        the ImageNet std folded into their first convolutions, the window attention folded),
+        the fusion and the decoder (scales and gates folded, tokens flattened to Gemms), the
+        decoder's last block evaluated for the prediction tokens alone when nothing after it
+        reads the others (learnable tokens and the per-step MLP future head). Once only: a
+        second call changes nothing."""
+        if self.normalize.std_folded:
+            return
+        self.eval()
+        for backbone in (self.main_backbone, self.focus_backbone):
+            if backbone is not None:
+                backbone.prepare_export(self.normalize.std.flatten())
+        self.normalize.std_folded = True
+        for fusion in self.fusions if self.fusions is not None else ():
+            fusion.prepare_export()
+        c = self.cfg
+        self.decoder.prepare_export(self.n_pred if c.learnable_tokens and c.future_head == "mlp" else None)
+
     def _check(self, name: str, x: torch.Tensor, shape: tuple) -> None:
         if x.dim() != len(shape) or tuple(x.shape[1:]) != shape[1:]:
             raise ValueError(f"{name}: expected shape (B, {', '.join(map(str, shape[1:]))}), got {tuple(x.shape)}")
 
     # The image path in pieces, so that a runtime can run the two views' lanes concurrently
-    # (deploy/lanes.py): stem -> stage 0; then for each later stage, fuse the previous stage's
-    # maps and run the stage; the last fusion happens in ``decode``'s caller.
+    # (deploy/lanes.py): stem -> stage 0; then for each later stage, cross-attend the previous
+    # stage's maps and run the stage; the last cross attention happens in ``decode``'s caller.
     def stem(self, view: str, image: torch.Tensor) -> torch.Tensor:
         backbone = self.main_backbone if view == "main" else self.focus_backbone
         return backbone.stage(0, backbone.embed(self.normalize(image)))
 
-    def fuse(self, i: int, view: str, own: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    def cross_attend(self, i: int, view: str, own: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
         """``own`` (this view's stage-i map) updated by cross attention to ``other``."""
         if self.fusions is None:
             return own
@@ -149,7 +177,7 @@ class EfficientFuser(nn.Module):
     def stage(self, i: int, view: str, own: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
         """Stage i (>= 1) of one view, on its stage i-1 map fused with the other view's."""
         backbone = self.main_backbone if view == "main" else self.focus_backbone
-        return backbone.stage(i, self.fuse(i - 1, view, own, other))
+        return backbone.stage(i, self.cross_attend(i - 1, view, own, other))
 
     def image_stages(self, n: int) -> list[nn.Module]:
         """The image path's first ``n`` stages, in order: both patch embeddings, then per stage
@@ -179,7 +207,7 @@ class EfficientFuser(nn.Module):
         for i in range(1, len(self.main_backbone.stages)):
             m, f = self.stage(i, "main", m, f), self.stage(i, "focus", f, m)
         last = len(self.main_backbone.stages) - 1
-        m, f = self.fuse(last, "main", m, f), self.fuse(last, "focus", f, m)
+        m, f = self.cross_attend(last, "main", m, f), self.cross_attend(last, "focus", f, m)
         return m.flatten(2).transpose(1, 2), self.focus_proj(f.flatten(2).transpose(1, 2))
 
     def forward(self, main: torch.Tensor, focus: torch.Tensor, speed: torch.Tensor,

@@ -29,6 +29,7 @@ from PIL import Image, ImageDraw
 
 from efficientfuser.config.sim import CameraParams
 from efficientfuser.rig import CameraSpec
+from efficientfuser.sim.topdown import get_raster
 
 SKY_TOP = np.array([92.0, 140.0, 210.0])
 SKY_HORIZON = np.array([196.0, 212.0, 228.0])
@@ -71,7 +72,7 @@ class Box:
 
 
 class GroundPyramid:
-    """The road raster (``sim.render.RoadRaster``) at ``ppm`` and its 2 x 2 averaged halvings."""
+    """The road raster (``sim.topdown.RoadRaster``) at ``ppm`` and its 2 x 2 averaged halvings."""
 
     def __init__(self, raster, levels: int) -> None:
         self.x0, self.y0, self.ppm = raster.x0, raster.y0, raster.ppm
@@ -86,8 +87,6 @@ class GroundPyramid:
 
 @lru_cache(maxsize=8)
 def get_pyramid(map_name: str, ppm: float, levels: int) -> GroundPyramid:
-    from efficientfuser.sim.render import get_raster
-
     return GroundPyramid(get_raster(map_name, ppm, details=True), levels)
 
 

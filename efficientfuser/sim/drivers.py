@@ -1,4 +1,4 @@
-"""The simulator's drivers: the privileged expert, the blind baseline and the plan tracker.
+"""The simulator's drivers: the privileged expert, the baseline and the plan tracker.
 
 ``Expert`` reads ``Observation.privileged`` (road graph, planned lanes, every vehicle):
 
@@ -14,11 +14,11 @@
   junction's entry when the overlap is inside a junction the ego has not entered yet), unless it
   cannot stop in time and standing still would itself be hit, in which case it goes on.
 
-``BlindDriver`` is the blind baseline (constant throttle, no steering); ``PlanTracker`` drives
-the expert's plan through the policy's waypoint tracker, to measure the tracker alone. Each
-driver has ``reset()``, ``set_route(plan)`` and ``step(observation) -> (throttle, steer,
-brake)``; ``uses_views = False`` tells :func:`~efficientfuser.sim.world.run_episode` that it
-reads no image.
+``BaselineDriver`` is the baseline (constant throttle, no steering: it drives blind);
+``PlanTracker`` drives the expert's plan through the policy's waypoint tracker, to measure the
+tracker alone. Each driver has ``reset()``, ``set_route(plan)`` and ``step(observation) ->
+(throttle, steer, brake)``; ``uses_views = False`` tells
+:func:`~efficientfuser.sim.world.run_episode` that it reads no image.
 """
 from __future__ import annotations
 
@@ -314,8 +314,8 @@ class Expert:
         return max(accel, self.cfg.max_accel)
 
 
-class BlindDriver:
-    """The blind baseline: constant throttle, zero steering, no brake."""
+class BaselineDriver:
+    """The baseline: constant throttle, zero steering, no brake (it reads nothing)."""
 
     uses_views = False
 

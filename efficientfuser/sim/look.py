@@ -7,6 +7,11 @@ from typing import Optional
 
 from efficientfuser.atomic import write_text
 from efficientfuser.config import ConfigError, load_config
+from efficientfuser.config.sim_checks import checked_sim_config
+from efficientfuser.rig import camera_rig
+from efficientfuser.sim.driver_factory import DriverSpec, check_driver, checkpoint_config
+from efficientfuser.sim.route_gif import recorded_drive, side_by_side
+from efficientfuser.sim.suites import get_suite
 
 
 def render_command(suite: str = "sim-short", route: int = 0, out: Path = Path("outputs/render"),
@@ -17,18 +22,11 @@ def render_command(suite: str = "sim-short", route: int = 0, out: Path = Path("o
     camera.json (each camera's size, field of view, intrinsics K and mount) under --out.
 
     The rig and the simulator are --config's (with --set overrides), or the checkpoint's when
-    --driver model drives with --checkpoint; --driver expert (default), blind or tracker."""
+    --driver model drives with --checkpoint; --driver expert (default), baseline or tracker."""
     import imageio.v2 as imageio
     from PIL import Image
 
-    from efficientfuser.rig import camera_rig
-    from efficientfuser.sim.commands import DRIVERS, EvalJob, checkpoint_config, make_driver, sim_config_of
-    from efficientfuser.sim.report import side_by_side
-    from efficientfuser.sim.suites import get_suite
-    from efficientfuser.sim.world import SimWorld, run_episode
-
-    if driver not in DRIVERS:
-        raise ConfigError(f"--driver: must be one of {', '.join(DRIVERS)}, got {driver!r}")
+    check_driver(driver)
     if driver == "model" and checkpoint is None:
         raise ConfigError("--checkpoint: needed to render the model's drive")
     if every < 1:
@@ -37,14 +35,8 @@ def render_command(suite: str = "sim-short", route: int = 0, out: Path = Path("o
     routes = get_suite(suite)
     if not 0 <= route < len(routes):
         raise ConfigError(f"--route: {suite} has routes 0..{len(routes) - 1}, got {route}")
-    rig = camera_rig(cfg)
-    job = EvalJob(driver, str(checkpoint) if checkpoint else None, sim_config_of(cfg), None, config,
-                  cfg.agent, rig)
-    world = SimWorld(job.sim, cfg.agent, rig)
-    try:
-        result = run_episode(routes[route], make_driver(job), world=world, record_frames=True)
-    finally:
-        world.close()
+    checked_sim_config(cfg)
+    result = recorded_drive(DriverSpec(driver, cfg, str(checkpoint) if checkpoint else None), routes[route])
     out = Path(out)
     frames = result.frames[::every]
     for name, k in (("front", 0), ("focus", 1)):
@@ -53,6 +45,7 @@ def render_command(suite: str = "sim-short", route: int = 0, out: Path = Path("o
             for i, pair in enumerate(frames):
                 Image.fromarray(pair[k]).save(out / name / f"{i * every:04d}.png")
     imageio.mimsave(out / "drive.gif", [side_by_side(*pair) for pair in frames], duration=0.2 * every, loop=0)
+    rig = camera_rig(cfg)
     cameras = {"views": cfg.sim.views, "cameras": [c.describe() for c in rig.cameras] if cfg.sim.views == "camera" else []}
     write_text(out / "camera.json", json.dumps(cameras, indent=2) + "\n")
     print(f"{routes[route].route_id} ({routes[route].scenario}) driven by {driver}: {len(frames)} frames, "

@@ -63,6 +63,25 @@ class Route:
         return Route(**data)
 
 
+# The traffic seeds, in one table so that no two uses of the routes share traffic: route i of a
+# block drives on its block's first seed + i. The suites take 1000+ and 2000+ (32 and 10 routes);
+# the training routes' blocks (10 000 seeds and more apart) are the expert's drives that
+# ``collect`` writes, the takeovers ``interventions`` writes and the held-out drives where the
+# demo calibrates eq. 4's k, each as plain drives and as waiting scenes (dense, a challenger).
+TRAFFIC_SEED0: dict[str, int] = {
+    "sim-short": 1000,
+    "sim-long": 2000,
+    "expert": 50_000,
+    "expert-waiting": 90_000,
+    "interventions": 60_000,
+    "interventions-waiting": 100_000,
+    "heldout": 70_000,
+    "heldout-waiting": 80_000,
+}
+DATA_USES = ("expert", "interventions", "heldout")
+REPETITION_SEED_STEP = 7919    # repetition k of a suite drives its routes on seed + k x this
+
+
 _TURN_EXIT = {"right": -1, "straight": 2, "left": 1}   # exit arm = (entry arm + offset) % 4
 _DENS = ("low", "medium", "high")
 _SIGNALISED = (1, 3, 5)    # of each turn's 7 intersection routes, these have traffic lights
@@ -74,7 +93,7 @@ def _short_routes() -> list[Route]:
     def add(scenario, map_name, nodes, density, **kw):
         i = len(routes)
         routes.append(Route(f"sim-short_{i:02d}", i, scenario, map_name, tuple(nodes),
-                            seed=1000 + i, density=density, **kw))
+                            seed=TRAFFIC_SEED0["sim-short"] + i, density=density, **kw))
 
     for turn in ("left", "straight", "right"):
         for j in range(7):
@@ -108,7 +127,7 @@ def _long_routes() -> list[Route]:
         ("grid", ("J00:s2", "J00:x0", "J10:x3", "J11:x2", "J01:x3", "J02:t3"), "high"),
         ("grid", ("J12:s3", "J12:x1", "J11:x2", "J01:x1", "J00:t2"), "medium"),
     ]
-    return [Route(f"sim-long_{i:02d}", i, "long", m, nodes, seed=2000 + i, density=d,
+    return [Route(f"sim-long_{i:02d}", i, "long", m, nodes, seed=TRAFFIC_SEED0["sim-long"] + i, density=d,
                   start_s=25.0, end_s=40.0)
             for i, (m, nodes, d) in enumerate(specs)]
 
@@ -123,10 +142,12 @@ def get_suite(name: str) -> list[Route]:
     return SUITES[name]()
 
 
-def training_routes(n: int, seed0: int = 50_000, waiting: bool = False, start: int = 0) -> list[Route]:
-    """Routes ``start`` .. ``start + n - 1`` for data collection, on seeds disjoint from the
-    suites' (1000+, 2000+). The same scenario and traffic mix as sim-short: the first 32 take
-    its routes with their densities, each further lap moves every route to the next density.
+def training_routes(n: int, seed0: int = TRAFFIC_SEED0["expert"], waiting: bool = False,
+                    start: int = 0) -> list[Route]:
+    """Routes ``start`` .. ``start + n - 1`` for data collection, route i on seed ``seed0`` + i
+    (a block of :data:`TRAFFIC_SEED0`, disjoint from the suites'). The same scenario and traffic
+    mix as sim-short: the first 32 take its routes with their densities, each further lap moves
+    every route to the next density.
     ``waiting=True`` gives dense traffic with a timed challenger at the junction, i.e. more
     scenes where the expert yields."""
     base = _short_routes()
@@ -137,4 +158,25 @@ def training_routes(n: int, seed0: int = 50_000, waiting: bool = False, start: i
         density = "high" if waiting else _DENS[(_DENS.index(r.density) + lap) % 3]
         out.append(r.with_(route_id=f"train{'-wait' if waiting else ''}_{i:04d}", index=i,
                            seed=seed0 + i, density=density))
+    return out
+
+
+def data_routes(use: str, episodes: int, waiting_episodes: int, block: int = 0) -> list[Route]:
+    """The training routes of ``use`` (one of :data:`DATA_USES`): ``episodes`` routes, then
+    ``waiting_episodes`` waiting ones, each on its own seeds of :data:`TRAFFIC_SEED0`. Block
+    ``block`` takes the routes ``block`` x ``episodes`` onwards (and ``block`` x
+    ``waiting_episodes`` onwards of the waiting ones): other traffic, other scenarios."""
+    return (training_routes(episodes, seed0=TRAFFIC_SEED0[use], start=block * episodes)
+            + training_routes(waiting_episodes, seed0=TRAFFIC_SEED0[f"{use}-waiting"], waiting=True,
+                              start=block * waiting_episodes))
+
+
+def repeated(routes: list[Route], repetitions: int) -> list[Route]:
+    """Each route ``repetitions`` times with its traffic reseeded (rep 0 is the suite's seed)."""
+    out = []
+    for rep in range(repetitions):
+        for r in routes:
+            out.append(r if rep == 0 else r.with_(route_id=f"{r.route_id}_rep{rep}",
+                                                   seed=r.seed + REPETITION_SEED_STEP * rep,
+                                                   index=r.index + rep * len(routes)))
     return out

@@ -34,10 +34,10 @@ import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
 from efficientfuser.control.planner import RoutePlanner
-from efficientfuser.eval.records import OUTSIDE_ROUTE_LANES
-from efficientfuser.rig import Rig
-from efficientfuser.sim import camera, render
-from efficientfuser.config import AgentConfig, SimConfig
+from efficientfuser.config import AgentConfig, Config, SimConfig
+from efficientfuser.eval.records import OUTSIDE_ROUTE_LANES, make_record
+from efficientfuser.rig import Rig, camera_rig
+from efficientfuser.sim import camera, topdown
 from efficientfuser.sim.lights import Signals
 from efficientfuser.sim.maps import RoadMap
 from efficientfuser.sim.monitor import InfractionMonitor
@@ -107,14 +107,11 @@ class SimWorld:
         self.rig = rig
         if self.cfg.views == "camera":
             if rig is None:
-                from efficientfuser.config import Config
-                from efficientfuser.rig import camera_rig
-
                 self.rig = camera_rig(Config(sim=self.cfg, agent=self.agent))
             self.cameras = [camera.CameraView(spec, self.cfg.camera) for spec in self.rig.cameras]
         else:
-            self.main_view = render.View(self.cfg.main_size, self.cfg.main_range_m, self.cfg.view_center_ahead_m)
-            self.focus_view = render.View(self.cfg.focus_size, self.cfg.focus_range_m, self.cfg.view_center_ahead_m)
+            self.main_view = topdown.View(self.cfg.main_size, self.cfg.main_range_m, self.cfg.view_center_ahead_m)
+            self.focus_view = topdown.View(self.cfg.focus_size, self.cfg.focus_range_m, self.cfg.view_center_ahead_m)
         self.route: Optional[Route] = None
         self.monitor: Optional[InfractionMonitor] = None
         self.t = 0.0
@@ -168,7 +165,7 @@ class SimWorld:
                 continue
             old = self._trail.get(id(v))
             past = old[1] if old is not None and old[0] is v else deque(maxlen=self.cfg.trail_steps)
-            past.append(render.vehicle_corners(v.position, v.heading, v.LENGTH, v.WIDTH))
+            past.append(topdown.vehicle_corners(v.position, v.heading, v.LENGTH, v.WIDTH))
             trail[id(v)] = (v, past)
         self._trail = trail
 
@@ -198,15 +195,15 @@ class SimWorld:
         """With ``sim.trail_s`` the other vehicles' trails are drawn first (the previous steps'
         boxes), then every vehicle's box on top."""
         ego = self.ego
-        boxes = [(c, render.TRAIL) for _v, past in self._trail.values() for c in past]
+        boxes = [(c, topdown.TRAIL) for _v, past in self._trail.values() for c in past]
         for v in self._drawn_vehicles():
-            color = render.EGO if v is ego else render.OTHER
+            color = topdown.EGO if v is ego else topdown.OTHER
             if v.crashed:
-                color = render.CRASHED
-            boxes.append((render.vehicle_corners(v.position, v.heading, v.LENGTH, v.WIDTH), color))
-        main = self.main_view.render(render.get_raster(self.route.map_name, self.main_view.ppm),
+                color = topdown.CRASHED
+            boxes.append((topdown.vehicle_corners(v.position, v.heading, v.LENGTH, v.WIDTH), color))
+        main = self.main_view.render(topdown.get_raster(self.route.map_name, self.main_view.ppm),
                                      ego.position, ego.heading, boxes)
-        focus = self.focus_view.render(render.get_raster(self.route.map_name, self.focus_view.ppm),
+        focus = self.focus_view.render(topdown.get_raster(self.route.map_name, self.focus_view.ppm),
                                        ego.position, ego.heading, boxes)
         return main, focus
 
@@ -262,8 +259,6 @@ class EpisodeResult:
                     outside_lanes_percent=self.outside_lanes_percent)
 
     def to_record(self) -> dict:
-        from efficientfuser.eval.records import make_record
-
         kw = self.record_kwargs()
         infractions = dict(kw.pop("infractions"))
         infractions[OUTSIDE_ROUTE_LANES] = []   # make_record writes it from the percentage

@@ -23,7 +23,7 @@ import logging
 import os
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Iterator, Optional, Sequence
 
 import lightning as L
 import torch
@@ -164,10 +164,13 @@ def open_data(cfg: Config, data: DataSpec,
 
 def fit(cfg: Config, data: DataSpec, val: Optional[DataSpec] = None, out: Optional[Path] = None,
         devices: int = 1, num_nodes: int = 1, accelerator: str = "auto", resume: Optional[Path] = None,
-        progress: bool = True, load_pretrained: bool = True, init: Optional[Path] = None) -> Path:
+        progress: bool = True, load_pretrained: bool = True, init: Optional[Path] = None,
+        callbacks: Sequence[L.Callback] = ()) -> Path:
     """Train ``cfg`` on ``data`` (a root, or several: data/roots.py), validating on ``val``;
     returns the output folder. ``init``: start from the weights of this checkpoint (loaded
-    strictly; a fresh optimizer and schedule, unlike ``resume``)."""
+    strictly; a fresh optimizer and schedule, unlike ``resume``). ``callbacks``: Lightning
+    callbacks run after this module's own at every hook (the kill test's stops the run at a
+    given step)."""
     out = Path(out or Path("runs") / cfg.name)
     L.seed_everything(cfg.train.seed, workers=True, verbose=False)
     if accelerator == "cpu" or not torch.cuda.is_available():
@@ -203,7 +206,8 @@ def fit(cfg: Config, data: DataSpec, val: Optional[DataSpec] = None, out: Option
                 L.pytorch.loggers.CSVLogger(str(out), name="csv")],
         # ExportWeights before ResumePoints: the point holds the epoch's best metric
         callbacks=[*([average] if average is not None else []), ExportWeights(out, cfg, average),
-                   ResumePoints(out, cfg.train.checkpoint_every_epochs, cfg.train.checkpoint_every_steps)],
+                   ResumePoints(out, cfg.train.checkpoint_every_epochs, cfg.train.checkpoint_every_steps),
+                   *callbacks],
         enable_checkpointing=False,              # ResumePoints writes them
         plugins=[AtomicCheckpointIO()],
         enable_progress_bar=progress,

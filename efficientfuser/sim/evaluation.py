@@ -1,0 +1,76 @@
+"""Closed-loop evaluation on the embedded simulator: a route suite driven on worker processes
+(each with its own simulator and driver) and scored like the leaderboard.
+
+Every route is seeded on its own, so the results do not depend on the number of workers. The
+results file is in the CARLA leaderboard's format and is scored by the same code.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+from efficientfuser.config import Config, ConfigError
+from efficientfuser.config.sim_checks import checked_sim_config
+from efficientfuser.eval.results import write_results
+from efficientfuser.eval.scoring import summarize
+from efficientfuser.rig import camera_rig
+from efficientfuser.sim.driver_factory import DriverSpec, check_driver, check_model, checkpoint_config, make_driver
+from efficientfuser.sim.pool import map_routes
+from efficientfuser.sim.suites import Route, get_suite, repeated
+from efficientfuser.sim.world import SimWorld, run_episode
+
+_worker_state: dict = {}
+
+
+def _init_worker(spec: DriverSpec) -> None:
+    """A worker's driver and simulator; torch is imported only for a model driven in torch, so
+    the ONNX, expert and baseline workers start seconds faster."""
+    _worker_state["driver"] = make_driver(spec)
+    _worker_state["world"] = SimWorld(spec.cfg.sim, spec.cfg.agent, camera_rig(spec.cfg))
+
+
+def _run_route(route: Route) -> dict:
+    result = run_episode(route, _worker_state["driver"], world=_worker_state["world"])
+    return result.to_record()
+
+
+def evaluate_routes(spec: DriverSpec, routes: list[Route], workers: int = 1, progress: bool = True) -> list[dict]:
+    """Leaderboard records of ``routes`` in route order, driven on ``workers`` processes."""
+    return list(map_routes(_run_route, routes, _init_worker, spec, workers, f"evaluate {spec.name}", progress))
+
+
+def driving_spec(driver: str, checkpoint: Optional[Path], backend: Optional[str],
+                 cfg: Optional[Config]) -> DriverSpec:
+    """What ``driver`` drives with: the model in its checkpoint's world (the checkpoint loaded
+    once here, :func:`~efficientfuser.sim.driver_factory.check_model`), the others in ``cfg``'s
+    (default: the defaults); the simulator settings of the model and the tracker checked."""
+    check_driver(driver)
+    if driver == "model":
+        if checkpoint is None:
+            raise ConfigError("--checkpoint: needed to evaluate the model")
+        cfg = checkpoint_config(checkpoint)
+        check_model(checkpoint, backend)
+    cfg = cfg or Config()
+    if driver in ("model", "tracker"):
+        checked_sim_config(cfg)
+    return DriverSpec(driver, cfg, str(checkpoint) if checkpoint else None, backend)
+
+
+def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = None, workers: int = 1,
+             repetitions: int = 1, backend: Optional[str] = None, cfg: Optional[Config] = None,
+             progress: bool = True, limit: int = 0) -> dict:
+    """Drive ``suite`` (its first ``limit`` routes when > 0) ``repetitions`` times with ``driver``
+    (:func:`driving_spec`: the model in its checkpoint's world, the others in ``cfg``'s); writes
+    ``out`` (leaderboard results) and returns the summary of
+    :func:`efficientfuser.eval.scoring.summarize`."""
+    spec = driving_spec(driver, checkpoint, backend, cfg)
+    if limit < 0:
+        raise ConfigError(f"--limit: must be >= 0 (0 = the whole suite), got {limit}")
+    routes = repeated(get_suite(suite)[:limit or None], repetitions)
+    t0 = time.time()
+    records = evaluate_routes(spec, routes, workers, progress)
+    write_results(out, records, total_routes=len(routes))
+    summary = summarize(records)
+    summary["wall_s"] = round(time.time() - t0, 1)
+    return summary
