@@ -337,13 +337,13 @@ def test_a_training_killed_mid_epoch_resumes_to_the_uninterrupted_weights(tmp_pa
     straight = fit(cfg, str(data), None, tmp_path / "straight", accelerator="cpu", progress=False)
     out = tmp_path / "killed"
     point = out / "checkpoints" / "last.ckpt"
-    # kill -9 right after step 9 of 12, the child itself (tests/fakes/killed_training.py), so
-    # the kill lands at the same step on every machine: the last point is step 8, mid-epoch 2
-    child = subprocess.run([sys.executable, "-m", "tests.fakes.killed_training", str(data), str(out), "9",
+    # kill -9 right after step 3 of 12, by the child itself (tests/fakes/killed_training.py), so
+    # the kill lands at the same step on every machine: the last point is step 2, mid-epoch 1
+    child = subprocess.run([sys.executable, "-m", "tests.fakes.killed_training", str(data), str(out), "3",
                             *settings], cwd=Path(__file__).resolve().parents[1], stdout=subprocess.DEVNULL,
                            stderr=subprocess.PIPE, text=True)
     assert child.returncode == -signal.SIGKILL, child.stderr[-2000:]
-    assert torch.load(point, weights_only=True)["global_step"] == 8
+    assert torch.load(point, weights_only=True)["global_step"] == 2
     fit(cfg, str(data), None, out, accelerator="cpu", progress=False, resume=point)
     a, b = _weights(straight / "last"), _weights(out / "last")
     for k in a:

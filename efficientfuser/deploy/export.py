@@ -5,7 +5,6 @@ exported file describes itself exactly as a checkpoint folder does.
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -14,6 +13,7 @@ import yaml
 
 from efficientfuser.atomic import atomic_path
 from efficientfuser.config import Config, load_config
+from efficientfuser.deploy.graph_writer import write_graph
 from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
 from efficientfuser.model import EfficientFuser, build_model, example_inputs
 
@@ -44,12 +44,10 @@ def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int 
     out = Path(out)
     model = lean_copy(model) if lean else model.eval()
     inputs = example_inputs(cfg.model, batch=batch)
-    with warnings.catch_warnings(), torch.no_grad(), atomic_path(out) as tmp:
-        warnings.simplefilter("ignore")
+    with atomic_path(out) as tmp:
         # the wrapper in eval mode too: the TorchScript exporter restores the mode it finds
-        torch.onnx.export(_TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), str(tmp),
-                          input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
-                          verbose=False, dynamo=dynamo, optimize=dynamo)   # optimize: a dynamo pass
+        write_graph(_TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), tmp,
+                    INPUT_NAMES, OUTPUT_NAMES, dynamo)
         proto = onnx.load(str(tmp))
         entry = proto.metadata_props.add()
         entry.key, entry.value = CONFIG_METADATA_KEY, yaml.safe_dump(cfg.to_dict(), sort_keys=False)

@@ -21,7 +21,6 @@ The folder's ``lanes.yaml``, written last, holds the config and says whether the
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import torch
@@ -29,6 +28,7 @@ import yaml
 
 from efficientfuser.atomic import atomic_path, write_text
 from efficientfuser.config import Config, ConfigError
+from efficientfuser.deploy.graph_writer import write_graph
 from efficientfuser.deploy.lane_runtime import LANES_META, STAGES, VIEWS
 from efficientfuser.deploy.lean import lean_copy
 from efficientfuser.interface import CONFIG_METADATA_KEY, OUTPUT_NAMES
@@ -101,10 +101,8 @@ class _Head(torch.nn.Module):
 
 def _export(module: torch.nn.Module, args: tuple, names: list[str], out: Path, outputs: list[str],
             dynamo: bool) -> None:
-    with warnings.catch_warnings(), torch.no_grad(), atomic_path(out) as tmp:
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module, args, str(tmp), input_names=names, output_names=outputs,
-                          dynamo=dynamo, optimize=dynamo, verbose=False)
+    with atomic_path(out) as tmp:
+        write_graph(module, args, tmp, names, outputs, dynamo)
 
 
 def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo: bool = True) -> Path:

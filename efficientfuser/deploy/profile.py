@@ -25,7 +25,7 @@ PAPER_NUMBERS: dict[str, tuple[Optional[float], Optional[float]]] = {
     "ablation_depth1": (6.6, 0.39),
     "ablation_depth4": (8.0, 0.44),
     "ablation_depth12": (11.5, 0.59),
-    "ablation_no_learnable_vector": (9.7, 0.51),
+    "ablation_no_tokens": (9.7, 0.51),
     "ablation_tcp_mixing": (9.7, 0.51),
 }
 

@@ -9,6 +9,7 @@ from typing import Callable
 import torch
 
 from efficientfuser.atomic import atomic_path
+from efficientfuser.deploy.graph_writer import write_graph
 
 REFERENCE_SIZE = (256, 900)        # TCP's front camera (H, W)
 REFERENCE_NAME = "resnet34 (TCP)"
@@ -35,9 +36,8 @@ def export_reference(ref: torch.nn.Module, out: Path, batch: int = 1, dynamo: bo
                      size: tuple[int, int] = REFERENCE_SIZE) -> Path:
     """``ref`` as an ONNX graph of a ``batch`` x 3 x ``size`` input named ``image``."""
     image = torch.rand(batch, 3, *size)
-    with torch.no_grad(), atomic_path(out) as tmp:
-        torch.onnx.export(ref, (image,), str(tmp), input_names=["image"], output_names=["out"],
-                          dynamo=dynamo, optimize=dynamo, verbose=False)
+    with atomic_path(out) as tmp:
+        write_graph(ref, (image,), tmp, ["image"], ["out"], dynamo)
     return out
 
 
