@@ -9,6 +9,7 @@ timed at the default schedule (``augment_schedule: epoch``, 8 workers: near the 
 TCP's schedule, each op on ~5 % of the images) and at full strength (every op on every image).
 Prints the mean microseconds per sample of each and the ratio to the jitter's, on one thread.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,8 +24,7 @@ from efficientfuser.config import DataConfig  # noqa: E402
 from efficientfuser.data.augment import FOCUS_VIEW, MAIN_VIEW, apply_augmentation, draw_augmentation  # noqa: E402
 
 
-def per_sample_us(mode: str, data: DataConfig, views: tuple[np.ndarray, np.ndarray], samples: int,
-                  epoch: int) -> float:
+def per_sample_us(mode: str, data: DataConfig, views: tuple[np.ndarray, np.ndarray], samples: int, epoch: int) -> float:
     start = time.perf_counter()
     for index in range(samples):
         augment = draw_augmentation(mode, data, 0, epoch, index, samples)
@@ -41,10 +41,13 @@ def main() -> None:
     rng = np.random.default_rng(0)
     for size in args.sizes:
         views = tuple(rng.uniform(0, 1, size=(3, size, size)).astype(np.float32) for _ in range(2))
-        runs = {"jitter": per_sample_us("jitter", DataConfig(augment="jitter"), views, args.samples, 0),
-                "tcp (as TCP ran)": per_sample_us("tcp", DataConfig(augment="tcp"), views, args.samples, 0),
-                "tcp (full strength)": per_sample_us("tcp", DataConfig(augment="tcp", augment_schedule="run"),
-                                                     views, args.samples, 10 ** 6)}
+        runs = {
+            "jitter": per_sample_us("jitter", DataConfig(augment="jitter"), views, args.samples, 0),
+            "tcp (as TCP ran)": per_sample_us("tcp", DataConfig(augment="tcp"), views, args.samples, 0),
+            "tcp (full strength)": per_sample_us(
+                "tcp", DataConfig(augment="tcp", augment_schedule="run"), views, args.samples, 10**6
+            ),
+        }
         for name, us in runs.items():
             print(f"{size}x{size} pair  {name:<20} {us:9.1f} us/sample  {us / runs['jitter']:5.2f}x jitter")
 

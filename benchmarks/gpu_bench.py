@@ -13,13 +13,14 @@ The training batch is made of synthetic samples through the real dataset path, r
 Prints and writes JSON. ``--device cpu`` runs the same code on the CPU (the test suite does, at
 a tiny size, so the script cannot rot between loans).
 """
+
 from __future__ import annotations
 
 import argparse
 import json
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 
@@ -72,9 +73,11 @@ def inference_rows(recipe: str, device: torch.device, compile_: bool, runs: int)
     return {k: round(v, 3) for k, v in rows.items()}
 
 
-def _train_step(forward: Callable[..., dict], opt: torch.optim.Optimizer, data: dict[str, torch.Tensor], cfg,
-                device: torch.device) -> Callable[[], None]:
+def _train_step(
+    forward: Callable[..., dict], opt: torch.optim.Optimizer, data: dict[str, torch.Tensor], cfg, device: torch.device
+) -> Callable[[], None]:
     """One AMP training step of ``forward`` on ``data``: the recipe's losses, backward, ``opt``."""
+
     def step() -> None:
         opt.zero_grad(set_to_none=True)
         with torch.autocast(device.type, dtype=torch.bfloat16):
@@ -82,6 +85,7 @@ def _train_step(forward: Callable[..., dict], opt: torch.optim.Optimizer, data: 
         loss = compute_losses({k: v.float() for k, v in out.items()}, data, cfg.train.loss)["total"]
         loss.backward()
         opt.step()
+
     return step
 
 
@@ -105,8 +109,10 @@ def onnxruntime_cuda_row(recipe: str, runs: int) -> dict[str, object]:
     except ImportError:
         return {"onnxruntime_cuda": "onnxruntime is not installed"}
     if "CUDAExecutionProvider" not in ort.get_available_providers():
-        return {"onnxruntime_cuda": f"not available (onnxruntime {ort.__version__}, providers "
-                                    f"{ort.get_available_providers()}; the GPU build is onnxruntime-gpu)"}
+        return {
+            "onnxruntime_cuda": f"not available (onnxruntime {ort.__version__}, providers "
+            f"{ort.get_available_providers()}; the GPU build is onnxruntime-gpu)"
+        }
     from efficientfuser.deploy.export import export_onnx
 
     cfg = load_config(recipe)
@@ -135,7 +141,9 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         raise SystemExit("gpu_bench: no CUDA device here (run it on a GPU machine, or pass --device cpu)")
     result: dict[str, object] = {
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-        "torch": torch.__version__, "recipe": args.recipe, "train_batch": args.train_batch,
+        "torch": torch.__version__,
+        "recipe": args.recipe,
+        "train_batch": args.train_batch,
         **inference_rows(args.recipe, device, not args.no_compile, args.runs),
         **training_rows(args.recipe, args.train_batch, device, not args.no_compile, args.steps),
     }

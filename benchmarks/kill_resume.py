@@ -10,6 +10,7 @@ before the first resume point) until the run ends; its final ``last/`` weights m
 reference's (atol 1e-6). ``--every-steps N`` adds resume points every N steps within epochs
 (``train.checkpoint_every_steps``). One line a try, a summary; exit status 1 if any try differs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,15 +28,36 @@ from safetensors.torch import load_file
 from efficientfuser.config import load_config
 from efficientfuser.data.synthetic import make_synthetic_dataset
 
-SETTINGS = ["model.main_size=[64, 64]", "model.focus_size=[64, 64]", "model.decoder_depth=1",
-            "data.camera_size=[64, 144]", "train.num_workers=0", "train.batch_size=4", "train.epochs=4",
-            "train.ema_decay=0.5"]
-STEPS_PER_EPOCH = 8                   # 4 routes x (12 - 4) samples / batch 4
+SETTINGS = [
+    "model.main_size=[64, 64]",
+    "model.focus_size=[64, 64]",
+    "model.decoder_depth=1",
+    "data.camera_size=[64, 144]",
+    "train.num_workers=0",
+    "train.batch_size=4",
+    "train.epochs=4",
+    "train.ema_decay=0.5",
+]
+STEPS_PER_EPOCH = 8  # 4 routes x (12 - 4) samples / batch 4
 
 
 def train(data: Path, out: Path, settings: list[str], resume: bool = False) -> subprocess.Popen:
-    args = [sys.executable, "-m", "efficientfuser.cli", "train", "--config", "cpu_tiny", "--data", str(data),
-            "--accelerator", "cpu", "--out", str(out), "--set", *settings]
+    args = [
+        sys.executable,
+        "-m",
+        "efficientfuser.cli",
+        "train",
+        "--config",
+        "cpu_tiny",
+        "--data",
+        str(data),
+        "--accelerator",
+        "cpu",
+        "--out",
+        str(out),
+        "--set",
+        *settings,
+    ]
     if resume:
         args += ["--resume", str(out / "checkpoints" / "last.ckpt")]
     return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -92,8 +114,10 @@ def main() -> int:
         diff = largest_difference(args.out / "reference", out)
         worst = max(worst, diff)
         failed += diff > 1e-6
-        print(f"try {k}: killed at {delay:5.1f} s{' (had ended)' if ended else ''}; resumed from {point}; "
-              f"largest weight difference {diff:.2e} {'ok' if diff <= 1e-6 else 'DIFFERS'}")
+        print(
+            f"try {k}: killed at {delay:5.1f} s{' (had ended)' if ended else ''}; resumed from {point}; "
+            f"largest weight difference {diff:.2e} {'ok' if diff <= 1e-6 else 'DIFFERS'}"
+        )
     print(f"{args.tries - failed}/{args.tries} tries equal to the uninterrupted run (largest difference {worst:.2e})")
     return 1 if failed else 0
 

@@ -8,6 +8,7 @@ camera``) and the top-down views of ``sim_bev`` (the reference, in the same run)
 the same scene and timed, on one thread. Prints the median and 90th percentile milliseconds per
 step of each and their ratio.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,7 +36,7 @@ def main() -> int:
     camera_world = SimWorld(cfg.sim, cfg.agent, camera_rig(cfg))
     topdown_world = SimWorld(bev.sim, bev.agent)
     times = {"camera": [], "topdown": []}
-    routes = [r for r in get_suite("sim-short") if r.map_name == "signal"][:args.routes]
+    routes = [r for r in get_suite("sim-short") if r.map_name == "signal"][: args.routes]
     for route in routes:
         obs = camera_world.reset(route)
         topdown_world.reset(route)

@@ -1,2 +1,3 @@
 """EfficientFuser: a compact end-to-end driving network."""
+
 __version__ = "0.1.0"

@@ -12,6 +12,7 @@ sweep resumes from: ``runs/<variant>_seed<k>.json`` and ``mixing/<mode>.json`` (
 finished drive, written atomically), and the tables ``ablation.md``, ``ablation.json`` and
 ``ablation.png``. Interrupted, the same command goes on with what has no record.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,7 +34,7 @@ class Variant:
     overrides: tuple[str, ...]
 
 
-ABLATION_RECIPE = "ablation_"          # variant X is the recipe ablation_X
+ABLATION_RECIPE = "ablation_"  # variant X is the recipe ablation_X
 DEFAULT_VARIANTS = ("full", "no_focus", "no_cross_attention", "no_tokens")
 
 
@@ -43,17 +44,19 @@ def ablation_variants() -> dict[str, Variant]:
     (the tables' order), then the others by name."""
     names = [n.removeprefix(ABLATION_RECIPE) for n in recipe_names() if n.startswith(ABLATION_RECIPE)]
     order = [*(n for n in DEFAULT_VARIANTS if n in names), *sorted(set(names) - set(DEFAULT_VARIANTS))]
-    return {n: Variant(recipe_summary(ABLATION_RECIPE + n), tuple(recipe_overrides(ABLATION_RECIPE + n)))
-            for n in order}
+    return {
+        n: Variant(recipe_summary(ABLATION_RECIPE + n), tuple(recipe_overrides(ABLATION_RECIPE + n))) for n in order
+    }
 
 
 VARIANTS: dict[str, Variant] = ablation_variants()
 
+
 @dataclass(frozen=True)
 class MixingMode:
     what: str
-    changes: dict[str, object]          # to the checkpoint's config
-    objective: Optional[str] = None     # calibrate the copy's k by this (calibrate-mixing)
+    changes: dict[str, object]  # to the checkpoint's config
+    objective: Optional[str] = None  # calibrate the copy's k by this (calibrate-mixing)
 
 
 # "dynamic_calibrated" is the run itself (calibrated by the recipe's demo.calibration_objective)
@@ -65,8 +68,7 @@ MIXING_MODES: dict[str, MixingMode] = {
     "control": MixingMode("control branch only", {"control.mixing": "control"}),
     "trajectory": MixingMode("trajectory branch only", {"control.mixing": "trajectory"}),
 }
-RECORD_KEYS = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes",
-               "statuses")
+RECORD_KEYS = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes", "statuses")
 
 
 @dataclass
@@ -103,16 +105,19 @@ def read_record(path: Path) -> Optional[dict]:
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: not a JSON record ({exc.msg}, line {exc.lineno}); "
-                          "delete it to run it again") from exc
+        raise ConfigError(
+            f"{path}: not a JSON record ({exc.msg}, line {exc.lineno}); delete it to run it again"
+        ) from exc
 
 
 def drive_record(summary: dict) -> dict:
     """What a record keeps of an evaluation summary."""
     per_km = summary.get("infractions_per_km_pooled", {})
-    return {**{k: summary[k] for k in RECORD_KEYS},
-            "collisions_vehicle_per_km": per_km.get("collisions_vehicle", 0.0),
-            "red_light_per_km": per_km.get("red_light", 0.0)}
+    return {
+        **{k: summary[k] for k in RECORD_KEYS},
+        "collisions_vehicle_per_km": per_km.get("collisions_vehicle", 0.0),
+        "red_light_per_km": per_km.get("red_light", 0.0),
+    }
 
 
 def link_shared(link: Path, target: Path) -> None:
@@ -146,13 +151,28 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
     checkpoint = train_and_tune(cfg, demo_tunes(cfg), folder)
     d = cfg.demo
     calibration = calibrate_checkpoint(checkpoint, sweep.out / "heldout", d.calibration_objective)
-    summary = evaluate("model", "sim-short", folder / "model" / "results.json", checkpoint, d.workers,
-                       sweep.repetitions, backend=d.backend)
+    summary = evaluate(
+        "model",
+        "sim-short",
+        folder / "model" / "results.json",
+        checkpoint,
+        d.workers,
+        sweep.repetitions,
+        backend=d.backend,
+    )
     size = profile_config(cfg)
-    record = {"variant": variant, "seed": seed, "overrides": list(VARIANTS[variant].overrides),
-              **drive_record(summary), "params_m": round(size.params_m, 4), "gmacs": round(size.gmacs, 4),
-              "calibration": calibration, "checkpoint": str(checkpoint), "wall_s": round(time.time() - t0, 1),
-              "machine": machine_name()}
+    record = {
+        "variant": variant,
+        "seed": seed,
+        "overrides": list(VARIANTS[variant].overrides),
+        **drive_record(summary),
+        "params_m": round(size.params_m, 4),
+        "gmacs": round(size.gmacs, 4),
+        "calibration": calibration,
+        "checkpoint": str(checkpoint),
+        "wall_s": round(time.time() - t0, 1),
+        "machine": machine_name(),
+    }
     write_text(path, json.dumps(record, indent=2))
     return record
 
@@ -166,7 +186,7 @@ def mixing_checkpoint(checkpoint: Path, folder: Path, changes: dict[str, object]
         if source.exists() and not target.exists():
             try:
                 os.link(source, target)
-            except OSError:                            # another file system
+            except OSError:  # another file system
                 shutil.copy2(source, target)
     load_config(checkpoint / "config.yaml", [f"{k}={v}" for k, v in changes.items()]).save(folder / "config.yaml")
     return folder
@@ -182,20 +202,27 @@ def run_mixing(sweep: Sweep, variant: str, base: dict) -> None:
         what = m.what
         if path.exists():
             continue
-        if not m.changes and m.objective is None:     # the run's own drive
+        if not m.changes and m.objective is None:  # the run's own drive
             record = {k: base[k] for k in base if k not in ("calibration", "wall_s", "checkpoint")}
         else:
             checkpoint = Path(base["checkpoint"])
             if not (checkpoint / "model.safetensors").exists():
-                raise ConfigError(f"mixing modes: {checkpoint} is gone; delete {sweep.run_record(variant, 0)} "
-                                  "to train it again")
+                raise ConfigError(
+                    f"mixing modes: {checkpoint} is gone; delete {sweep.run_record(variant, 0)} to train it again"
+                )
             cfg = sweep.config(variant, 0)
             folder = mixing_checkpoint(checkpoint, sweep.out / "mixing" / mode, m.changes)
             print(f"== ablate: mixing {mode} ({what}) with {checkpoint}")
-            calibration = (calibrate_checkpoint(folder, sweep.out / "heldout", m.objective)
-                           if m.objective else None)
-            summary = evaluate("model", "sim-short", folder / "results.json", folder, cfg.demo.workers,
-                               sweep.repetitions, backend=cfg.demo.backend)
+            calibration = calibrate_checkpoint(folder, sweep.out / "heldout", m.objective) if m.objective else None
+            summary = evaluate(
+                "model",
+                "sim-short",
+                folder / "results.json",
+                folder,
+                cfg.demo.workers,
+                sweep.repetitions,
+                backend=cfg.demo.backend,
+            )
             record = {**drive_record(summary), **({"calibration": calibration} if calibration else {})}
         record = {"mode": mode, "what": what, "variant": variant, **record}
         write_text(path, json.dumps(record, indent=2))
@@ -217,13 +244,17 @@ def variant_rows(records: list[dict]) -> list[dict]:
     for name in dict.fromkeys(r["variant"] for r in records):
         runs = [r for r in records if r["variant"] == name]
         ds, se = mean_and_stderr([r["driving_score"] for r in runs])
-        row = {"variant": name, "what": VARIANTS[name].what, "seeds": sorted(r["seed"] for r in runs),
-               "driving_score": ds, "driving_score_se": se,
-               "seed_scores": [r["driving_score"] for r in sorted(runs, key=lambda r: r["seed"])]}
+        row = {
+            "variant": name,
+            "what": VARIANTS[name].what,
+            "seeds": sorted(r["seed"] for r in runs),
+            "driving_score": ds,
+            "driving_score_se": se,
+            "seed_scores": [r["driving_score"] for r in sorted(runs, key=lambda r: r["seed"])],
+        }
         for key in ("route_completion", "infraction_penalty", "collisions_vehicle_per_km", "red_light_per_km"):
             row[key] = mean_and_stderr([r[key] for r in runs])[0]
-        row.update(params_m=runs[0]["params_m"], gmacs=runs[0]["gmacs"],
-                   wall_s=sum(r["wall_s"] for r in runs))
+        row.update(params_m=runs[0]["params_m"], gmacs=runs[0]["gmacs"], wall_s=sum(r["wall_s"] for r in runs))
         rows.append(row)
     return rows
 
@@ -232,24 +263,37 @@ def markdown_tables(rows: list[dict], mixing: dict[str, dict], meta: dict) -> st
     def se(v: Optional[float]) -> str:
         return "" if v is None else f" ± {v:.1f}"
 
-    lines = [f"Machine: {meta['machine']}. Recipe `{meta['recipe']}`, sim-short x {meta['repetitions']} "
-             f"repetitions a run; DS ± its standard error across seeds.", "",
-             "| variant | seeds | DS | per seed | RC | penalty | collisions / km | red lights / km | "
-             "params M | GMACs | wall |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Machine: {meta['machine']}. Recipe `{meta['recipe']}`, sim-short x {meta['repetitions']} "
+        f"repetitions a run; DS ± its standard error across seeds.",
+        "",
+        "| variant | seeds | DS | per seed | RC | penalty | collisions / km | red lights / km | "
+        "params M | GMACs | wall |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['variant']} ({r['what']}) | {len(r['seeds'])} | {r['driving_score']:.1f}"
-                     f"{se(r['driving_score_se'])} | {' / '.join(f'{s:.1f}' for s in r['seed_scores'])} | "
-                     f"{r['route_completion']:.1f} | {r['infraction_penalty']:.3f} | "
-                     f"{r['collisions_vehicle_per_km']:.2f} | {r['red_light_per_km']:.2f} | {r['params_m']:.2f} | "
-                     f"{r['gmacs']:.3f} | {r['wall_s'] / 60:.0f} min |")
+        lines.append(
+            f"| {r['variant']} ({r['what']}) | {len(r['seeds'])} | {r['driving_score']:.1f}"
+            f"{se(r['driving_score_se'])} | {' / '.join(f'{s:.1f}' for s in r['seed_scores'])} | "
+            f"{r['route_completion']:.1f} | {r['infraction_penalty']:.3f} | "
+            f"{r['collisions_vehicle_per_km']:.2f} | {r['red_light_per_km']:.2f} | {r['params_m']:.2f} | "
+            f"{r['gmacs']:.3f} | {r['wall_s'] / 60:.0f} min |"
+        )
     if mixing:
-        lines += ["", f"Mixing modes, one model ({next(iter(mixing.values()))['variant']}, seed 0); DS ± its "
-                  "standard error over the routes driven:", "",
-                  "| mode | DS | RC | penalty | collisions / km | red lights / km |", "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"Mixing modes, one model ({next(iter(mixing.values()))['variant']}, seed 0); DS ± its "
+            "standard error over the routes driven:",
+            "",
+            "| mode | DS | RC | penalty | collisions / km | red lights / km |",
+            "|---|---|---|---|---|---|",
+        ]
         for mode, m in mixing.items():
-            lines.append(f"| {mode} ({m['what']}) | {m['driving_score']:.1f}{se(m['driving_score_stderr'])} | "
-                         f"{m['route_completion']:.1f} | {m['infraction_penalty']:.3f} | "
-                         f"{m['collisions_vehicle_per_km']:.2f} | {m['red_light_per_km']:.2f} |")
+            lines.append(
+                f"| {mode} ({m['what']}) | {m['driving_score']:.1f}{se(m['driving_score_stderr'])} | "
+                f"{m['route_completion']:.1f} | {m['infraction_penalty']:.3f} | "
+                f"{m['collisions_vehicle_per_km']:.2f} | {m['red_light_per_km']:.2f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -270,8 +314,13 @@ def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path) -> Path:
     ax.set_title("variants: mean ± s.e. across seeds", fontsize=9)
     bx = fig.add_subplot(1, 2, 2)
     modes = list(mixing)
-    bx.bar(range(len(modes)), [mixing[m]["driving_score"] for m in modes],
-           yerr=[mixing[m]["driving_score_stderr"] or 0.0 for m in modes], color="#55a868", capsize=4)
+    bx.bar(
+        range(len(modes)),
+        [mixing[m]["driving_score"] for m in modes],
+        yerr=[mixing[m]["driving_score_stderr"] or 0.0 for m in modes],
+        color="#55a868",
+        capsize=4,
+    )
     bx.set_xticks(range(len(modes)))
     bx.set_xticklabels(modes, fontsize=8, rotation=15)
     bx.set_title("mixing modes, one model: ± s.e. over routes", fontsize=9)
@@ -298,8 +347,7 @@ def finished_records(sweep: Sweep) -> list[dict]:
 
 def finished_mixing(sweep: Sweep) -> dict[str, dict]:
     """Every mixing-mode record in ``--results``, in MIXING_MODES' order."""
-    return {mode: done for mode in MIXING_MODES
-            if (done := read_record(sweep.mixing_record(mode))) is not None}
+    return {mode: done for mode in MIXING_MODES if (done := read_record(sweep.mixing_record(mode))) is not None}
 
 
 def write_tables(sweep: Sweep) -> None:
@@ -307,18 +355,25 @@ def write_tables(sweep: Sweep) -> None:
     rows, mixing = variant_rows(records), finished_mixing(sweep)
     # the machines that trained the runs (one seed draws another network on each kind of CPU)
     machines = "; ".join(dict.fromkeys(r.get("machine", "not recorded") for r in records))
-    meta = {"machine": machines, "recipe": sweep.recipe, "overrides": sweep.overrides,
-            "repetitions": sweep.repetitions}
-    write_text(sweep.results / "ablation.json", json.dumps({"meta": meta, "variants": rows, "mixing": mixing},
-                                                           indent=2))
+    meta = {"machine": machines, "recipe": sweep.recipe, "overrides": sweep.overrides, "repetitions": sweep.repetitions}
+    write_text(
+        sweep.results / "ablation.json", json.dumps({"meta": meta, "variants": rows, "mixing": mixing}, indent=2)
+    )
     write_text(sweep.results / "ablation.md", markdown_tables(rows, mixing, meta))
     plot_rows(rows, mixing, sweep.results / "ablation.png")
 
 
-def ablate_command(recipe: str = "sim_demo", variants: Optional[list[str]] = None, seeds: int = 3,
-                   out: Path = Path("outputs/ablate"), results: Path = Path("outputs/ablate/results"),
-                   repetitions: int = 0, mixing: bool = True, mixing_variant: str = "full",
-                   set: Optional[list[str]] = None) -> int:
+def ablate_command(
+    recipe: str = "sim_demo",
+    variants: Optional[list[str]] = None,
+    seeds: int = 3,
+    out: Path = Path("outputs/ablate"),
+    results: Path = Path("outputs/ablate/results"),
+    repetitions: int = 0,
+    mixing: bool = True,
+    mixing_variant: str = "full",
+    set: Optional[list[str]] = None,
+) -> int:
     """Train and drive the paper's ablations on the embedded simulator, as `demo` trains its model.
 
     --variants (default: full no_focus no_cross_attention no_tokens; also depth1 depth4

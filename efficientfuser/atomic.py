@@ -7,13 +7,14 @@ within one file system) and the folder's entry flushed too. A crash before the r
 target as it was, and at worst a hidden ``.<stem>.<pid>.<tag>.tmp<suffix>`` beside it (the
 suffix kept for writers that go by it).
 """
+
 from __future__ import annotations
 
 import os
 import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 
 def _fsync(path: Path) -> None:

@@ -4,6 +4,7 @@ The configuration is read back from the checkpoint's folder, never rebuilt from 
 the weights load strictly: a checkpoint that does not fit the network it describes fails with
 the missing, unexpected and mismatched keys named.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,7 +14,7 @@ from efficientfuser.atomic import write_bytes
 from efficientfuser.config import Config, load_config
 from efficientfuser.weights import WeightsError, load_strict, read_state_dict
 
-if TYPE_CHECKING:   # the network (torch) is imported by the functions that build or save one
+if TYPE_CHECKING:  # the network (torch) is imported by the functions that build or save one
     from efficientfuser.model import EfficientFuser
 
 WEIGHTS_FILE = "model.safetensors"

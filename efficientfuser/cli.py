@@ -1,12 +1,13 @@
 """The ``efficientfuser`` command: each subcommand is a plain typed function elsewhere.
 
 The parser for a subcommand is built from its function's signature: a parameter without a
-default is positional (keyword-only: a required ``--flag``), one with a default is ``--flag`` (underscores become dashes), ``bool``
-defaults give ``--flag/--no-flag``, ``list[str]`` takes several values, and a parameter typed
-with a dataclass of options gives one ``--flag`` a field, gathered into it. The function's
-docstring is the help text. Modules are imported only when their command runs, so
+default is positional (keyword-only: a required ``--flag``), one with a default is ``--flag``
+(underscores become dashes), ``bool`` defaults give ``--flag/--no-flag``, ``list[str]`` takes
+several values, and a parameter typed with a dataclass of options gives one ``--flag`` a field,
+gathered into it. The function's docstring is the help text. Modules are imported only when their command runs, so
 ``efficientfuser --help`` stays fast.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,8 +17,9 @@ import inspect
 import sys
 import types
 import typing
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from efficientfuser.errors import FILE_ERRORS, USER_ERROR_STATUS, UserError, one_line
 
@@ -58,8 +60,7 @@ def _add_parameter(parser: argparse.ArgumentParser, param: inspect.Parameter, hi
     flag = "--" + param.name.replace("_", "-")
     required = param.default is inspect.Parameter.empty
     if hint is bool:
-        parser.add_argument(flag, action=argparse.BooleanOptionalAction,
-                            default=False if required else param.default)
+        parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=False if required else param.default)
         return
     kind: Any = hint if hint in (int, float, str) else (Path if hint is Path else str)
     nargs = None
@@ -74,8 +75,7 @@ def _add_parameter(parser: argparse.ArgumentParser, param: inspect.Parameter, hi
         # a repeatable list flag: `--set a=1 --set b=2` and `--set a=1 b=2` both give [a=1, b=2]
         parser.add_argument(flag, type=kind, nargs="+", action="extend", default=None, dest=param.name)
     else:
-        parser.add_argument(flag, type=kind, nargs=nargs, default=param.default,
-                            dest=param.name)
+        parser.add_argument(flag, type=kind, nargs=nargs, default=param.default, dest=param.name)
 
 
 def _options_class(hint: Any) -> Any:
@@ -135,8 +135,12 @@ def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, Callable[...
         if wanted:
             func = _load(target)
             doc = inspect.getdoc(func) or ""
-            sub = holder.add_parser(leaf, help=doc.splitlines()[0] if doc else None, description=doc,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
+            sub = holder.add_parser(
+                leaf,
+                help=doc.splitlines()[0] if doc else None,
+                description=doc,
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+            )
             _parser_for(func, sub)
             sub.set_defaults(_func=func)
             chosen = func
@@ -157,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     # other exception is a bug and keeps its traceback
     try:
         # an options dataclass validates its flags as it is built
-        kwargs = _call_arguments(func, {k: v for k, v in vars(ns).items() if k not in ("_func", "command", "subcommand")})
+        kwargs = _call_arguments(
+            func, {k: v for k, v in vars(ns).items() if k not in ("_func", "command", "subcommand")}
+        )
         result = func(**kwargs)
     except (UserError, *FILE_ERRORS) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)

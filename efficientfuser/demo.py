@@ -10,6 +10,7 @@ adds ``data/interventions_r`` and ``model_tuned_r``; with the onnx backend each 
 ``best/`` also holds its ``model.onnx``), ``<policy>/results.json``
 (leaderboard format), ``report.md`` and ``summary.json``.
 """
+
 from __future__ import annotations
 
 import json
@@ -21,11 +22,10 @@ from typing import Optional
 from efficientfuser.atomic import write_text
 from efficientfuser.config import Config, load_config
 
-DONE = ".done"                        # written last into a finished collection
+DONE = ".done"  # written last into a finished collection
 
 
-def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
-                 set: Optional[list[str]] = None) -> int:
+def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", set: Optional[list[str]] = None) -> int:
     """The whole loop on the embedded simulator, as the recipe's ``demo`` section says.
 
     Collect expert drives; train; then each intervention round: the model drives other
@@ -53,13 +53,24 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     print("[4/4] driving sim-short: model, expert, baseline")
     summaries = {}
     for driver in ("model", "expert", "baseline"):
-        summaries[driver] = evaluate(driver, "sim-short", out / driver / "results.json", checkpoint, d.workers,
-                                     d.repetitions, backend=d.backend, cfg=cfg)
+        summaries[driver] = evaluate(
+            driver,
+            "sim-short",
+            out / driver / "results.json",
+            checkpoint,
+            d.workers,
+            d.repetitions,
+            backend=d.backend,
+            cfg=cfg,
+        )
     keys = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes")
-    summary = {name: {k: s[k] for k in keys} | {"collisions_vehicle": s["infraction_counts"].get("collisions_vehicle", 0)}
-               for name, s in summaries.items()}
+    summary = {
+        name: {k: s[k] for k in keys} | {"collisions_vehicle": s["infraction_counts"].get("collisions_vehicle", 0)}
+        for name, s in summaries.items()
+    }
     summary["model"]["ds_fraction_of_expert"] = round(
-        summaries["model"]["driving_score"] / max(summaries["expert"]["driving_score"], 1e-6), 3)
+        summaries["model"]["driving_score"] / max(summaries["expert"]["driving_score"], 1e-6), 3
+    )
     summary["model"]["checkpoint"] = str(checkpoint)
     summary["model"]["calibration"] = calibration
     summary["wall_s"] = round(time.time() - t0, 1)
@@ -69,12 +80,14 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo",
     write_report(out, summaries, "sim-short", gif_driver=gif)
     print(score_table(summaries))
     # one decimal: 89.7 % must not print as the bar's 90 %
-    print(f"model DS = {summary['model']['ds_fraction_of_expert']:.1%} of the expert's; "
-          f"{out / 'summary.json'} and {out / 'report.md'} written in {summary['wall_s']:.0f} s")
+    print(
+        f"model DS = {summary['model']['ds_fraction_of_expert']:.1%} of the expert's; "
+        f"{out / 'summary.json'} and {out / 'report.md'} written in {summary['wall_s']:.0f} s"
+    )
     return 0
 
 
-HELDOUT = "heldout"                  # under --out: the calibration drives, outside data/
+HELDOUT = "heldout"  # under --out: the calibration drives, outside data/
 
 
 def collect_expert(cfg: Config, out: Path) -> None:
@@ -87,8 +100,10 @@ def collect_expert(cfg: Config, out: Path) -> None:
         return
     d = cfg.demo
     stats = collect_expert_drives("expert", cfg, out, d.episodes, d.waiting_episodes, workers=d.workers)
-    print(f"  expert drives: {stats.kept}/{stats.episodes} kept ({stats.crashed} crashed, dropped), "
-          f"{stats.frames} frames, {stats.waiting_frames} of them yielding, in {out}")
+    print(
+        f"  expert drives: {stats.kept}/{stats.episodes} kept ({stats.crashed} crashed, dropped), "
+        f"{stats.frames} frames, {stats.waiting_frames} of them yielding, in {out}"
+    )
     write_text(out / DONE, "")
 
 
@@ -100,8 +115,7 @@ def collect_heldout(cfg: Config, out: Path) -> None:
     d = cfg.demo
     if d.calibration_episodes + d.calibration_waiting == 0 or (out / DONE).exists():
         return
-    stats = collect_expert_drives("heldout", cfg, out, d.calibration_episodes, d.calibration_waiting,
-                                  workers=d.workers)
+    stats = collect_expert_drives("heldout", cfg, out, d.calibration_episodes, d.calibration_waiting, workers=d.workers)
     print(f"  held-out drives: {stats.kept}/{stats.episodes} kept, {stats.frames} frames in {out}")
     write_text(out / DONE, "")
 
@@ -143,14 +157,21 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
     for r, tune in enumerate(tunes, start=1):
         suffix = "" if r == 1 else f"_{r}"
         tuned = out / f"model_tuned{suffix}"
-        if not (tuned / "best" / "model.safetensors").exists():    # else its round ran before
-            print(f"[3/4] intervention round {r}/{rounds}: the model drives, the expert takes "
-                  f"over where needed; fine-tuning on all the data ({tune.train.epochs} epochs, "
-                  f"weights {tune.data.weights})")
-            stats = intervention_block(checkpoint=checkpoint, out=data / f"interventions{suffix}",
-                                       episodes=d.intervention_episodes, waiting_episodes=d.intervention_waiting,
-                                       block=r - 1 if d.rotate_routes else 0, workers=d.workers,
-                                       backend=d.backend)
+        if not (tuned / "best" / "model.safetensors").exists():  # else its round ran before
+            print(
+                f"[3/4] intervention round {r}/{rounds}: the model drives, the expert takes "
+                f"over where needed; fine-tuning on all the data ({tune.train.epochs} epochs, "
+                f"weights {tune.data.weights})"
+            )
+            stats = intervention_block(
+                checkpoint=checkpoint,
+                out=data / f"interventions{suffix}",
+                episodes=d.intervention_episodes,
+                waiting_episodes=d.intervention_waiting,
+                block=r - 1 if d.rotate_routes else 0,
+                workers=d.workers,
+                backend=d.backend,
+            )
             print(f"  {describe(stats)}; in {data / f'interventions{suffix}'}")
             fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint)
         checkpoint = tuned / "best"
@@ -170,8 +191,9 @@ def prepare_checkpoint(checkpoint: Path, backend: str) -> None:
         export_onnx(model, cfg, graph, dynamo=False)
 
 
-def round_configs(cfg: Config, rounds: int, epochs: int, last_epochs: int,
-                  weights: dict[str, float], freeze: int = 0) -> list[Config]:
+def round_configs(
+    cfg: Config, rounds: int, epochs: int, last_epochs: int, weights: dict[str, float], freeze: int = 0
+) -> list[Config]:
     """The fine-tuning recipe of each intervention round (:func:`finetune_config`): ``epochs``
     epochs each, the last round ``last_epochs`` where that is > 0."""
     per_round = [epochs] * rounds
@@ -180,13 +202,17 @@ def round_configs(cfg: Config, rounds: int, epochs: int, last_epochs: int,
     return [finetune_config(cfg, n, weights, freeze) for n in per_round]
 
 
-def finetune_config(cfg: Config, epochs: int, weights: dict[str, float] | None = None,
-                    freeze: int = 0) -> Config:
+def finetune_config(cfg: Config, epochs: int, weights: dict[str, float] | None = None, freeze: int = 0) -> Config:
     """The recipe for the intervention round: ``epochs`` epochs from the trained weights, the
     first at half the recipe's learning rate, the rest at its second-phase rate; ``weights``
     (``data.weights``) replace the recipe's sampling weights when given; the image path's
     first ``freeze`` stages held fixed (``train.freeze_image_stages``)."""
     t = cfg.train
     data = cfg.data if weights is None else replace(cfg.data, weights=dict(weights))
-    return replace(cfg, data=data, train=replace(t, epochs=epochs, lr=t.lr / 2, second_phase_epoch=1,
-                                                 halve_every=max(epochs, 1), freeze_image_stages=freeze))
+    return replace(
+        cfg,
+        data=data,
+        train=replace(
+            t, epochs=epochs, lr=t.lr / 2, second_phase_epoch=1, halve_every=max(epochs, 1), freeze_image_stages=freeze
+        ),
+    )

@@ -6,6 +6,7 @@ it as one line, ``error: <file or field>: <what>``, with exit status 2. Everythi
 and keeps its traceback. Each package raises its own subclass (``ConfigError``, ``DataError``,
 ``WeightsError``, ...), so callers can still tell the kinds apart.
 """
+
 from __future__ import annotations
 
 # the exit status of a run refused for a bad input
@@ -13,8 +14,7 @@ USER_ERROR_STATUS = 2
 
 # operating-system errors that name a file the user gave (a missing --data folder, an --out
 # that is a file, a results path without read permission): reported as user errors too
-FILE_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
-               PermissionError)
+FILE_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
 
 
 class UserError(Exception):

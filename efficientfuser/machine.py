@@ -3,6 +3,7 @@
 Cloud VMs often report only a vendor line ("AMD EPYC") for CPUs of different generations that
 run the same code at very different speeds, so the line also names the CPU family and model and
 the vector extensions that decide the speed of matrix products."""
+
 from __future__ import annotations
 
 import os

@@ -10,6 +10,7 @@ CARLA for the same ones.
 The mount is in CARLA's vehicle frame: x forward, y right, z up, metres from the vehicle's
 centre at ground level; pitch, roll and yaw are 0 (TCP's rig).
 """
+
 from __future__ import annotations
 
 import math
@@ -44,16 +45,22 @@ class CameraSpec:
 
     def describe(self) -> dict:
         """The camera as a JSON-ready dict: its fields, K, and the mount as extrinsics."""
-        return {**asdict(self), "focal_px": self.focal_px, "intrinsics": self.intrinsics(),
-                "extrinsics": {"frame": "vehicle (x forward, y right, z up), metres",
-                               "translation": [self.x, self.y, self.z],
-                               "rotation_rpy_deg": [0.0, 0.0, 0.0]}}
+        return {
+            **asdict(self),
+            "focal_px": self.focal_px,
+            "intrinsics": self.intrinsics(),
+            "extrinsics": {
+                "frame": "vehicle (x forward, y right, z up), metres",
+                "translation": [self.x, self.y, self.z],
+                "rotation_rpy_deg": [0.0, 0.0, 0.0],
+            },
+        }
 
 
 @dataclass(frozen=True)
 class Rig:
     front: CameraSpec
-    focus: Optional[CameraSpec]   # None: the focus view is the centre crop of the front image
+    focus: Optional[CameraSpec]  # None: the focus view is the centre crop of the front image
 
     @property
     def cameras(self) -> list[CameraSpec]:

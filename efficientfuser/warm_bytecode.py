@@ -10,6 +10,7 @@ this way, and the imports after it as fast.
 
     python -m efficientfuser.warm_bytecode
 """
+
 from __future__ import annotations
 
 import importlib
@@ -19,13 +20,23 @@ import warnings
 
 # imported lazily by the project (exports, loggers, reports, the tests), so not reached by
 # importing its modules alone
-LAZY_IMPORTS = ("torch.onnx", "onnx", "onnxruntime", "onnxscript", "lightning.pytorch",
-                "tensorboard", "matplotlib.pyplot", "imageio.v2", "fvcore.nn", "pytest")
+LAZY_IMPORTS = (
+    "torch.onnx",
+    "onnx",
+    "onnxruntime",
+    "onnxscript",
+    "lightning.pytorch",
+    "tensorboard",
+    "matplotlib.pyplot",
+    "imageio.v2",
+    "fvcore.nn",
+    "pytest",
+)
 
 
 def main() -> int:
     sys.dont_write_bytecode = False
-    warnings.simplefilter("ignore")                  # import-time deprecation notices
+    warnings.simplefilter("ignore")  # import-time deprecation notices
     for name in LAZY_IMPORTS:
         importlib.import_module(name)
     import efficientfuser

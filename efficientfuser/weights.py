@@ -1,12 +1,13 @@
 """Reading tensor files safely and loading them strictly (shared by checkpoints and backbones)."""
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional, Type
+from typing import TYPE_CHECKING, Optional
 
 from efficientfuser.errors import UserError
 
-if TYPE_CHECKING:   # torch is imported where tensors are read: the ONNX path runs without it
+if TYPE_CHECKING:  # torch is imported where tensors are read: the ONNX path runs without it
     import torch
 
 
@@ -14,7 +15,7 @@ class WeightsError(UserError, RuntimeError):
     """A weights file that cannot be read, or does not fit the network; names the file."""
 
 
-def read_state_dict(path: str | Path, error: Type[Exception] = WeightsError) -> dict[str, torch.Tensor]:
+def read_state_dict(path: str | Path, error: type[Exception] = WeightsError) -> dict[str, torch.Tensor]:
     """Tensors from .safetensors or a torch file read with ``weights_only=True`` (a pickle of
     anything else is refused). A Lightning checkpoint gives its ``state_dict`` without the
     ``model.`` prefix."""
@@ -27,7 +28,7 @@ def read_state_dict(path: str | Path, error: Type[Exception] = WeightsError) -> 
 
         try:
             return load_file(str(path))
-        except (SafetensorError, OSError, ValueError) as exc:   # truncated, or not safetensors
+        except (SafetensorError, OSError, ValueError) as exc:  # truncated, or not safetensors
             raise error(f"{path}: not a readable safetensors file ({exc})") from None
     import torch
 
@@ -49,16 +50,19 @@ def state_mismatch(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor])
     unexpected and mismatched keys (the first 10 of each)."""
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
-    mismatched = sorted(f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-                        for k in set(own) & set(state) if state[k].shape != own[k].shape)
+    mismatched = sorted(
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in set(own) & set(state)
+        if state[k].shape != own[k].shape
+    )
     if not (missing or unexpected or mismatched):
         return None
-    return (f"missing keys: {missing[:10]}; unexpected keys: {unexpected[:10]}; "
-            f"mismatched shapes: {mismatched[:10]}")
+    return f"missing keys: {missing[:10]}; unexpected keys: {unexpected[:10]}; mismatched shapes: {mismatched[:10]}"
 
 
-def load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], source: str | Path,
-                error: Type[Exception] = WeightsError) -> None:
+def load_strict(
+    module: torch.nn.Module, state: dict[str, torch.Tensor], source: str | Path, error: type[Exception] = WeightsError
+) -> None:
     """``module.load_state_dict(state, strict=True)``, failing with every missing, unexpected
     and mismatched key named (the first 10 of each)."""
     problem = state_mismatch(module.state_dict(), state)

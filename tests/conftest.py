@@ -15,9 +15,10 @@ def _no_handler_on_a_closed_stream():
     import sys
 
     yield
-    loggers = [logging.getLogger()] + [v for v in logging.root.manager.loggerDict.values()
-                                       if isinstance(v, logging.Logger)]
+    loggers = [logging.getLogger()] + [
+        v for v in logging.root.manager.loggerDict.values() if isinstance(v, logging.Logger)
+    ]
     for logger in loggers:
         for handler in logger.handlers:
             if type(handler) is logging.StreamHandler and handler.stream is not sys.__stderr__:
-                handler.stream = sys.__stderr__    # not setStream: it flushes the closed one
+                handler.stream = sys.__stderr__  # not setStream: it flushes the closed one

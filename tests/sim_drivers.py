@@ -1,7 +1,8 @@
 """A driver for tests: replays fixed controls."""
+
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 
 class ScriptedDriver:

@@ -1,5 +1,6 @@
 """efficientfuser ablate: the sweep's order, its records, resuming, and the tables (the training,
 the collection and the drives replaced by fakes: each is tested where it lives)."""
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,15 @@ from efficientfuser.machine import machine_name
 
 
 def fake_summary(ds: float) -> dict:
-    return {"driving_score": ds, "driving_score_stderr": 1.0, "route_completion": 90.0, "infraction_penalty": 0.9,
-            "routes": 32, "statuses": {"Completed": 30}, "infractions_per_km_pooled": {"collisions_vehicle": 0.5}}
+    return {
+        "driving_score": ds,
+        "driving_score_stderr": 1.0,
+        "route_completion": 90.0,
+        "infraction_penalty": 0.9,
+        "routes": 32,
+        "statuses": {"Completed": 30},
+        "infractions_per_km_pooled": {"collisions_vehicle": 0.5},
+    }
 
 
 @pytest.fixture
@@ -41,6 +49,7 @@ def fakes(monkeypatch, tmp_path):
         calls["collect"] += 1
 
     monkeypatch.setattr(demo, "train_and_tune", train_and_tune)
+
     def calibrate_checkpoint(checkpoint, heldout, objective):
         calls["calibrate"].append((Path(checkpoint).parent.name, objective))
         return {"k_c": 2.0, "k_w": 1.0, "objective": objective}
@@ -54,15 +63,20 @@ def fakes(monkeypatch, tmp_path):
 
 
 def sweep(tmp_path, **kw) -> int:
-    return ablate_command(variants=["full", "no_focus"], seeds=2, out=tmp_path / "out", results=tmp_path / "res",
-                          repetitions=1, **kw)
+    return ablate_command(
+        variants=["full", "no_focus"], seeds=2, out=tmp_path / "out", results=tmp_path / "res", repetitions=1, **kw
+    )
 
 
 def test_a_sweep_runs_seeds_outermost_and_writes_every_record(fakes, tmp_path):
     assert sweep(tmp_path) == 0
     assert [(v, s, focus) for v, s, focus, _ in fakes["train"]] == [
-        ("full", 0, True), ("no_focus", 0, False), ("full", 1, True), ("no_focus", 1, False)]
-    assert {n for *_, n in fakes["train"]} == {3}                       # the demo's three rounds
+        ("full", 0, True),
+        ("no_focus", 0, False),
+        ("full", 1, True),
+        ("no_focus", 1, False),
+    ]
+    assert {n for *_, n in fakes["train"]} == {3}  # the demo's three rounds
     runs = sorted(p.name for p in (tmp_path / "res" / "runs").iterdir())
     assert runs == ["full_seed0.json", "full_seed1.json", "no_focus_seed0.json", "no_focus_seed1.json"]
     record = json.loads((tmp_path / "res" / "runs" / "full_seed1.json").read_text())
@@ -70,15 +84,27 @@ def test_a_sweep_runs_seeds_outermost_and_writes_every_record(fakes, tmp_path):
     assert record["calibration"] == {"k_c": 2.0, "k_w": 1.0, "objective": "branch_choice"}
     assert record["collisions_vehicle_per_km"] == 0.5 and record["params_m"] == 7.2
     assert record["machine"] == machine_name()
-    modes = {json.loads(p.read_text())["mode"]: json.loads(p.read_text())["driving_score"]
-             for p in (tmp_path / "res" / "mixing").iterdir()}
-    assert modes == {"dynamic_calibrated": 85.0, "dynamic_mix_error": 85.0, "dynamic_k1": 85.0, "tcp": 80.0,
-                     "control": 80.0, "trajectory": 80.0}
+    modes = {
+        json.loads(p.read_text())["mode"]: json.loads(p.read_text())["driving_score"]
+        for p in (tmp_path / "res" / "mixing").iterdir()
+    }
+    assert modes == {
+        "dynamic_calibrated": 85.0,
+        "dynamic_mix_error": 85.0,
+        "dynamic_k1": 85.0,
+        "tcp": 80.0,
+        "control": 80.0,
+        "trajectory": 80.0,
+    }
     # the mixing copies drive the full model's seed-0 weights with only the mixing changed
     copies = {ckpt.name: (ckpt, mixing) for ckpt, mixing, _ in fakes["evaluate"] if "mixing" in ckpt.parts}
     assert {name: mixing for name, (_, mixing) in copies.items()} == {
-        "dynamic_mix_error": "dynamic", "dynamic_k1": "dynamic", "tcp": "tcp", "control": "control",
-        "trajectory": "trajectory"}
+        "dynamic_mix_error": "dynamic",
+        "dynamic_k1": "dynamic",
+        "tcp": "tcp",
+        "control": "control",
+        "trajectory": "trajectory",
+    }
     assert (copies["tcp"][0] / "model.safetensors").read_bytes() == b"weights"
     k1 = load_config(copies["dynamic_k1"][0] / "config.yaml")
     assert (k1.model.k_c, k1.model.k_w) == (1.0, 1.0)
@@ -100,29 +126,32 @@ def test_an_interrupted_sweep_runs_only_what_has_no_record(fakes, tmp_path):
     fakes["evaluate"].clear()
     sweep(tmp_path)
     assert [(v, s) for v, s, *_ in fakes["train"]] == [("no_focus", 1)]
-    assert [c.name for c, _, _ in fakes["evaluate"]] == ["tcp", "best"]     # a copy, then the run's checkpoint
+    assert [c.name for c, _, _ in fakes["evaluate"]] == ["tcp", "best"]  # a copy, then the run's checkpoint
 
 
 def test_a_call_with_fewer_variants_or_seeds_keeps_every_row_already_driven(fakes, tmp_path):
     sweep(tmp_path)
     fakes["train"].clear()
-    ablate_command(variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res", repetitions=1,
-                   mixing=False)
+    ablate_command(
+        variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res", repetitions=1, mixing=False
+    )
     assert [(v, s) for v, s, *_ in fakes["train"]] == [("depth1", 0)]
     table = (tmp_path / "res" / "ablation.md").read_text()
     assert "| full (the full model) | 2 | 85.5 ± 0.5 | 85.0 / 86.0 |" in table
     assert "| no_focus (" in table and "| depth1 (decoder depth 1) | 1 | 85.0 | 85.0 |" in table
-    assert "| tcp (TCP's fixed mix" in table                                # the mixing table kept too
+    assert "| tcp (TCP's fixed mix" in table  # the mixing table kept too
     rows = json.loads((tmp_path / "res" / "ablation.json").read_text())["variants"]
     assert [r["variant"] for r in rows] == ["full", "no_focus", "depth1"]
     (tmp_path / "res" / "runs" / "bigger_seed0.json").write_text(json.dumps({"variant": "bigger", "seed": 0}))
     with pytest.raises(ConfigError, match="bigger_seed0.json: variant 'bigger'"):
-        ablate_command(variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res",
-                       repetitions=1, mixing=False)
-    (tmp_path / "res" / "runs" / "bigger_seed0.json").write_text('{"variant": "dep')   # cut short
+        ablate_command(
+            variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res", repetitions=1, mixing=False
+        )
+    (tmp_path / "res" / "runs" / "bigger_seed0.json").write_text('{"variant": "dep')  # cut short
     with pytest.raises(ConfigError, match="bigger_seed0.json: not a JSON record"):
-        ablate_command(variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res",
-                       repetitions=1, mixing=False)
+        ablate_command(
+            variants=["depth1"], seeds=1, out=tmp_path / "out", results=tmp_path / "res", repetitions=1, mixing=False
+        )
 
 
 def test_bad_arguments_are_named(fakes, tmp_path):
@@ -135,11 +164,23 @@ def test_bad_arguments_are_named(fakes, tmp_path):
 
 
 def test_rows_average_the_seeds_with_their_standard_error():
-    records = [{"variant": "full", "seed": s, "driving_score": ds, "route_completion": 90.0, "infraction_penalty": 0.9,
-                "collisions_vehicle_per_km": 1.0, "red_light_per_km": 0.0, "params_m": 7.2, "gmacs": 0.1,
-                "wall_s": 600.0} for s, ds in enumerate([80.0, 84.0, 88.0])]
+    records = [
+        {
+            "variant": "full",
+            "seed": s,
+            "driving_score": ds,
+            "route_completion": 90.0,
+            "infraction_penalty": 0.9,
+            "collisions_vehicle_per_km": 1.0,
+            "red_light_per_km": 0.0,
+            "params_m": 7.2,
+            "gmacs": 0.1,
+            "wall_s": 600.0,
+        }
+        for s, ds in enumerate([80.0, 84.0, 88.0])
+    ]
     (row,) = variant_rows(records)
-    assert row["driving_score"] == 84.0 and row["driving_score_se"] == pytest.approx(4.0 / 3 ** 0.5)
+    assert row["driving_score"] == 84.0 and row["driving_score_se"] == pytest.approx(4.0 / 3**0.5)
     assert row["wall_s"] == 1800.0 and row["seed_scores"] == [80.0, 84.0, 88.0]
     assert mean_and_stderr([5.0]) == (5.0, None)
 

@@ -1,4 +1,5 @@
 """Decoder attention maps (paper Fig. 5): numbers, the figure, the command and its errors."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,14 @@ from efficientfuser.checkpoint import load_checkpoint, save_checkpoint
 from efficientfuser.config import load_config
 from efficientfuser.data.features import model_inputs
 from efficientfuser.data.synthetic import make_synthetic_dataset, synthetic_image
-from efficientfuser.eval.attention import (AttentionError, attention_command, attention_for,
-                                           attention_maps, image_attention, upsample)
+from efficientfuser.eval.attention import (
+    AttentionError,
+    attention_command,
+    attention_for,
+    attention_maps,
+    image_attention,
+    upsample,
+)
 from efficientfuser.model import build_model
 
 
@@ -28,8 +35,7 @@ def tiny(tmp_path_factory):
     model, cfg = load_checkpoint(root / "ckpt")
     rgb = synthetic_image(cfg.data.camera_size, 0.7, np.random.default_rng(0))
     Image.fromarray(rgb).save(root / "frame.png")
-    inputs = {k: torch.from_numpy(v) for k, v in
-              model_inputs(rgb, 5.0, np.array([12.0, -2.0]), 4, cfg).items()}
+    inputs = {k: torch.from_numpy(v) for k, v in model_inputs(rgb, 5.0, np.array([12.0, -2.0]), 4, cfg).items()}
     yield {"root": root, "cfg": cfg, "model": model, "rgb": rgb, "inputs": inputs}
     torch.set_num_threads(threads)
 
@@ -45,15 +51,19 @@ def test_attention_rows_are_softmax_and_match_the_forward_pass(tiny):
         ref = model(**{k: v[None] for k, v in inputs.items()}, need_attention=True)["attention"][0]
     for layer in range(layers):
         for head in range(heads):
-            att = attention_for(model, inputs, layer, head) if (layer, head) in ((0, 0), (layers - 1, heads - 1)) \
+            att = (
+                attention_for(model, inputs, layer, head)
+                if (layer, head) in ((0, 0), (layers - 1, heads - 1))
                 else full[layer, head]
+            )
             assert att.shape == (n, n)
             assert (att >= 0).all()
             np.testing.assert_allclose(att.sum(axis=1), 1.0, atol=1e-5)
             np.testing.assert_allclose(att, ref[layer, head].numpy(), atol=1e-6)
     # a batch of one gives the same as the unbatched item
-    np.testing.assert_allclose(attention_for(model, {k: v[None] for k, v in inputs.items()}, 1, 2),
-                               full[1, 2], atol=1e-6)
+    np.testing.assert_allclose(
+        attention_for(model, {k: v[None] for k, v in inputs.items()}, 1, 2), full[1, 2], atol=1e-6
+    )
 
 
 def test_group_boundaries_and_grids_follow_the_model(tiny):
@@ -68,7 +78,7 @@ def test_group_boundaries_and_grids_follow_the_model(tiny):
     # a hand-made matrix: each column's value is its index, so the folded grids are checkable
     n = groups["main"][1]
     att = np.tile(np.arange(n, dtype=np.float64), (n, 1))
-    att[1] *= 3.0                                       # the control token's row differs
+    att[1] *= 3.0  # the control token's row differs
     each = image_attention(model, att, "each")
     assert each["focus"].shape == (2, hf, wf) and each["main"].shape == (2, hm, wm)
     f0, m0 = groups["focus"][0], groups["main"][0]
@@ -119,16 +129,24 @@ def _png_size(path):
 def test_command_on_a_frame_png_writes_the_figure(tiny, capsys):
     root = tiny["root"]
     out = root / "figs" / "frame_l1_h3.png"
-    rc = attention_command(checkpoint=root / "ckpt", frame=root / "frame.png", speed=5.0,
-                           target_x=12.0, target_y=-2.0, command=4, layer=1, head=3, out=out)
+    rc = attention_command(
+        checkpoint=root / "ckpt",
+        frame=root / "frame.png",
+        speed=5.0,
+        target_x=12.0,
+        target_y=-2.0,
+        command=4,
+        layer=1,
+        head=3,
+        out=out,
+    )
     assert rc == 0
     w, h = _png_size(out)
     assert 800 <= w <= 2500 and 400 <= h <= 2000
     assert "main view" in capsys.readouterr().out
     # the rows of each prediction token: a taller figure
     out_each = root / "figs" / "frame_each.png"
-    attention_command(checkpoint=root / "ckpt", frame=root / "frame.png", layer=0, head=0,
-                      rows="each", out=out_each)
+    attention_command(checkpoint=root / "ckpt", frame=root / "frame.png", layer=0, head=0, rows="each", out=out_each)
     assert _png_size(out_each)[1] > h
 
 
@@ -136,8 +154,19 @@ def test_cli_on_a_dataset_sample_and_its_errors(tiny, tmp_path, capsys):
     root, cfg = tiny["root"], tiny["cfg"]
     make_synthetic_dataset(tmp_path / "data", 1, 8, cfg)
     out = tmp_path / "sample.png"
-    argv = ["attention", "--checkpoint", str(root / "ckpt"), "--data", str(tmp_path / "data"),
-            "--index", "2", "--head", "1", "--out", str(out)]
+    argv = [
+        "attention",
+        "--checkpoint",
+        str(root / "ckpt"),
+        "--data",
+        str(tmp_path / "data"),
+        "--index",
+        "2",
+        "--head",
+        "1",
+        "--out",
+        str(out),
+    ]
     assert cli.main(argv + ["--layer", "1"]) == 0
     w, h = _png_size(out)
     assert w > 800 and h > 400
@@ -152,8 +181,10 @@ def test_cli_on_a_dataset_sample_and_its_errors(tiny, tmp_path, capsys):
     assert "--index" in capsys.readouterr().err
     assert cli.main(argv + ["--frame", str(root / "frame.png")]) == 2
     assert "exactly one of --data" in capsys.readouterr().err
-    assert cli.main(["attention", "--checkpoint", str(root / "ckpt"), "--frame",
-                     str(root / "frame.png"), "--head", "99"]) == 2
+    assert (
+        cli.main(["attention", "--checkpoint", str(root / "ckpt"), "--frame", str(root / "frame.png"), "--head", "99"])
+        == 2
+    )
     assert "--head 99 is out of range" in capsys.readouterr().err
 
 
@@ -174,11 +205,11 @@ def test_model_without_prediction_tokens_still_draws_the_matrix(tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        assert attention_command(checkpoint=tmp_path / "ckpt", frame=tmp_path / "f.png",
-                                 out=tmp_path / "a.png") == 0
-        inputs = model_inputs(synthetic_image(cfg.data.camera_size, 0.1, np.random.default_rng(1)),
-                              0.0, np.array([10.0, 0.0]), 4, cfg)
-        att = attention_for(model, inputs, 0, 0)            # numpy inputs work too
+        assert attention_command(checkpoint=tmp_path / "ckpt", frame=tmp_path / "f.png", out=tmp_path / "a.png") == 0
+        inputs = model_inputs(
+            synthetic_image(cfg.data.camera_size, 0.1, np.random.default_rng(1)), 0.0, np.array([10.0, 0.0]), 4, cfg
+        )
+        att = attention_for(model, inputs, 0, 0)  # numpy inputs work too
     finally:
         torch.set_num_threads(threads)
     np.testing.assert_allclose(att.sum(axis=1), 1.0, atol=1e-5)

@@ -1,4 +1,5 @@
 """calibrate-mixing: eq. 4's k_c, k_w chosen on held-out frames, and written beside the weights."""
+
 from __future__ import annotations
 
 import json
@@ -10,14 +11,27 @@ import torch
 from efficientfuser.checkpoint import save_checkpoint
 from efficientfuser.cli import main
 from efficientfuser.config import load_config
-from efficientfuser.data.synthetic import make_synthetic_dataset
 from efficientfuser.data.dataset import DrivingDataset
-from efficientfuser.eval.calibrate import (CALIBRATION_FILE, BranchFrames, action_error, branch_frames, calibrate,
-                                           choice_loss, dynamic_error)
+from efficientfuser.data.synthetic import make_synthetic_dataset
+from efficientfuser.eval.calibrate import (
+    CALIBRATION_FILE,
+    BranchFrames,
+    action_error,
+    branch_frames,
+    calibrate,
+    choice_loss,
+    dynamic_error,
+)
 from efficientfuser.model import build_model
 
-TINY = ["model.main_size=[64, 64]", "model.focus_size=[64, 64]", "model.decoder_depth=1",
-        "data.camera_size=[64, 144]", "data.augment=false", "train.num_workers=0"]
+TINY = [
+    "model.main_size=[64, 64]",
+    "model.focus_size=[64, 64]",
+    "model.decoder_depth=1",
+    "data.camera_size=[64, 144]",
+    "data.augment=false",
+    "train.num_workers=0",
+]
 
 
 def frames_where_each_branch_is_right_half_the_time(n: int = 200) -> BranchFrames:
@@ -43,7 +57,7 @@ def test_calibration_picks_the_k_that_trusts_the_right_branch():
     cfg = load_config("sim_demo")
     result = calibrate(frames, cfg)
     e = result.errors
-    assert e["control"] == pytest.approx(0.75) and e["trajectory"] == pytest.approx(0.75)   # 5 x 0.3 half the time
+    assert e["control"] == pytest.approx(0.75) and e["trajectory"] == pytest.approx(0.75)  # 5 x 0.3 half the time
     assert e["dynamic_k1"] == pytest.approx(dynamic_error(frames, 1.0, 1.0, cfg.control.max_throttle))
     assert e["dynamic_calibrated"] < 0.1 * min(e["control"], e["trajectory"], e["tcp"], e["dynamic_k1"])
     assert result.branch_choice == 1.0 and result.frames == 200
@@ -85,7 +99,7 @@ def test_the_tracker_restarts_at_each_routes_first_frame_across_roots(tmp_path):
     data = DrivingDataset([tmp_path / "a", tmp_path / "b"], cfg, train=False)
     torch.manual_seed(0)
     frames = branch_frames(build_model(cfg.model, load_pretrained=False).eval(), cfg, data, progress=False)
-    assert np.flatnonzero(frames.route_starts).tolist() == [0, 6, 12]      # 10 frames, 6 with futures
+    assert np.flatnonzero(frames.route_starts).tolist() == [0, 6, 12]  # 10 frames, 6 with futures
 
 
 def test_command_writes_k_into_the_checkpoints_config(tmp_path, capsys):
@@ -93,8 +107,21 @@ def test_command_writes_k_into_the_checkpoints_config(tmp_path, capsys):
     make_synthetic_dataset(tmp_path / "heldout", routes=2, frames=10, cfg=cfg, seed=5)
     torch.manual_seed(0)
     ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model, load_pretrained=False), cfg)
-    assert main(["calibrate-mixing", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(tmp_path / "heldout"),
-                 "--objective", "mix_error", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "calibrate-mixing",
+                "--checkpoint",
+                str(tmp_path / "ckpt"),
+                "--data",
+                str(tmp_path / "heldout"),
+                "--objective",
+                "mix_error",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     report = json.loads((tmp_path / "ckpt" / CALIBRATION_FILE).read_text())
     saved = load_config(tmp_path / "ckpt" / "config.yaml")
@@ -104,7 +131,30 @@ def test_command_writes_k_into_the_checkpoints_config(tmp_path, capsys):
     assert report["errors"]["dynamic_calibrated"] <= report["errors"]["dynamic_k1"] + 1e-12
     assert "TCP's fixed mix" in printed and f"k_c = {report['k_c']:g}" in printed
     assert ckpt.exists()
-    assert main(["calibrate-mixing", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(tmp_path / "nowhere"),
-                 "--no-progress"]) == 2
-    assert main(["calibrate-mixing", "--checkpoint", str(tmp_path / "ckpt"), "--data", str(tmp_path / "heldout"),
-                 "--objective", "guess"]) == 2
+    assert (
+        main(
+            [
+                "calibrate-mixing",
+                "--checkpoint",
+                str(tmp_path / "ckpt"),
+                "--data",
+                str(tmp_path / "nowhere"),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
+    assert (
+        main(
+            [
+                "calibrate-mixing",
+                "--checkpoint",
+                str(tmp_path / "ckpt"),
+                "--data",
+                str(tmp_path / "heldout"),
+                "--objective",
+                "guess",
+            ]
+        )
+        == 2
+    )

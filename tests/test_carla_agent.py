@@ -1,6 +1,7 @@
 """The CARLA leaderboard agent against fake carla/leaderboard modules: sensors from the saved
 config, loading as the leaderboard loads it, a short route driven tick by tick, BGRA -> RGB,
 and a full brake for missing, stale and malformed sensors."""
+
 from __future__ import annotations
 
 import importlib
@@ -25,7 +26,7 @@ def _save(directory, focus_camera: bool = False):
     cfg = load_config("cpu_tiny")
     cfg.data.augment = False
     cfg.agent.focus_camera = focus_camera
-    cfg.agent.camera_x, cfg.agent.camera_z = -1.25, 1.75      # not the defaults: read from file
+    cfg.agent.camera_x, cfg.agent.camera_z = -1.25, 1.75  # not the defaults: read from file
     cfg.agent.camera_fov = 90.0
     save_checkpoint(directory, build_model(cfg.model, load_pretrained=False), cfg)
     return directory
@@ -53,15 +54,15 @@ def controls_of(control):
 # ----------------------------------------------------------------------------------------------
 # importing and sensors
 
+
 def test_module_imports_and_runs_without_carla_or_leaderboard(checkpoint, monkeypatch):
-    for name in ("carla", "leaderboard", "leaderboard.autoagents",
-                 "leaderboard.autoagents.autonomous_agent"):
-        monkeypatch.setitem(sys.modules, name, None)     # import of these now fails
+    for name in ("carla", "leaderboard", "leaderboard.autoagents", "leaderboard.autoagents.autonomous_agent"):
+        monkeypatch.setitem(sys.modules, name, None)  # import of these now fails
     module = importlib.reload(cl)
     assert module.get_entry_point() == "EfficientFuserAgent"
-    agent = make_agent(checkpoint, checkpoint / "model.safetensors")   # the weights file works too
+    agent = make_agent(checkpoint, checkpoint / "model.safetensors")  # the weights file works too
     assert isinstance(agent, module.StandaloneAgent) and agent.track == "SENSORS"
-    control = agent.run_step({}, 0.0)                     # nothing at all: full brake, no crash
+    control = agent.run_step({}, 0.0)  # nothing at all: full brake, no crash
     assert isinstance(control, module.PlainControl) and controls_of(control) == FULL_BRAKE
 
 
@@ -115,7 +116,7 @@ def test_loaded_from_its_file_as_the_leaderboard_does(fake_leaderboard, checkpoi
 
 def test_bgra_to_rgb_pixel():
     bgra = np.zeros((2, 3, 4), dtype=np.uint8)
-    bgra[1, 2] = (10, 20, 30, 255)      # B, G, R, A
+    bgra[1, 2] = (10, 20, 30, 255)  # B, G, R, A
     rgb = cl.bgra_to_rgb(bgra)
     assert rgb.shape == (2, 3, 3) and rgb.dtype == np.uint8 and rgb.flags["C_CONTIGUOUS"]
     assert rgb[1, 2].tolist() == [30, 20, 10]
@@ -125,6 +126,7 @@ def test_bgra_to_rgb_pixel():
 
 # ----------------------------------------------------------------------------------------------
 # driving a short route
+
 
 def _route_200m():
     """150 m north, a right turn, 50 m east (1 m spacing, as the leaderboard's dense plan)."""
@@ -143,7 +145,7 @@ def test_drives_a_short_route_with_the_fake_leaderboard(fake_leaderboard, checkp
     points, options = _route_200m()
     agent.set_global_plan(*dense_route(points, options))
     plan = agent._global_plan
-    assert 4 <= len(plan) <= 8                     # downsampled to a few GPS points
+    assert 4 <= len(plan) <= 8  # downsampled to a few GPS points
     route_ne = [(p["lat"] * 111324.60662786, p["lon"] * 111319.490945) for p, _ in plan]
     assert len(agent.policy.planner) == len(plan)
 
@@ -158,14 +160,14 @@ def test_drives_a_short_route_with_the_fake_leaderboard(fake_leaderboard, checkp
     agent.policy.step = spy
     vehicle = FakeVehicle(agent.sensors(), speed=4.0, colour=(200, 100, 50))
     targets = []
-    path = points[::4] + [points[-1]]               # move 4 m per tick along the route
-    for k, (north, east) in enumerate(path):
+    path = points[::4] + [points[-1]]  # move 4 m per tick along the route
+    for north, east in path:
         vehicle.north, vehicle.east = north, east
         vehicle.compass = 0.0 if north < 150.0 else math.pi / 2
         vehicle.tick()
         fake_leaderboard.GameTime.set(vehicle.time, vehicle.frame)
         agent.sensor_interface.data = vehicle.input_data()
-        control = agent()                           # the leaderboard calls the agent
+        control = agent()  # the leaderboard calls the agent
         assert isinstance(control, fake_leaderboard.VehicleControl)
         assert control.manual_gear_shift is False
         assert 0.0 <= control.throttle <= agent.cfg.control.max_throttle
@@ -194,19 +196,20 @@ def test_drives_a_short_route_with_the_fake_leaderboard(fake_leaderboard, checkp
 # ----------------------------------------------------------------------------------------------
 # safety
 
+
 @pytest.fixture
 def running(fake_leaderboard, checkpoint):
     agent = make_agent(checkpoint)
-    agent.set_global_plan(*dense_route([(float(i), 0.0) for i in range(120)],
-                                       [RoadOption.LANEFOLLOW] * 120))
+    agent.set_global_plan(*dense_route([(float(i), 0.0) for i in range(120)], [RoadOption.LANEFOLLOW] * 120))
     vehicle = FakeVehicle(agent.sensors(), speed=3.0)
-    control = agent.run_step(vehicle.input_data(), vehicle.time)
+    agent.run_step(vehicle.input_data(), vehicle.time)
     assert agent.last_diagnostics["reason"] is None, agent.last_diagnostics
     return agent, vehicle
 
 
-@pytest.mark.parametrize("sensor, reason", [("rgb", "front_rgb"), ("gps", "position"),
-                                            ("imu", "compass"), ("speed", "speed")])
+@pytest.mark.parametrize(
+    "sensor, reason", [("rgb", "front_rgb"), ("gps", "position"), ("imu", "compass"), ("speed", "speed")]
+)
 def test_missing_sensor_full_brake(running, sensor, reason):
     agent, vehicle = running
     vehicle.tick()
@@ -215,14 +218,14 @@ def test_missing_sensor_full_brake(running, sensor, reason):
     diag = agent.last_diagnostics
     assert diag["branch"] == "safety" and "missing" in diag["reason"] and reason in diag["reason"]
     assert any(sensor in p for p in diag["sensor_problems"])
-    vehicle.tick()                                       # and it recovers when the sensor is back
+    vehicle.tick()  # and it recovers when the sensor is back
     agent.run_step(vehicle.input_data(), vehicle.time)
     assert agent.last_diagnostics["reason"] is None
 
 
 def test_stale_sensor_full_brake(running):
     agent, vehicle = running
-    vehicle.tick(20)                                     # 1 s later, the camera still 20 frames old
+    vehicle.tick(20)  # 1 s later, the camera still 20 frames old
     control = agent.run_step(vehicle.input_data(frame_of={"rgb": vehicle.frame - 20}), vehicle.time)
     assert controls_of(control) == FULL_BRAKE
     assert "stale front_rgb" in agent.last_diagnostics["reason"]
@@ -230,19 +233,22 @@ def test_stale_sensor_full_brake(running):
 
 def test_all_sensors_frozen_full_brake(running):
     agent, vehicle = running
-    frozen = vehicle.input_data()                        # the same frames again, 1 s later
+    frozen = vehicle.input_data()  # the same frames again, 1 s later
     control = agent.run_step(frozen, vehicle.time + 1.0)
     assert controls_of(control) == FULL_BRAKE
     assert "stale" in agent.last_diagnostics["reason"]
 
 
-@pytest.mark.parametrize("bad", [
-    {"rgb": (1, np.zeros((128, 288), np.uint8))},            # not an image
-    {"imu": (1, np.zeros(3))},                               # too few values
-    {"speed": (1, 3.0)},                                     # not a dict
-    {"gps": (1, np.array([np.nan, 0.0, 0.0]))},              # not finite
-    {"gps": "garbage"},                                      # not (frame, data)
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"rgb": (1, np.zeros((128, 288), np.uint8))},  # not an image
+        {"imu": (1, np.zeros(3))},  # too few values
+        {"speed": (1, 3.0)},  # not a dict
+        {"gps": (1, np.array([np.nan, 0.0, 0.0]))},  # not finite
+        {"gps": "garbage"},  # not (frame, data)
+    ],
+)
 def test_malformed_sensor_full_brake(running, bad):
     agent, vehicle = running
     vehicle.tick()
@@ -278,8 +284,7 @@ def test_run_every_holds_controls(fake_leaderboard, checkpoint, tmp_path):
     run_file = tmp_path / "run.yaml"
     run_file.write_text(f"checkpoint: {checkpoint}\nrun_every: 2\n")
     agent = make_agent(run_file)
-    agent.set_global_plan(*dense_route([(float(i), 0.0) for i in range(120)],
-                                       [RoadOption.LANEFOLLOW] * 120))
+    agent.set_global_plan(*dense_route([(float(i), 0.0) for i in range(120)], [RoadOption.LANEFOLLOW] * 120))
     calls = []
     step = agent.policy.step
     agent.policy.step = lambda r: (calls.append(r), step(r))[1]
@@ -290,7 +295,7 @@ def test_run_every_holds_controls(fake_leaderboard, checkpoint, tmp_path):
         agent.run_step(vehicle.input_data(), vehicle.time)
         held.append(agent.last_diagnostics["held"])
     assert held == [False, True, False, True] and len(calls) == 2
-    vehicle.tick()                                      # a missing sensor is never held over
+    vehicle.tick()  # a missing sensor is never held over
     control = agent.run_step(vehicle.input_data(drop=("gps",)), vehicle.time)
     assert controls_of(control) == FULL_BRAKE and len(calls) == 3
 
@@ -301,7 +306,7 @@ def test_frame_clock():
     assert clock.stamp(100) == 5.0 and clock.stamp(98) == pytest.approx(4.9)
     clock.observe([140], 7.0)
     assert clock.stamp(140) == pytest.approx(7.0)
-    clock.observe([200], 7.05)                          # newer than possible: re-tied
+    clock.observe([200], 7.05)  # newer than possible: re-tied
     assert clock.stamp(200) == pytest.approx(7.05)
-    clock.observe([5], 0.25)                            # time went back: a new episode
+    clock.observe([5], 0.25)  # time went back: a new episode
     assert clock.stamp(5) == pytest.approx(0.25)

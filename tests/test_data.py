@@ -1,4 +1,5 @@
 """TCP layout reading (route folders and packed index), the writer, augmentation, commands."""
+
 from __future__ import annotations
 
 import copy
@@ -22,27 +23,42 @@ from efficientfuser.data.tcp import find_routes, read_measurement, read_supervis
 from efficientfuser.data.writer import EpisodeWriter
 from efficientfuser.train.throughput import measure_throughput
 
-CFG = config_from_dict({"model": {"main_size": [64, 64], "focus_size": [64, 64]},
-                        "data": {"camera_size": [64, 160]}})
+CFG = config_from_dict({"model": {"main_size": [64, 64], "focus_size": [64, 64]}, "data": {"camera_size": [64, 160]}})
 HW = (64, 160)
 
 
 # ----------------------------------------------------------------------------------------------
 # raw TCP files, written the way TCP's collector writes them
 
-def tcp_frames(north0: float, east0: float, dn: float, de: float, theta: float, target: tuple,
-               command: int, n: int = 6) -> list[dict]:
-    return [{"x": north0 + dn * k, "y": east0 + de * k, "theta": theta, "speed": 3.0 + k,
-             "x_target": target[0], "y_target": target[1], "target_command": command,
-             "command": command, "should_brake": 0} for k in range(n)]
+
+def tcp_frames(
+    north0: float, east0: float, dn: float, de: float, theta: float, target: tuple, command: int, n: int = 6
+) -> list[dict]:
+    return [
+        {
+            "x": north0 + dn * k,
+            "y": east0 + de * k,
+            "theta": theta,
+            "speed": 3.0 + k,
+            "x_target": target[0],
+            "y_target": target[1],
+            "target_command": command,
+            "command": command,
+            "should_brake": 0,
+        }
+        for k in range(n)
+    ]
 
 
 def tcp_supervision(k: int) -> dict:
-    return {"action": np.array([0.1 * k, -0.2, 0.0], np.float32),
-            "action_mu": np.array([2.0 + k, 3.0], np.float32),
-            "action_sigma": np.array([1.5, 4.0 + k], np.float32),
-            "features": np.arange(256, dtype=np.float32) * (k + 1) / 256.0,
-            "only_ap_brake": k == 0, "value": np.float32(k * 0.5)}
+    return {
+        "action": np.array([0.1 * k, -0.2, 0.0], np.float32),
+        "action_mu": np.array([2.0 + k, 3.0], np.float32),
+        "action_sigma": np.array([1.5, 4.0 + k], np.float32),
+        "features": np.arange(256, dtype=np.float32) * (k + 1) / 256.0,
+        "only_ap_brake": k == 0,
+        "value": np.float32(k * 0.5),
+    }
 
 
 def image_for(k: int, hw: tuple = HW) -> np.ndarray:
@@ -70,10 +86,12 @@ def make_tcp_town(root: Path) -> tuple[Path, Path]:
 
 def pack_tcp_town(town: Path, routes: list[Path], relative_to: Path, n_future: int = 4) -> Path:
     """A packed_data.npy as TCP's packer writes it: dict of lists, x/y swapped."""
-    keys = ("front_img input_x input_y input_theta speed x_target y_target target_command action "
-            "action_mu action_sigma feature value only_ap_brake future_x future_y future_theta "
-            "future_action future_action_mu future_action_sigma future_feature "
-            "future_only_ap_brake").split()
+    keys = (
+        "front_img input_x input_y input_theta speed x_target y_target target_command action "
+        "action_mu action_sigma feature value only_ap_brake future_x future_y future_theta "
+        "future_action future_action_mu future_action_sigma future_feature "
+        "future_only_ap_brake"
+    ).split()
     data = {k: [] for k in keys}
     for route in routes:
         n = len(os.listdir(route / "measurements"))
@@ -82,20 +100,30 @@ def pack_tcp_town(town: Path, routes: list[Path], relative_to: Path, n_future: i
         for i in range(n - n_future):
             m, s = meas[i], sup[i]
             data["front_img"].append([str((route / "rgb" / f"{i:04d}.png").relative_to(relative_to))])
-            data["input_x"].append(m["y"]); data["input_y"].append(m["x"])
-            data["input_theta"].append(m["theta"]); data["speed"].append(m["speed"])
-            data["x_target"].append(m["y_target"]); data["y_target"].append(m["x_target"])
+            data["input_x"].append(m["y"])
+            data["input_y"].append(m["x"])
+            data["input_theta"].append(m["theta"])
+            data["speed"].append(m["speed"])
+            data["x_target"].append(m["y_target"])
+            data["y_target"].append(m["x_target"])
             data["target_command"].append(m["target_command"])
-            data["action"].append(s["action"]); data["action_mu"].append(s["action_mu"])
-            data["action_sigma"].append(s["action_sigma"]); data["feature"].append(s["features"])
-            data["value"].append(s["value"]); data["only_ap_brake"].append(s["only_ap_brake"])
+            data["action"].append(s["action"])
+            data["action_mu"].append(s["action_mu"])
+            data["action_sigma"].append(s["action_sigma"])
+            data["feature"].append(s["features"])
+            data["value"].append(s["value"])
+            data["only_ap_brake"].append(s["only_ap_brake"])
             fut = range(i + 1, i + 1 + n_future)
             data["future_x"].append([meas[j]["y"] for j in fut])
             data["future_y"].append([meas[j]["x"] for j in fut])
             data["future_theta"].append([meas[j]["theta"] for j in fut])
-            for key, skey in (("future_action", "action"), ("future_action_mu", "action_mu"),
-                              ("future_action_sigma", "action_sigma"), ("future_feature", "features"),
-                              ("future_only_ap_brake", "only_ap_brake")):
+            for key, skey in (
+                ("future_action", "action"),
+                ("future_action_mu", "action_mu"),
+                ("future_action_sigma", "action_sigma"),
+                ("future_feature", "features"),
+                ("future_only_ap_brake", "only_ap_brake"),
+            ):
                 data[key].append([sup[j][skey] for j in fut])
     path = town / "packed_data.npy"
     np.save(path, data, allow_pickle=True)
@@ -105,22 +133,27 @@ def pack_tcp_town(town: Path, routes: list[Path], relative_to: Path, n_future: i
 # ----------------------------------------------------------------------------------------------
 # raw TCP folders
 
+
 def test_tcp_folders_give_hand_computed_ego_targets(tmp_path):
     a, b = make_tcp_town(tmp_path)
     ds = DrivingDataset(tmp_path, CFG, train=False)
-    assert len(ds) == 4                                # 6 frames, 4 futures needed -> 2 per route
+    assert len(ds) == 4  # 6 frames, 4 futures needed -> 2 per route
     assert [ds.describe(i) for i in range(4)] == [
-        f"{a} frame 0000", f"{a} frame 0001", f"{b} frame 0000", f"{b} frame 0001"]
-    s = ds[0]                                          # north-bound: 2 m north, 1 m east per frame
+        f"{a} frame 0000",
+        f"{a} frame 0001",
+        f"{b} frame 0000",
+        f"{b} frame 0001",
+    ]
+    s = ds[0]  # north-bound: 2 m north, 1 m east per frame
     assert set(s) == set(SAMPLE_KEYS)
     np.testing.assert_allclose(s["waypoints"].numpy(), [[2, -1], [4, -2], [6, -3], [8, -4]], atol=1e-5)
-    np.testing.assert_allclose(s["target_point"].numpy(), [10, 5], atol=1e-5)   # 10 N, 5 W
-    assert s["command"].tolist() == [0, 0, 0, 1, 0, 0]                        # VOID -> LANEFOLLOW
+    np.testing.assert_allclose(s["target_point"].numpy(), [10, 5], atol=1e-5)  # 10 N, 5 W
+    assert s["command"].tolist() == [0, 0, 0, 1, 0, 0]  # VOID -> LANEFOLLOW
     np.testing.assert_allclose(ds[1]["target_point"].numpy(), [8, 6], atol=1e-5)
-    s = ds[2]                                          # east-bound: 1 m north, 2 m east per frame
+    s = ds[2]  # east-bound: 1 m north, 2 m east per frame
     np.testing.assert_allclose(s["waypoints"].numpy(), [[2, 1], [4, 2], [6, 3], [8, 4]], atol=1e-5)
     np.testing.assert_allclose(s["target_point"].numpy(), [10, -3], atol=1e-5)  # 10 E, 3 S
-    assert s["command"].tolist() == [1, 0, 0, 0, 0, 0]                        # LEFT
+    assert s["command"].tolist() == [1, 0, 0, 0, 0, 0]  # LEFT
 
 
 def test_tcp_folders_give_images_and_supervision_exactly(tmp_path):
@@ -164,7 +197,7 @@ def test_packed_index_gives_the_same_samples_as_the_folders(tmp_path, relative_t
         f, p = from_folders[i], from_packed[i]
         for key in SAMPLE_KEYS:
             np.testing.assert_allclose(p[key].numpy(), f[key].numpy(), atol=1e-5, err_msg=key)
-        for source in (from_packed.source, from_folders.source):    # what stationary_subsample reads
+        for source in (from_packed.source, from_folders.source):  # what stationary_subsample reads
             speed, action = source.state(i)
             assert speed == pytest.approx(from_folders.raw(i).ego.speed)
             np.testing.assert_allclose(action, from_folders.raw(i).supervision.action, atol=1e-6)
@@ -177,17 +210,19 @@ def test_waypoint_stride_takes_every_kth_future_frame_in_folders_and_packed(tmp_
     cfg = copy.deepcopy(CFG)
     cfg.data.waypoint_stride = 2
     folders = DrivingDataset(tmp_path, cfg, train=False)
-    assert len(folders) == 10 - 8                     # 4 waypoints x stride 2 future frames
-    s = folders[1]                                    # frame 1: waypoints at frames 3, 5, 7, 9
+    assert len(folders) == 10 - 8  # 4 waypoints x stride 2 future frames
+    s = folders[1]  # frame 1: waypoints at frames 3, 5, 7, 9
     np.testing.assert_allclose(s["waypoints"].numpy(), [[4, -2], [8, -4], [12, -6], [16, -8]], atol=1e-5)
     np.testing.assert_allclose(s["future_action"][:, 0].numpy(), [0.3, 0.5, 0.7, 0.9], rtol=1e-6)
-    packed = DrivingDataset(pack_tcp_town(tmp_path / "town01", [route], tmp_path / "town01", n_future=8),
-                            cfg, train=False)
+    packed = DrivingDataset(
+        pack_tcp_town(tmp_path / "town01", [route], tmp_path / "town01", n_future=8), cfg, train=False
+    )
     assert len(packed) == 2
     for key in SAMPLE_KEYS:
         np.testing.assert_allclose(packed[1][key].numpy(), s[key].numpy(), atol=1e-5, err_msg=key)
-    short = DrivingDataset(pack_tcp_town(tmp_path / "town01", [route], tmp_path / "town01", n_future=4),
-                           cfg, train=False)
+    short = DrivingDataset(
+        pack_tcp_town(tmp_path / "town01", [route], tmp_path / "town01", n_future=4), cfg, train=False
+    )
     with pytest.raises(DataError, match=r"future_x\[0\]: has 4 steps, need 8 \(data.waypoint_stride 2\)"):
         short[0]
 
@@ -204,17 +239,18 @@ def test_folder_frames_are_parsed_once_and_read_back_unchanged(tmp_path, monkeyp
         def wrapper(*args):
             parsed[name] += 1
             return read(*args)
+
         return wrapper
 
     monkeypatch.setattr(sources, "read_measurement", counting("measurement", sources.read_measurement))
     monkeypatch.setattr(sources, "read_supervision", counting("supervision", sources.read_supervision))
     ds = DrivingDataset(tmp_path, CFG, train=False)
-    assert len(ds) == 6                                # 10 frames, 4 waypoints
-    for _ in range(2):                                 # two epochs
+    assert len(ds) == 6  # 10 frames, 4 waypoints
+    for _ in range(2):  # two epochs
         for i in range(len(ds)):
             for key in SAMPLE_KEYS:
                 np.testing.assert_array_equal(ds[i][key].numpy(), fresh[i][key].numpy(), err_msg=key)
-    assert parsed == {"measurement": 10, "supervision": 10}   # each frame once, not 2 x 6 x 5
+    assert parsed == {"measurement": 10, "supervision": 10}  # each frame once, not 2 x 6 x 5
 
 
 def test_standing_frames_are_thinned_for_training_only(tmp_path):
@@ -223,14 +259,15 @@ def test_standing_frames_are_thinned_for_training_only(tmp_path):
         f["speed"] = 0.0 if k < 8 else 3.0
     route = tmp_path / "r"
     write_tcp_route(route, frames)
-    for k in range(8):                                 # standing, braking; frame 5 moves off
-        sup = tcp_supervision(k) | {"action": np.array([0.5 if k == 5 else 0.0, 0.0, 0.0 if k == 5 else 1.0],
-                                                       np.float32)}
+    for k in range(8):  # standing, braking; frame 5 moves off
+        sup = tcp_supervision(k) | {
+            "action": np.array([0.5 if k == 5 else 0.0, 0.0, 0.0 if k == 5 else 1.0], np.float32)
+        }
         np.save(route / "supervision" / f"{k:04d}.npy", sup, allow_pickle=True)
     cfg = copy.deepcopy(CFG)
     cfg.data.stationary_keep = 0.25
     train, full = DrivingDataset(tmp_path, cfg, train=True), DrivingDataset(tmp_path, cfg, train=False)
-    assert len(full) == 10                             # 14 frames, 4 futures
+    assert len(full) == 10  # 14 frames, 4 futures
     # standing + braking: frames 0 1 2 3 4 6 7 -> every 4th kept (0 and 4); 5, 8, 9 always
     assert [train.describe(i)[-4:] for i in range(len(train))] == ["0000", "0004", "0005", "0008", "0009"]
     assert train.raw(2).supervision.action[0] == pytest.approx(0.5)
@@ -239,20 +276,20 @@ def test_standing_frames_are_thinned_for_training_only(tmp_path):
 
 
 def test_route_weights_follow_the_first_matching_glob_in_folders_and_packed(tmp_path, caplog):
-    a, b = make_tcp_town(tmp_path)                     # town01/routes_a, town01/sub/routes_b
+    a, b = make_tcp_town(tmp_path)  # town01/routes_a, town01/sub/routes_b
     town = tmp_path / "town01"
     cfg = copy.deepcopy(CFG)
     cfg.data.weights = {"sub/*": 3.0, "routes_*": 0.5, "nothing*": 2.0}
     with caplog.at_level("WARNING"):
         folders = DrivingDataset(town, cfg, train=True)
-    assert folders.weights.tolist() == [0.5, 0.5, 3.0, 3.0]   # `*` crosses `/`: first match wins
+    assert folders.weights.tolist() == [0.5, 0.5, 3.0, 3.0]  # `*` crosses `/`: first match wins
     assert "'nothing*' matches no route folder" in caplog.text
     packed = DrivingDataset(pack_tcp_town(town, [a, b], town), cfg, train=True)
     assert [packed.source.route_name(i) for i in range(4)] == ["routes_a", "routes_a", "sub/routes_b", "sub/routes_b"]
     assert packed.weights.tolist() == folders.weights.tolist()
-    assert DrivingDataset(town, cfg, train=False).weights is None        # evaluation: every sample once
+    assert DrivingDataset(town, cfg, train=False).weights is None  # evaluation: every sample once
     cfg.data.weights = {"nothing*": 2.0}
-    assert DrivingDataset(town, cfg, train=True).weights is None         # all 1: the plain sampler
+    assert DrivingDataset(town, cfg, train=True).weights is None  # all 1: the plain sampler
     cfg.data.weights = {"*": 0.0}
     with pytest.raises(DataError, match="data.weights: every sample has weight 0"):
         DrivingDataset(town, cfg, train=True)
@@ -274,6 +311,7 @@ def test_packed_index_reports_a_missing_key(tmp_path):
 
 # ----------------------------------------------------------------------------------------------
 # pickles
+
 
 class _Evil:
     def __init__(self, marker: Path) -> None:
@@ -301,8 +339,14 @@ def test_malicious_pickle_is_refused_with_the_file_named(tmp_path):
 
 
 def test_plain_numpy_pickles_are_read(tmp_path):
-    value = {"a": np.arange(3, dtype=np.int16), "b": np.float64(2.5), "c": [1, 2.0, None, "x"],
-             "d": (True, False), "e": np.array(["s"]), "f": {"g": np.zeros((2, 2), np.float32)}}
+    value = {
+        "a": np.arange(3, dtype=np.int16),
+        "b": np.float64(2.5),
+        "c": [1, 2.0, None, "x"],
+        "d": (True, False),
+        "e": np.array(["s"]),
+        "f": {"g": np.zeros((2, 2), np.float32)},
+    }
     np.save(tmp_path / "v.npy", value, allow_pickle=True)
     back = load_npy(tmp_path / "v.npy")
     assert back["a"].tolist() == [0, 1, 2] and back["a"].dtype == np.int16
@@ -315,16 +359,37 @@ def test_plain_numpy_pickles_are_read(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # writer
 
+
 def test_writer_round_trip_is_exact(tmp_path):
-    meas = [{"x": 1.0 + k, "y": -2.0, "theta": 0.25, "speed": 4.0, "x_target": 30.0, "y_target": 1.0,
-             "target_command": 3, "command": 3, "should_brake": 0} for k in range(6)]
-    sups = [{"action": np.array([0.3, 0.1 * k, 0.0]), "action_mu": np.array([1.5, 2.0]),
-             "action_sigma": np.array([2.5, 3.0]), "features": np.full(256, k, np.float32),
-             "only_ap_brake": False, "value": 0.75} for k in range(6)]
+    meas = [
+        {
+            "x": 1.0 + k,
+            "y": -2.0,
+            "theta": 0.25,
+            "speed": 4.0,
+            "x_target": 30.0,
+            "y_target": 1.0,
+            "target_command": 3,
+            "command": 3,
+            "should_brake": 0,
+        }
+        for k in range(6)
+    ]
+    sups = [
+        {
+            "action": np.array([0.3, 0.1 * k, 0.0]),
+            "action_mu": np.array([1.5, 2.0]),
+            "action_sigma": np.array([2.5, 3.0]),
+            "features": np.full(256, k, np.float32),
+            "only_ap_brake": False,
+            "value": 0.75,
+        }
+        for k in range(6)
+    ]
     with EpisodeWriter(tmp_path, "ep0") as w:
         for k in range(6):
             assert w.add(image_for(k), meas[k], sups[k]) == k
-        assert find_routes(tmp_path) == []               # not visible before close
+        assert find_routes(tmp_path) == []  # not visible before close
     route = tmp_path / "ep0"
     assert find_routes(tmp_path) == [route]
     for k in range(6):
@@ -341,8 +406,7 @@ def test_writer_round_trip_is_exact(tmp_path):
 
 
 def test_writer_focus_camera_is_used(tmp_path):
-    meas = {"x": 0.0, "y": 0.0, "theta": 0.0, "speed": 0.0, "x_target": 1.0, "y_target": 0.0,
-            "target_command": 4}
+    meas = {"x": 0.0, "y": 0.0, "theta": 0.0, "speed": 0.0, "x_target": 1.0, "y_target": 0.0, "target_command": 4}
     focus = np.zeros((32, 32, 3), np.uint8)
     focus[..., 0] = 250
     with EpisodeWriter(tmp_path, "ep") as w:
@@ -352,7 +416,7 @@ def test_writer_focus_camera_is_used(tmp_path):
     with_camera.agent.focus_camera = True
     s = DrivingDataset(tmp_path, with_camera, train=False)[0]
     np.testing.assert_allclose(s["focus"][0].numpy(), 250 / 255.0, atol=1e-6)
-    cut = DrivingDataset(tmp_path, CFG, train=False)[0]        # no focus camera: cut from the front
+    cut = DrivingDataset(tmp_path, CFG, train=False)[0]  # no focus camera: cut from the front
     assert not np.allclose(cut["focus"][0].numpy(), 250 / 255.0)
     assert s["has_dist"].item() == 0.0 and s["has_feature"].item() == 0.0
     assert s["feature"].abs().sum().item() == 0.0 and s["action_alpha"].tolist() == [1.0, 1.0]
@@ -363,15 +427,20 @@ def test_crash_inside_the_writer_leaves_no_route(tmp_path):
     with pytest.raises(RuntimeError, match="simulator died"):
         with EpisodeWriter(tmp_path, "crashed") as w:
             for k in range(3):
-                w.add(image_for(k), {"x": 0, "y": 0, "theta": 0, "speed": 0, "x_target": 0,
-                                     "y_target": 0, "target_command": 4}, {"action": [0, 0, 0]})
+                w.add(
+                    image_for(k),
+                    {"x": 0, "y": 0, "theta": 0, "speed": 0, "x_target": 0, "y_target": 0, "target_command": 4},
+                    {"action": [0, 0, 0]},
+                )
             raise RuntimeError("simulator died")
     assert [p.name for p in find_routes(tmp_path)] == ["route_000"]
     assert not (tmp_path / "crashed").exists()
     # a hard crash leaves a hidden partial folder: the reader does not take it
-    EpisodeWriter(tmp_path, "killed").add(image_for(0), {"x": 0, "y": 0, "theta": 0, "speed": 0,
-                                                         "x_target": 0, "y_target": 0,
-                                                         "target_command": 4}, {"action": [0, 0, 0]})
+    EpisodeWriter(tmp_path, "killed").add(
+        image_for(0),
+        {"x": 0, "y": 0, "theta": 0, "speed": 0, "x_target": 0, "y_target": 0, "target_command": 4},
+        {"action": [0, 0, 0]},
+    )
     assert (tmp_path / ".partial-killed" / "measurements" / "0000.json").exists()
     assert [p.name for p in find_routes(tmp_path)] == ["route_000"]
     assert len(DrivingDataset(tmp_path, CFG, train=False)) == 2
@@ -380,24 +449,25 @@ def test_crash_inside_the_writer_leaves_no_route(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # augmentation
 
+
 def test_augmentation_is_deterministic_and_train_only(tmp_path):
     make_synthetic_dataset(tmp_path, 1, 8, CFG)
     val = DrivingDataset(tmp_path, CFG, train=False)
     train = DrivingDataset(tmp_path, CFG, train=True)
     again = DrivingDataset(tmp_path, CFG, train=True)
     plain = val[2]["main"]
-    np.testing.assert_array_equal(plain.numpy(), val[2]["main"].numpy())      # val: no jitter
+    np.testing.assert_array_equal(plain.numpy(), val[2]["main"].numpy())  # val: no jitter
     raw = val.raw(2)
     np.testing.assert_array_equal(plain.numpy(), read_rgb(raw.image)[:, 48:112].transpose(2, 0, 1) / np.float32(255))
     t = train[2]["main"]
-    assert (t - plain).abs().max().item() > 0.01                              # train differs
-    np.testing.assert_array_equal(t.numpy(), again[2]["main"].numpy())        # same seed/epoch/index
+    assert (t - plain).abs().max().item() > 0.01  # train differs
+    np.testing.assert_array_equal(t.numpy(), again[2]["main"].numpy())  # same seed/epoch/index
     train.set_epoch(1)
-    assert (train[2]["main"] - t).abs().max().item() > 0.001                  # another epoch
+    assert (train[2]["main"] - t).abs().max().item() > 0.001  # another epoch
     again.set_epoch(1)
     np.testing.assert_array_equal(train[2]["main"].numpy(), again[2]["main"].numpy())
-    assert (train[2]["main"] - train[3]["main"]).abs().max().item() > 0       # another index
-    for key in SAMPLE_KEYS:                                                   # labels untouched
+    assert (train[2]["main"] - train[3]["main"]).abs().max().item() > 0  # another index
+    for key in SAMPLE_KEYS:  # labels untouched
         if key not in ("main", "focus"):
             np.testing.assert_array_equal(train[2][key].numpy(), val[2][key].numpy(), err_msg=key)
     off = config_from_dict({**CFG.to_dict(), "data": {**CFG.to_dict()["data"], "augment": False}})
@@ -406,6 +476,7 @@ def test_augmentation_is_deterministic_and_train_only(tmp_path):
 
 # ----------------------------------------------------------------------------------------------
 # commands
+
 
 def test_inspect_json_reports_ego_values(tmp_path, capsys, monkeypatch):
     make_tcp_town(tmp_path)
@@ -421,11 +492,12 @@ def test_inspect_json_reports_ego_values(tmp_path, capsys, monkeypatch):
 def test_check_clean_dataset_and_cli(tmp_path, capsys):
     make_synthetic_dataset(tmp_path, 2, 6, CFG)
     from efficientfuser.cli import main
+
     sets = ["--set", "model.main_size=[64,64]", "model.focus_size=[64,64]", "data.camera_size=[64,160]"]
     assert main(["data", "check", str(tmp_path), "--json"] + sets) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["ok"] and report["routes"] == 2 and report["frames"] == 12 and report["samples"] == 4
-    assert main(["data", "check", str(tmp_path)]) == 1          # default camera 256x900: wrong size
+    assert main(["data", "check", str(tmp_path)]) == 1  # default camera 256x900: wrong size
     assert "image_size: 12" in capsys.readouterr().out
 
 

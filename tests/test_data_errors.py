@@ -1,4 +1,5 @@
 """Bad input: each case raises a DataError naming file and field, and ``data check`` finds it."""
+
 from __future__ import annotations
 
 import json
@@ -66,7 +67,7 @@ def _bad_command(a: Path) -> Path:
 def _missing_supervision(a: Path) -> Path:
     p = a / "supervision" / "0000.npy"
     p.unlink()
-    return p                                 # the reader looks for .npy then .npz
+    return p  # the reader looks for .npy then .npz
 
 
 def _nan_supervision(a: Path) -> Path:
@@ -103,7 +104,7 @@ def test_bad_input_raises_and_check_finds_it(tmp_path, damage, kind, field):
     assert err.value.kind == kind
     assert err.value.path == str(bad) and str(bad) in str(err.value)
     assert err.value.field == field
-    DrivingDataset(tmp_path, CFG, train=False)[2]             # the other route still reads
+    DrivingDataset(tmp_path, CFG, train=False)[2]  # the other route still reads
     report = check_dataset(tmp_path, CFG)
     assert report.counts == {kind: 1}, [str(p) for p in report.problems]
     assert report.problems[0].path == str(bad)
@@ -118,7 +119,7 @@ def test_check_counts_every_problem_by_kind(tmp_path, capsys, monkeypatch):
     _edit_json(_meas(b, 4), target_command=8)
     report = check_dataset(tmp_path, CFG)
     assert report.counts == {"bad_command": 2, "non_finite": 1, "unreadable_image": 1}
-    monkeypatch.setattr("efficientfuser.data.commands._config", lambda c, s: CFG)
+    monkeypatch.setattr("efficientfuser.data.commands.command_config", lambda c, s: CFG)
     assert check_command(tmp_path, json=True) == 1
     out = json.loads(capsys.readouterr().out)
     assert out["counts"] == {"bad_command": 2, "non_finite": 1, "unreadable_image": 1}
@@ -141,8 +142,7 @@ def test_missing_dataset_path(tmp_path):
 
 
 def test_writer_rejects_bad_frames(tmp_path):
-    meas = {"x": 0.0, "y": 0.0, "theta": 0.0, "speed": 0.0, "x_target": 1.0, "y_target": 0.0,
-            "target_command": 4}
+    meas = {"x": 0.0, "y": 0.0, "theta": 0.0, "speed": 0.0, "x_target": 1.0, "y_target": 0.0, "target_command": 4}
     with EpisodeWriter(tmp_path, "ep") as w:
         with pytest.raises(DataError, match="speed: missing key"):
             w.add(image_for(0), {k: v for k, v in meas.items() if k != "speed"}, {"action": [0, 0, 0]})

@@ -1,4 +1,5 @@
 """Several data roots and list files of them, links in a dataset, and the towns of ``data check``."""
+
 from __future__ import annotations
 
 import copy
@@ -31,6 +32,7 @@ def two_roots(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # several roots
 
+
 def test_two_roots_give_the_sum_of_their_samples_in_order(two_roots):
     one, two = two_roots
     first, second = DrivingDataset(one, CFG, train=False), DrivingDataset(two, CFG, train=False)
@@ -38,7 +40,8 @@ def test_two_roots_give_the_sum_of_their_samples_in_order(two_roots):
     assert (len(first), len(second), len(both)) == (4, 4, 8)
     assert isinstance(both.source, MultiSource) and both.roots == [one, two]
     assert [both.describe(i) for i in range(8)] == (
-        [first.describe(i) for i in range(4)] + [second.describe(i) for i in range(4)])
+        [first.describe(i) for i in range(4)] + [second.describe(i) for i in range(4)]
+    )
     for i, (part, j) in enumerate([(first, 0), (first, 3), (second, 0), (second, 3)]):
         k = [0, 3, 4, 7][i]
         for key in SAMPLE_KEYS:
@@ -48,7 +51,7 @@ def test_two_roots_give_the_sum_of_their_samples_in_order(two_roots):
     cfg = copy.deepcopy(CFG)
     cfg.data.weights = {"route_001": 2.0, "sub/*": 0.5}
     assert DrivingDataset([one, two], cfg, train=True).weights.tolist() == [1, 1, 2, 2, 1, 1, 0.5, 0.5]
-    cfg.data.stationary_keep = 0.5                     # reads every sample's state: nothing stands
+    cfg.data.stationary_keep = 0.5  # reads every sample's state: nothing stands
     assert len(DrivingDataset([one, two], cfg, train=True)) == 8
 
 
@@ -59,7 +62,7 @@ def test_a_list_file_names_roots_relative_to_itself(two_roots, tmp_path):
     listed.write_text(f"# TCP's towns\n\n  ../one  \n{two}\n# the end\n")
     ds = DrivingDataset(listed, CFG, train=False)
     assert ds.roots == [tmp_path / "lists" / ".." / "one", two] and len(ds) == 8
-    assert len(DrivingDataset([str(listed)], CFG, train=False)) == 8     # as --data passes it
+    assert len(DrivingDataset([str(listed)], CFG, train=False)) == 8  # as --data passes it
     from efficientfuser.cli import build_parser
 
     argv = ["train", "--data", "a", "b.txt", "--val", "c", "d"]
@@ -85,7 +88,7 @@ def test_repeated_empty_and_overlapping_roots_are_refused_by_name(two_roots, tmp
     with pytest.raises(DataError, match="missing.txt: no such list file") as err:
         DrivingDataset(tmp_path / "missing.txt", CFG, train=False)
     assert err.value.kind == "missing_file"
-    (tmp_path / "bare").mkdir()                        # one root of several without samples
+    (tmp_path / "bare").mkdir()  # one root of several without samples
     with pytest.raises(DataError, match=f"{tmp_path / 'bare'}: no samples \\(no route folders"):
         DrivingDataset([one, tmp_path / "bare"], CFG, train=False)
     with pytest.raises(DataError, match=r"route_000: the same route folder as .*: it lies under two data roots"):
@@ -116,6 +119,7 @@ def test_describe_empty_names_each_empty_root(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # links
 
+
 def test_a_dataset_reached_through_links_is_read(tmp_path):
     routes = make_synthetic_dataset(tmp_path / "real", 2, 6, CFG)
     (tmp_path / "linked").mkdir()
@@ -136,7 +140,7 @@ def test_two_links_to_one_route_folder_read_it_once_and_log_the_other(tmp_path, 
     (root / "a").symlink_to(route, target_is_directory=True)
     (root / "b" / "again").symlink_to(route, target_is_directory=True)
     with caplog.at_level(logging.WARNING):
-        assert find_routes(root) == [root / "a"]         # the first the sorted walk reaches
+        assert find_routes(root) == [root / "a"]  # the first the sorted walk reaches
     assert f"{root / 'b' / 'again'} is the folder {route} again" in caplog.text
     assert f"read once, as {root / 'a'}" in caplog.text
     assert len(DrivingDataset(root, CFG, train=False)) == 2
@@ -158,14 +162,20 @@ def test_a_link_loop_is_refused_naming_the_link(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # towns
 
-@pytest.mark.parametrize("route, root, town", [
-    ("town01/routes_town01_03_11_long", "tcp_carla_data", "Town01"),
-    ("routes_town05_tiny_0", "anywhere", "Town05"),
-    ("town05_addition/r", "", "Town05"),
-    ("Town10HD/r", "", "Town10HD"), ("town10/r", "", "Town10"), ("x/town7_val/r", "", "Town07"),
-    ("route_000", "data/town02_val", "Town02"),             # the root's own name, when none below it
-    ("downtown5/route_000", "expert", "(no town)"),
-])
+
+@pytest.mark.parametrize(
+    "route, root, town",
+    [
+        ("town01/routes_town01_03_11_long", "tcp_carla_data", "Town01"),
+        ("routes_town05_tiny_0", "anywhere", "Town05"),
+        ("town05_addition/r", "", "Town05"),
+        ("Town10HD/r", "", "Town10HD"),
+        ("town10/r", "", "Town10"),
+        ("x/town7_val/r", "", "Town07"),
+        ("route_000", "data/town02_val", "Town02"),  # the root's own name, when none below it
+        ("downtown5/route_000", "expert", "(no town)"),
+    ],
+)
 def test_town_of_a_route_folder(route, root, town):
     assert town_of(route, root) == town
 
@@ -176,8 +186,11 @@ def test_data_check_reports_the_towns_of_folders_and_packed_indexes(tmp_path, ca
     make_synthetic_dataset(data / "town05_addition", 1, 7, CFG)
     make_synthetic_dataset(data / "misc", 1, 5, CFG)
     report = check_dataset(data, CFG)
-    towns = {"Town01": {"routes": 2, "frames": 12}, "Town05": {"routes": 1, "frames": 7},
-             "(no town)": {"routes": 1, "frames": 5}}
+    towns = {
+        "Town01": {"routes": 2, "frames": 12},
+        "Town05": {"routes": 1, "frames": 7},
+        "(no town)": {"routes": 1, "frames": 5},
+    }
     assert report.ok and report.as_dict()["towns"] == towns
     assert list(report.as_dict()["towns"]) == ["Town01", "Town05", "(no town)"]
     # a packed index: from its image paths (TCP's, relative to the dataset root)
@@ -190,9 +203,11 @@ def test_data_check_reports_the_towns_of_folders_and_packed_indexes(tmp_path, ca
 
     assert main(["data", "check", str(data / "town01"), str(packed)] + sets) == 0
     out = capsys.readouterr().out
-    assert out.splitlines()[:2] == [f"{data / 'town01'}, {packed}: folders+packed, 4 routes, 16 frames, 8 samples",
-                                    "  Town01: 4 routes, 16 frames"]
-    assert check_command([data / "town01", data / "misc"], json=True) == 1     # default camera size
+    assert out.splitlines()[:2] == [
+        f"{data / 'town01'}, {packed}: folders+packed, 4 routes, 16 frames, 8 samples",
+        "  Town01: 4 routes, 16 frames",
+    ]
+    assert check_command([data / "town01", data / "misc"], json=True) == 1  # default camera size
     both = json.loads(capsys.readouterr().out)
     assert both["roots"] == [str(data / "town01"), str(data / "misc")]
     assert both["towns"] == {"Town01": {"routes": 2, "frames": 12}, "(no town)": {"routes": 1, "frames": 5}}

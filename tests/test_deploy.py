@@ -1,4 +1,5 @@
 """Profile targets, ONNX parity, and the policy on the ONNX backend."""
+
 from __future__ import annotations
 
 import json
@@ -54,7 +55,7 @@ def _assert_matches_eager(runtime, model, cfg, seed: int) -> None:
 def test_onnxruntime_matches_eager_pytorch(tiny_export):
     model, cfg, folder = tiny_export
     onnx_model = OnnxModel(folder / "model.onnx")
-    assert onnx_model.config == cfg                     # the config travels in the graph
+    assert onnx_model.config == cfg  # the config travels in the graph
     for seed in range(3):
         _assert_matches_eager(onnx_model, model, cfg, seed)
     with pytest.raises(ValueError, match="batch 1"):
@@ -64,7 +65,7 @@ def test_onnxruntime_matches_eager_pytorch(tiny_export):
 def test_torchscript_exporter_matches_eager_pytorch(tiny_export, tmp_path):
     model, cfg, _ = tiny_export
     onnx_model = OnnxModel(export_onnx(model, cfg, tmp_path / "ts.onnx", dynamo=False), threads=1)
-    assert not any(m.training for m in model.modules())   # the exporter leaves the network as it was
+    assert not any(m.training for m in model.modules())  # the exporter leaves the network as it was
     assert onnx_model.config == cfg
     _assert_matches_eager(onnx_model, model, cfg, seed=5)
 
@@ -78,7 +79,7 @@ def test_a_model_without_the_focus_view_exports_without_its_input(tmp_path):
     model = build_model(cfg.model, load_pretrained=False).eval()
     onnx_model = OnnxModel(export_onnx(model, cfg, tmp_path / "main_only.onnx", dynamo=False), threads=1)
     assert onnx_model.inputs == ["main", "speed", "target_point", "command"]
-    _assert_matches_eager(onnx_model, model, cfg, seed=2)     # fed every input, the focus one left out
+    _assert_matches_eager(onnx_model, model, cfg, seed=2)  # fed every input, the focus one left out
     with pytest.raises(ConfigError, match="focus_view is false"):
         export_lanes(model, cfg, tmp_path / "lanes")
 
@@ -87,9 +88,16 @@ def test_policy_drives_the_same_on_torch_and_onnx(tiny_export):
     _, cfg, folder = tiny_export
     h, w = cfg.data.camera_size
     rgb = (np.random.default_rng(0).random((h, w, 3)) * 255).astype(np.uint8)
-    readings = SensorReadings(front_rgb=rgb, focus_rgb=None, speed=3.0, gps=None, position=(0.0, 0.0),
-                              compass=0.0, timestamp=1.0,
-                              stamps=dict.fromkeys(("front_rgb", "speed", "position", "compass"), 1.0))
+    readings = SensorReadings(
+        front_rgb=rgb,
+        focus_rgb=None,
+        speed=3.0,
+        gps=None,
+        position=(0.0, 0.0),
+        compass=0.0,
+        timestamp=1.0,
+        stamps=dict.fromkeys(("front_rgb", "speed", "position", "compass"), 1.0),
+    )
     route = [((0.0, 0.0), 4), ((20.0, 0.0), 4), ((40.0, 5.0), 1)]
     results = {}
     for backend in ("torch", "onnx"):
@@ -112,7 +120,7 @@ def test_two_lane_runtime_matches_eager_and_drives(tiny_export, tmp_path):
     model, cfg, folder = tiny_export
     lanes = LaneRuntime(export_lanes(model, cfg, folder / "lanes"))
     assert lanes.config == cfg
-    assert lanes.embed_halves is not None              # 128 rows: the main embedding is split
+    assert lanes.embed_halves is not None  # 128 rows: the main embedding is split
     _assert_matches_eager(lanes, model, cfg, seed=7)
     from efficientfuser.config import load_config as load
 
@@ -134,8 +142,8 @@ def test_the_main_embedding_split_by_rows_is_exact(recipe):
     image = example_inputs(cfg.model, seed=2)["main"]
     with torch.no_grad():
         whole = model.main_backbone.embed(model.normalize(image))
-        halves = torch.cat([_EmbedRows(model, 0, rows // 2, 0)(image),
-                            _EmbedRows(model, rows // 2 - stride, rows, 1)(image)], dim=2)
+        halves = torch.cat(
+            [_EmbedRows(model, 0, rows // 2, 0)(image), _EmbedRows(model, rows // 2 - stride, rows, 1)(image)], dim=2
+        )
     assert halves.shape == whole.shape
     assert float((halves - whole).abs().max()) < 1e-6
-

@@ -5,6 +5,7 @@ with one line ``error: <file or field>: <what>`` on stderr, or the right behavio
 is one (a link to a route folder is followed; a bad speed brakes). docs/reliability.md lists
 the promises and the tests here that prove each.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,8 +24,14 @@ from efficientfuser.config import load_config
 from efficientfuser.data.check import check_dataset
 from efficientfuser.data.synthetic import make_synthetic_dataset
 
-TINY = ["model.main_size=[64, 64]", "model.focus_size=[64, 64]", "model.decoder_depth=1",
-        "data.camera_size=[64, 144]", "data.augment=false", "train.num_workers=0"]
+TINY = [
+    "model.main_size=[64, 64]",
+    "model.focus_size=[64, 64]",
+    "model.decoder_depth=1",
+    "data.camera_size=[64, 144]",
+    "data.augment=false",
+    "train.num_workers=0",
+]
 CFG = load_config("cpu_tiny", TINY)
 
 
@@ -42,14 +49,26 @@ def refused(capsys, args: list[str], *names: str) -> str:
 
 
 def train_args(data: Path, out: Path, *more: str) -> list[str]:
-    return ["train", "--config", "cpu_tiny", "--data", data, "--out", out, "--accelerator", "cpu",
-            "--set", *TINY, *more]
+    return [
+        "train",
+        "--config",
+        "cpu_tiny",
+        "--data",
+        data,
+        "--out",
+        out,
+        "--accelerator",
+        "cpu",
+        "--set",
+        *TINY,
+        *more,
+    ]
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("data")
-    make_synthetic_dataset(root, routes=2, frames=8, cfg=CFG, seed=3)       # 2 x 4 = 8 samples
+    make_synthetic_dataset(root, routes=2, frames=8, cfg=CFG, seed=3)  # 2 x 4 = 8 samples
     return root
 
 
@@ -59,7 +78,9 @@ def checkpoint(tmp_path_factory) -> Path:
     from efficientfuser.model import build_model
 
     torch.manual_seed(0)
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "model", build_model(CFG.model, load_pretrained=False), CFG)
+    return save_checkpoint(
+        tmp_path_factory.mktemp("ckpt") / "model", build_model(CFG.model, load_pretrained=False), CFG
+    )
 
 
 def copy_tree(src: Path, dst: Path) -> Path:
@@ -75,7 +96,7 @@ def test_empty_data_is_refused_by_every_command_and_train_writes_nothing(tmp_pat
     empty.mkdir()
     out = tmp_path / "run"
     refused(capsys, train_args(empty, out), empty, "no samples", "no route folders")
-    assert not out.exists()                          # no config.yaml, no logs: nothing ran
+    assert not out.exists()  # no config.yaml, no logs: nothing ran
     assert main(["data", "check", str(empty)]) == 1
     assert "[no_samples]" in capsys.readouterr().out
     refused(capsys, ["data", "inspect", empty], empty, "no samples")
@@ -92,10 +113,10 @@ def test_route_folders_reached_through_links_are_read_once(tmp_path, data):
     root.mkdir()
     (root / "a").symlink_to(data / "route_000", target_is_directory=True)
     (root / "b").symlink_to(data / "route_001", target_is_directory=True)
-    (root / "again").symlink_to(data / "route_001", target_is_directory=True)   # the same folder
+    (root / "again").symlink_to(data / "route_001", target_is_directory=True)  # the same folder
     report = check_dataset(root, CFG)
     assert report.ok and report.routes == 2 and report.samples == 8
-    (root / "loop").symlink_to(root, target_is_directory=True)                  # a cycle: refused
+    (root / "loop").symlink_to(root, target_is_directory=True)  # a cycle: refused
     report = check_dataset(root, CFG)
     assert [p.kind for p in report.problems] == ["bad_value"]
     assert str(report.problems[0]).endswith(f"symlink loop: {root / 'loop'} points back to {root}")
@@ -109,7 +130,7 @@ def test_an_interrupted_write_leaves_the_old_file_whole_and_no_temporary(tmp_pat
     with pytest.raises(KeyboardInterrupt):
         with atomic_path(target) as tmp:
             tmp.write_text("half of the new")
-            assert target.read_text() == "old"             # readers see the old file meanwhile
+            assert target.read_text() == "old"  # readers see the old file meanwhile
             raise KeyboardInterrupt
     assert target.read_text() == "old" and sorted(p.name for p in target.parent.iterdir()) == ["config.yaml"]
     write_text(target, "new")
@@ -126,8 +147,12 @@ def test_non_finite_numbers_are_refused_when_the_config_is_read(tmp_path, capsys
 
 def test_a_diverging_training_stops_named_and_writes_no_weights(tmp_path, capsys, data):
     out = tmp_path / "run"
-    refused(capsys, train_args(data, out, "train.lr=1e30", "train.batch_size=2", "train.epochs=1"),
-            "train outputs", "not finite at epoch 0, step 1")
+    refused(
+        capsys,
+        train_args(data, out, "train.lr=1e30", "train.batch_size=2", "train.epochs=1"),
+        "train outputs",
+        "not finite at epoch 0, step 1",
+    )
     assert not (out / "last").exists() and not (out / "best").exists()
 
 
@@ -148,21 +173,27 @@ def test_truncated_and_foreign_weights_are_named_by_every_command(tmp_path, caps
     cut = copy_tree(checkpoint, tmp_path / "cut")
     weights = cut / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:1000])
-    refused(capsys, ["export", "--checkpoint", cut, "--onnx", tmp_path / "m.onnx"], weights, "not a readable safetensors")
+    refused(
+        capsys, ["export", "--checkpoint", cut, "--onnx", tmp_path / "m.onnx"], weights, "not a readable safetensors"
+    )
     refused(capsys, train_args(data, tmp_path / "run", "train.epochs=1") + ["--init", cut], weights)
     refused(capsys, ["attention", "--checkpoint", cut, "--data", data, "--out", tmp_path / "a.png"], weights)
     foreign = copy_tree(checkpoint, tmp_path / "foreign")
     from safetensors.torch import save_file
 
     save_file({"linear.weight": torch.zeros(2, 2)}, str(foreign / "model.safetensors"))
-    refused(capsys, ["export", "--checkpoint", foreign, "--onnx", tmp_path / "m.onnx"],
-            foreign / "model.safetensors", "unexpected keys: ['linear.weight']")
+    refused(
+        capsys,
+        ["export", "--checkpoint", foreign, "--onnx", tmp_path / "m.onnx"],
+        foreign / "model.safetensors",
+        "unexpected keys: ['linear.weight']",
+    )
     assert not (tmp_path / "m.onnx").exists() and not (tmp_path / "run").exists()
 
 
 def _png_with_header_size(src: Path, dst: Path, width: int, height: int) -> None:
     raw = bytearray(src.read_bytes())
-    raw[16:24] = struct.pack(">II", width, height)                    # IHDR width, height
+    raw[16:24] = struct.pack(">II", width, height)  # IHDR width, height
     raw[29:33] = struct.pack(">I", zlib.crc32(bytes(raw[12:29])) & 0xFFFFFFFF)
     dst.write_bytes(bytes(raw))
 
@@ -176,17 +207,21 @@ def write_png16(path: Path, array: np.ndarray) -> None:
         return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
 
     rows = b"".join(b"\0" + array[y].astype(">u2").tobytes() for y in range(h))
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, colour, 0, 0, 0))
-                     + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, colour, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(rows))
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_bad_images_are_counted_and_the_scan_goes_on(tmp_path, capsys, data):
     root = copy_tree(data, tmp_path / "d")
     rgb = root / "route_000" / "rgb"
-    _png_with_header_size(rgb / "0001.png", rgb / "0000.png", 30000, 30000)     # Pillow's bomb check
-    write_png16(rgb / "0002.png", np.full((64, 144, 3), 40000, np.uint16))        # 16-bit RGB
-    write_png16(rgb / "0003.png", np.full((64, 144), 40000, np.uint16))           # 16-bit grey
-    _png_with_header_size(rgb / "0001.png", rgb / "0004.png", 5000, 5000)         # never decoded
+    _png_with_header_size(rgb / "0001.png", rgb / "0000.png", 30000, 30000)  # Pillow's bomb check
+    write_png16(rgb / "0002.png", np.full((64, 144, 3), 40000, np.uint16))  # 16-bit RGB
+    write_png16(rgb / "0003.png", np.full((64, 144), 40000, np.uint16))  # 16-bit grey
+    _png_with_header_size(rgb / "0001.png", rgb / "0004.png", 5000, 5000)  # never decoded
     (root / "route_001" / "rgb" / "0005.png").write_bytes(b"\x89PNG not really")  # a later one
     report = check_dataset(root, CFG)
     assert report.counts == {"image_format": 2, "image_size": 1, "unreadable_image": 2}
@@ -220,7 +255,7 @@ def test_a_pickle_asking_for_a_terabyte_is_refused_without_allocating(tmp_path, 
     np.save(bad, np.array({"action": payload}, dtype=object), allow_pickle=True)
     report = check_dataset(root, CFG)
     assert [p.kind for p in report.problems] == ["unsafe_pickle"] and "does not hold" in str(report.problems[0])
-    header = tmp_path / "header.npy"                   # a plain array whose header claims 1 TiB
+    header = tmp_path / "header.npy"  # a plain array whose header claims 1 TiB
     with header.open("wb") as f:
         np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": (1 << 37,)})
     from efficientfuser.data.errors import DataError
@@ -260,8 +295,21 @@ def test_a_data_error_in_a_loader_worker_is_the_same_named_error(tmp_path, capsy
     root = copy_tree(data, tmp_path / "d")
     broken = root / "route_001" / "rgb" / "0002.png"
     broken.write_bytes(broken.read_bytes()[:200])
-    args = ["data", "throughput", root, "--workers", "1", "--batch-size", "8", "--batches", "1",
-            "--config", "cpu_tiny", "--set", *TINY[:4]]
+    args = [
+        "data",
+        "throughput",
+        root,
+        "--workers",
+        "1",
+        "--batch-size",
+        "8",
+        "--batches",
+        "1",
+        "--config",
+        "cpu_tiny",
+        "--set",
+        *TINY[:4],
+    ]
     refused(capsys, args, broken, "rgb", "unreadable or truncated image")
     refused(capsys, train_args(root, tmp_path / "run", "train.num_workers=1", "train.epochs=1"), broken)
 
@@ -276,17 +324,27 @@ def test_resume_refuses_malicious_foreign_and_other_networks_files(tmp_path, cap
             return (os.system, (f"touch {marker}",))
 
     evil = tmp_path / "evil.ckpt"
-    evil.write_bytes(pickle.dumps({"state_dict": Evil()}, protocol=2))    # torch.save's protocol
+    evil.write_bytes(pickle.dumps({"state_dict": Evil()}, protocol=2))  # torch.save's protocol
     refused(capsys, train_args(data, tmp_path / "r1") + ["--resume", evil], evil, "not a readable training checkpoint")
     assert not marker.exists()
     foreign = tmp_path / "weights.ckpt"
     torch.save({"a": torch.zeros(2)}, foreign)
     refused(capsys, train_args(data, tmp_path / "r2") + ["--resume", foreign], foreign, "not a training checkpoint")
-    refused(capsys, train_args(data, tmp_path / "r3") + ["--resume", checkpoint / "model.safetensors"],
-            "model.safetensors")
+    refused(
+        capsys, train_args(data, tmp_path / "r3") + ["--resume", checkpoint / "model.safetensors"], "model.safetensors"
+    )
     other = tmp_path / "other.ckpt"
-    torch.save({"state_dict": {"model.x": torch.zeros(1)}, "optimizer_states": [], "lr_schedulers": [],
-                "loops": {}, "epoch": 0, "global_step": 0}, other)
+    torch.save(
+        {
+            "state_dict": {"model.x": torch.zeros(1)},
+            "optimizer_states": [],
+            "lr_schedulers": [],
+            "loops": {},
+            "epoch": 0,
+            "global_step": 0,
+        },
+        other,
+    )
     refused(capsys, train_args(data, tmp_path / "r4") + ["--resume", other], other, "another network")
     refused(capsys, train_args(data, tmp_path / "r5") + ["--resume", tmp_path / "nope.ckpt"], "nope.ckpt", "no such")
     assert not any((tmp_path / f"r{i}").exists() for i in range(1, 6))
@@ -310,12 +368,18 @@ def test_config_mistakes_are_named(tmp_path, capsys, data):
     refused(capsys, train_args(data, tmp_path / "r", "model.main_size=[64, x]"), "model.main_size[1]", "integer")
 
 
-@pytest.mark.parametrize("setting, field", [
-    ("train.seed=-1", "train.seed"), ("train.val_every=0", "train.val_every"),
-    ("train.max_steps=-7", "train.max_steps"), ("train.precision=fp7", "train.precision"),
-    ("train.checkpoint_every_steps=-1", "train.checkpoint_every_steps"),
-    ("control.turn_window=0", "control.turn_window"), ("control.future_tolerance=-1", "control.future_tolerance"),
-])
+@pytest.mark.parametrize(
+    "setting, field",
+    [
+        ("train.seed=-1", "train.seed"),
+        ("train.val_every=0", "train.val_every"),
+        ("train.max_steps=-7", "train.max_steps"),
+        ("train.precision=fp7", "train.precision"),
+        ("train.checkpoint_every_steps=-1", "train.checkpoint_every_steps"),
+        ("control.turn_window=0", "control.turn_window"),
+        ("control.future_tolerance=-1", "control.future_tolerance"),
+    ],
+)
 def test_out_of_range_fields_are_refused_before_training(tmp_path, capsys, data, setting, field):
     refused(capsys, train_args(data, tmp_path / "r", setting), field)
     assert not (tmp_path / "r").exists()
@@ -337,12 +401,15 @@ def _results(tmp_path: Path, change) -> Path:
     return path
 
 
-@pytest.mark.parametrize("change, message", [
-    (lambda r: r[0]["scores"].update(score_composed=-500.0), "score_composed: must be in [0, 100]"),
-    (lambda r: r[0]["scores"].update(score_composed=1e9), "score_composed: must be in [0, 100]"),
-    (lambda r: r[1]["scores"].update(score_composed=30.0), "is not score_route x score_penalty = 40.0 x 0.45 = 18"),
-    (lambda r: r.clear(), "no route records to score"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda r: r[0]["scores"].update(score_composed=-500.0), "score_composed: must be in [0, 100]"),
+        (lambda r: r[0]["scores"].update(score_composed=1e9), "score_composed: must be in [0, 100]"),
+        (lambda r: r[1]["scores"].update(score_composed=30.0), "is not score_route x score_penalty = 40.0 x 0.45 = 18"),
+        (lambda r: r.clear(), "no route records to score"),
+    ],
+)
 def test_score_refuses_impossible_results(tmp_path, capsys, change, message):
     path = _results(tmp_path, change)
     line = refused(capsys, ["score", path], path, message)
@@ -368,15 +435,21 @@ def _readings(**override):
     return readings(**override)
 
 
-@pytest.mark.parametrize("override, reason", [
-    (dict(stamps={}), "stale front_rgb: no time stamp"),
-    (dict(stamps={"front_rgb": 10.0, "speed": 10.0, "position": 10.0}), "stale compass: no time stamp"),
-    (dict(stamps={"front_rgb": 10.0, "speed": 10.5, "position": 10.0, "compass": 10.0}), "clock fault: speed stamped 0.500 s"),
-    (dict(speed=-5.0), "speed -5.0 m/s is outside"),
-    (dict(speed=500.0), "speed 500.0 m/s is outside"),
-    (dict(speed="3.0"), "speed is not a real number: '3.0'"),
-    (dict(speed=True), "speed is not a real number: True"),
-])
+@pytest.mark.parametrize(
+    "override, reason",
+    [
+        (dict(stamps={}), "stale front_rgb: no time stamp"),
+        (dict(stamps={"front_rgb": 10.0, "speed": 10.0, "position": 10.0}), "stale compass: no time stamp"),
+        (
+            dict(stamps={"front_rgb": 10.0, "speed": 10.5, "position": 10.0, "compass": 10.0}),
+            "clock fault: speed stamped 0.500 s",
+        ),
+        (dict(speed=-5.0), "speed -5.0 m/s is outside"),
+        (dict(speed=500.0), "speed 500.0 m/s is outside"),
+        (dict(speed="3.0"), "speed is not a real number: '3.0'"),
+        (dict(speed=True), "speed is not a real number: True"),
+    ],
+)
 def test_the_policy_brakes_on_unstamped_future_and_impossible_readings(override, reason):
     controls, diag = _policy().step(_readings(**override))
     assert diag["branch"] == "safety" and reason in diag["reason"], diag["reason"]
@@ -401,8 +474,7 @@ def test_the_sim_agent_stamps_every_reading():
             return Controls(0.0, 0.0, 1.0), {}
 
     recorder = Recorder()
-    obs = SimpleNamespace(front_rgb=None, focus_rgb=None, speed=1.0, position=(0.0, 0.0), compass=0.0,
-                          timestamp=4.2)
+    obs = SimpleNamespace(front_rgb=None, focus_rgb=None, speed=1.0, position=(0.0, 0.0), compass=0.0, timestamp=4.2)
     SimAgent(recorder).step(obs)
     assert recorder.readings.stamps == {k: 4.2 for k in ("front_rgb", "focus_rgb", "speed", "position", "compass")}
 
@@ -418,6 +490,9 @@ def test_collect_with_a_refused_checkpoint_makes_no_folder(tmp_path, capsys, che
     weights = bad / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:500])
     out = tmp_path / "interventions"
-    refused(capsys, ["interventions", "--checkpoint", bad, "--out", out, "--episodes", "1", "--waiting-episodes", "0"],
-            weights)
+    refused(
+        capsys,
+        ["interventions", "--checkpoint", bad, "--out", out, "--episodes", "1", "--waiting-episodes", "0"],
+        weights,
+    )
     assert not out.exists()

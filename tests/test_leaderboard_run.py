@@ -1,5 +1,6 @@
 """carla-eval with faked processes: route sharding, ports and commands, dry run, a server crash
 with resume, giving up, a stalled evaluator, and the whole command over a faked Popen."""
+
 from __future__ import annotations
 
 import functools
@@ -21,11 +22,13 @@ def write_routes(path: Path, n: int = N_ROUTES) -> Path:
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>"]
     for i in range(n):
         rid = 16 + i
-        lines += [f'   <route id="{rid}" town="Town05">',
-                  f'      <weather cloudiness="0" sun_altitude_angle="70"/>',
-                  f'      <waypoint pitch="0.0" roll="0.0" x="{i}.5" y="-1.0" yaw="90.0" z="0.0" />',
-                  f'      <waypoint pitch="0.0" roll="0.0" x="{i}.5" y="-200.0" yaw="90.0" z="0.0" />',
-                  "   </route>"]
+        lines += [
+            f'   <route id="{rid}" town="Town05">',
+            '      <weather cloudiness="0" sun_altitude_angle="70"/>',
+            f'      <waypoint pitch="0.0" roll="0.0" x="{i}.5" y="-1.0" yaw="90.0" z="0.0" />',
+            f'      <waypoint pitch="0.0" roll="0.0" x="{i}.5" y="-200.0" yaw="90.0" z="0.0" />',
+            "   </route>",
+        ]
     lines.append("</routes>")
     path.write_text("\n".join(lines))
     return path
@@ -51,8 +54,15 @@ def tree(tmp_path):
     scenarios = tmp_path / "town05_all_scenarios.json"
     scenarios.write_text("{}")
     routes = write_routes(tmp_path / "routes_town05_long.xml")
-    return dict(checkpoint=ckpt, carla_root=carla, leaderboard_root=board, routes=routes,
-                scenarios=scenarios, out=tmp_path / "out", egg=egg)
+    return dict(
+        checkpoint=ckpt,
+        carla_root=carla,
+        leaderboard_root=board,
+        routes=routes,
+        scenarios=scenarios,
+        out=tmp_path / "out",
+        egg=egg,
+    )
 
 
 def plan_of(tree, **options):
@@ -62,6 +72,7 @@ def plan_of(tree, **options):
 
 # ----------------------------------------------------------------------------------------------
 # the plan
+
 
 def test_split_routes_round_robin_keeps_route_contents(tree, tmp_path):
     shards = lr.split_routes(tree["routes"], 2, tmp_path / "shards")
@@ -107,10 +118,17 @@ def test_ports_commands_and_environment(tree):
     assert argv[1] == str(tree["leaderboard_root"] / "leaderboard" / "leaderboard_evaluator.py")
     flags = dict(a[2:].split("=", 1) for a in argv[2:])
     assert flags == {
-        "routes": str(shard.routes_file), "scenarios": str(tree["scenarios"]),
-        "agent": str(lr.AGENT_FILE), "agent-config": str(tree["checkpoint"]),
-        "checkpoint": str(shard.results_file), "port": "2010", "trafficManagerPort": "8010",
-        "repetitions": "3", "track": "SENSORS", "timeout": "200.0"}
+        "routes": str(shard.routes_file),
+        "scenarios": str(tree["scenarios"]),
+        "agent": str(lr.AGENT_FILE),
+        "agent-config": str(tree["checkpoint"]),
+        "checkpoint": str(shard.results_file),
+        "port": "2010",
+        "trafficManagerPort": "8010",
+        "repetitions": "3",
+        "track": "SENSORS",
+        "timeout": "200.0",
+    }
     assert lr.AGENT_FILE.name == "carla_leaderboard.py" and lr.AGENT_FILE.is_file()
     assert plan.evaluator_command(shard, resume=True)[-1] == "--resume=1"
 
@@ -137,7 +155,7 @@ def test_input_checks(tree):
 
 def test_dry_run_prints_commands_and_writes_nothing(tree, capsys, tmp_path):
     args = {k: v for k, v in tree.items() if k != "egg"}
-    args["carla_root"] = tmp_path / "nowhere"             # a dry run works without CARLA
+    args["carla_root"] = tmp_path / "nowhere"  # a dry run works without CARLA
     assert lr.carla_eval_command(**args, options=lr.CarlaEvalOptions(servers=2, dry_run=True)) == 0
     text = capsys.readouterr().out
     assert text.count("CarlaUE4.sh -carla-rpc-port=") == 2 and "-carla-rpc-port=2010" in text
@@ -152,16 +170,29 @@ def test_cli_parses_the_command(tree, monkeypatch):
     seen = {}
     real = lr.carla_eval_command
 
-    @functools.wraps(real)              # the parser is built from the real signature
+    @functools.wraps(real)  # the parser is built from the real signature
     def spy(**kwargs):
         seen.update(kwargs)
         return 0
 
     monkeypatch.setattr(lr, "carla_eval_command", spy)
     monkeypatch.setitem(cli.COMMANDS, "carla-eval", "efficientfuser.agents.leaderboard_run:carla_eval_command")
-    argv = ["carla-eval", str(tree["checkpoint"]), str(tree["carla_root"]), str(tree["leaderboard_root"]),
-            str(tree["routes"]), str(tree["scenarios"]), str(tree["out"]), "--servers", "4",
-            "--no-resume", "--gpus", "0", "1", "--dry-run"]
+    argv = [
+        "carla-eval",
+        str(tree["checkpoint"]),
+        str(tree["carla_root"]),
+        str(tree["leaderboard_root"]),
+        str(tree["routes"]),
+        str(tree["scenarios"]),
+        str(tree["out"]),
+        "--servers",
+        "4",
+        "--no-resume",
+        "--gpus",
+        "0",
+        "1",
+        "--dry-run",
+    ]
     assert cli.main(argv) == 0
     options = seen["options"]
     assert options.servers == 4 and options.resume is False and options.gpus == [0, 1]
@@ -170,6 +201,7 @@ def test_cli_parses_the_command(tree, monkeypatch):
 
 # ----------------------------------------------------------------------------------------------
 # faked processes
+
 
 def _flags(argv):
     return dict(a[2:].split("=", 1) for a in argv[2:] if a.startswith("--") and "=" in a)
@@ -212,7 +244,7 @@ class FakeEvaluator:
             return self.code
         server = self.world.servers[self.port]
         if server.code is not None:
-            return None                           # a client whose server died just hangs
+            return None  # a client whose server died just hangs
         if self.world.evaluator_exit is not None:
             self.code = self.world.evaluator_exit
             return self.code
@@ -229,7 +261,7 @@ class FakeEvaluator:
         crash = self.world.crash_server.get(self.port)
         if crash is not None and crash == len(self.records):
             del self.world.crash_server[self.port]
-            server.code = 139                      # CARLA segfaults mid-run
+            server.code = 139  # CARLA segfaults mid-run
         return None
 
     def stop(self, timeout: float = 10.0) -> None:
@@ -242,7 +274,7 @@ class World:
         self.launched: list[tuple[str, list[str], dict]] = []
         self.servers: dict[int, FakeServer] = {}
         self.evaluators: list[FakeEvaluator] = []
-        self.crash_server = dict(crash_server or {})     # port -> crash after this many routes
+        self.crash_server = dict(crash_server or {})  # port -> crash after this many routes
         self.evaluator_exit = evaluator_exit
         self.hang = hang
         self.routes_run: list[str] = []
@@ -270,21 +302,20 @@ class World:
 
     def runner(self, plan, **kw):
         kw.setdefault("log", lambda message: None)
-        return lr.Runner(plan, launcher=self.launcher, ready=self.ready, sleep=self.sleep,
-                         clock=self.clock, **kw)
+        return lr.Runner(plan, launcher=self.launcher, ready=self.ready, sleep=self.sleep, clock=self.clock, **kw)
 
 
 def test_runner_restarts_a_crashed_server_and_resumes(tree):
     plan = plan_of(tree, servers=2)
-    world = World(crash_server={2010: 1})             # shard 1's server dies after its 1st route
+    world = World(crash_server={2010: 1})  # shard 1's server dies after its 1st route
     states = world.runner(plan).run(resume=True)
     assert [st.status for st in states] == ["done", "done"]
     assert [st.server_starts for st in states] == [1, 2]
     shard1 = [e for e in world.evaluators if e.port == 2010]
     assert len(shard1) == 2 and not shard1[0].resumed and shard1[1].resumed
     assert "server crashed" in states[1].messages[0]
-    assert sorted(world.routes_run) == ["16", "17", "18", "19", "20"]    # each route once
-    assert all(p.poll() is not None for p in world.servers.values())    # everything stopped
+    assert sorted(world.routes_run) == ["16", "17", "18", "19", "20"]  # each route once
+    assert all(p.poll() is not None for p in world.servers.values())  # everything stopped
 
     summary = lr.score_shards(plan, states)
     assert summary["routes"] == summary["expected_routes"] == N_ROUTES and summary["complete"]
@@ -324,9 +355,17 @@ def test_runner_restarts_a_stalled_evaluator(tree):
 def test_runner_server_that_never_opens_its_port(tree):
     plan = plan_of(tree, servers=1)
     world = World()
-    states = lr.Runner(plan, launcher=world.launcher, ready=lambda port: False, sleep=world.sleep,
-                       clock=world.clock, server_wait=30.0, poll_interval=10.0, max_restarts=0,
-                       log=lambda message: None).run(resume=True)
+    states = lr.Runner(
+        plan,
+        launcher=world.launcher,
+        ready=lambda port: False,
+        sleep=world.sleep,
+        clock=world.clock,
+        server_wait=30.0,
+        poll_interval=10.0,
+        max_restarts=0,
+        log=lambda message: None,
+    ).run(resume=True)
     assert states[0].status == "failed" and "not open" in states[0].messages[0]
     assert world.evaluators == []
 
@@ -334,14 +373,14 @@ def test_runner_server_that_never_opens_its_port(tree):
 # ----------------------------------------------------------------------------------------------
 # the whole command over a faked subprocess.Popen
 
+
 class FakePopen:
     """subprocess.Popen for CarlaUE4.sh (runs until stopped; the first one started on port
     2010 dies after shard 1 ran a route) and leaderboard_evaluator.py (one route per poll)."""
 
     world: World
 
-    def __init__(self, argv, env=None, cwd=None, stdout=None, stderr=None, stdin=None,
-                 start_new_session=False):
+    def __init__(self, argv, env=None, cwd=None, stdout=None, stderr=None, stdin=None, start_new_session=False):
         assert start_new_session
         self.inner = self.world.launcher(list(argv), env, None, cwd)
         self.pid = self.inner.pid

@@ -1,5 +1,6 @@
 """The export form (each module's ``prepare_export``, deploy/lean.py): the same outputs as the
 network as built, fewer nodes."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -41,13 +42,16 @@ def _max_difference(a: dict, b: dict) -> dict[str, float]:
     return {k: float((a[k] - b[k]).abs().max()) for k in OUTPUT_NAMES}
 
 
-@pytest.mark.parametrize("recipe,overrides", [
-    ("paper", ()),                                    # windows padded at 256 px, last block pruned
-    ("wider_view", ()),                               # 768 x 256: windows along the width
-    ("cpu_tiny", ("model.learnable_tokens=false",)),  # heads read every token: nothing pruned
-    ("cpu_tiny", ("model.future_head=tcp_gru",)),     # the GRU attends over the image tokens
-    ("cpu_tiny", ("model.focus_view=false",)),
-])
+@pytest.mark.parametrize(
+    "recipe,overrides",
+    [
+        ("paper", ()),  # windows padded at 256 px, last block pruned
+        ("wider_view", ()),  # 768 x 256: windows along the width
+        ("cpu_tiny", ("model.learnable_tokens=false",)),  # heads read every token: nothing pruned
+        ("cpu_tiny", ("model.future_head=tcp_gru",)),  # the GRU attends over the image tokens
+        ("cpu_tiny", ("model.focus_view=false",)),
+    ],
+)
 def test_the_lean_copy_computes_what_the_network_computes(recipe, overrides):
     model = _trained_like(recipe, overrides)
     lean = lean_copy(model)

@@ -1,4 +1,5 @@
 """The machine line that timings and scores carry names the CPU generation, not only its vendor."""
+
 from efficientfuser.machine import cpu_name, cpuinfo_fields
 
 ZEN3 = """processor\t: 0
@@ -11,8 +12,11 @@ flags\t\t: fpu sse2 avx avx2 fma
 processor\t: 1
 model name\t: another
 """
-ZEN5 = ZEN3.replace(": 25", ": 26").replace(": 1\nmodel name", ": 2\nmodel name").replace(
-    "avx2 fma", "avx2 fma avx512f avx512bw avx512_vnni avx512_bf16")
+ZEN5 = (
+    ZEN3.replace(": 25", ": 26")
+    .replace(": 1\nmodel name", ": 2\nmodel name")
+    .replace("avx2 fma", "avx2 fma avx512f avx512bw avx512_vnni avx512_bf16")
+)
 
 
 def test_two_cpus_with_the_same_model_name_get_different_lines():

@@ -1,4 +1,5 @@
 """The network in every paper configuration: shapes, gradients, sizes, weights, errors."""
+
 from __future__ import annotations
 
 import pytest
@@ -27,8 +28,10 @@ def test_every_configuration_has_the_papers_parameter_count(name):
 def _quarter_size(name: str) -> list[str]:
     """Overrides that shrink a recipe's images four times a side (its widths and depths kept)."""
     m = load_config(name).model
-    return [f"model.{key}=[{h // 4}, {w // 4}]" for key, (h, w) in
-            (("main_size", m.main_size), ("focus_size", m.focus_size))]
+    return [
+        f"model.{key}=[{h // 4}, {w // 4}]"
+        for key, (h, w) in (("main_size", m.main_size), ("focus_size", m.focus_size))
+    ]
 
 
 @pytest.mark.parametrize("name", PAPER_RECIPES)
@@ -39,11 +42,22 @@ def test_every_configuration_runs_forward_and_backward(name):
     model = build_model(cfg.model, load_pretrained=False)
     out = model(**example_inputs(cfg.model, batch=2))
     f = cfg.model.future_steps
-    expected = {"waypoints": (2, 4, 2), "alpha": (2, 2), "beta": (2, 2), "future_alpha": (2, f, 2),
-                "future_beta": (2, f, 2), "pred_speed": (2, 1), "feature": (2, 256),
-                "future_feature": (2, f, 256), "pred_loss_control": (2, 1),
-                "pred_loss_waypoint": (2, 1), "prefer": (2, 1),
-                "traj_feature": (2, 256), "value_traj": (2, 1), "value_ctrl": (2, 1)}
+    expected = {
+        "waypoints": (2, 4, 2),
+        "alpha": (2, 2),
+        "beta": (2, 2),
+        "future_alpha": (2, f, 2),
+        "future_beta": (2, f, 2),
+        "pred_speed": (2, 1),
+        "feature": (2, 256),
+        "future_feature": (2, f, 256),
+        "pred_loss_control": (2, 1),
+        "pred_loss_waypoint": (2, 1),
+        "prefer": (2, 1),
+        "traj_feature": (2, 256),
+        "value_traj": (2, 1),
+        "value_ctrl": (2, 1),
+    }
     assert set(out) == set(OUTPUT_NAMES) | set(TRAINING_OUTPUTS)
     assert {k: tuple(v.shape) for k, v in out.items()} == expected
     assert all(torch.isfinite(v).all() for v in out.values())
@@ -56,8 +70,12 @@ def test_every_configuration_runs_forward_and_backward(name):
 
 
 # the model options that are not a paper recipe of their own, at the tiny recipe's size
-MODEL_OPTIONS = [["model.focus_view=false"], ["model.future_head=tcp_gru"], ["model.learnable_tokens=false"],
-                 ["model.focus_view=false", "model.future_head=tcp_gru"]]
+MODEL_OPTIONS = [
+    ["model.focus_view=false"],
+    ["model.future_head=tcp_gru"],
+    ["model.learnable_tokens=false"],
+    ["model.focus_view=false", "model.future_head=tcp_gru"],
+]
 
 
 @pytest.mark.parametrize("options", MODEL_OPTIONS, ids=lambda o: ",".join(o))
@@ -118,7 +136,7 @@ def test_tcp_future_head_attends_over_the_image_tokens():
     assert (out["future_alpha"] > 0).all() and (out["future_beta"] > 0).all()
     mlp = build_model(load_config("cpu_tiny").model, load_pretrained=False)
     extra = sum(p.numel() for p in model.parameters()) - sum(p.numel() for p in mlp.parameters())
-    assert 0.5e6 < extra < 1.0e6, extra      # why the paper's size leaves it out (docs/method.md)
+    assert 0.5e6 < extra < 1.0e6, extra  # why the paper's size leaves it out (docs/method.md)
 
 
 def _head_linears(model) -> list[torch.nn.Linear]:
@@ -136,10 +154,10 @@ def test_parts_not_from_imagenet_start_from_a_truncated_normal():
     torch.manual_seed(0)
     linears = _head_linears(build_model(cfg.model, load_pretrained=False))
     assert len(linears) > 20
-    for name in ("weight", "bias"):         # Gaussian, cut at 2 sd, with PyTorch's variance
+    for name in ("weight", "bias"):  # Gaussian, cut at 2 sd, with PyTorch's variance
         scaled = _fan_in_scaled(linears, name)
         assert scaled.std().item() == pytest.approx(1.0, rel=0.03), name
-        assert 3 ** 0.5 < scaled.abs().max() <= 2 / 0.8796 + 1e-4, name   # past a uniform's edge
+        assert 3**0.5 < scaled.abs().max() <= 2 / 0.8796 + 1e-4, name  # past a uniform's edge
     cfg.model.init = "normal_0.02"
     torch.manual_seed(0)
     fixed = _head_linears(build_model(cfg.model, load_pretrained=False))
@@ -147,10 +165,10 @@ def test_parts_not_from_imagenet_start_from_a_truncated_normal():
     assert weights.std().item() == pytest.approx(0.02, rel=0.03)
     assert weights.abs().max() <= 2 * 0.02 / 0.8796 + 1e-6
     assert all(m.bias is None or not m.bias.any() for m in fixed)
-    cfg.model.init = "uniform"                                # PyTorch's: U(+-1 / sqrt(fan_in))
+    cfg.model.init = "uniform"  # PyTorch's: U(+-1 / sqrt(fan_in))
     torch.manual_seed(0)
     uniform = _fan_in_scaled(_head_linears(build_model(cfg.model, load_pretrained=False)), "weight")
-    assert uniform.abs().max() <= 3 ** 0.5 + 1e-5 and uniform.std().item() == pytest.approx(1.0, rel=0.03)
+    assert uniform.abs().max() <= 3**0.5 + 1e-5 and uniform.std().item() == pytest.approx(1.0, rel=0.03)
 
 
 def test_seeded_construction_and_forward_are_deterministic():
@@ -187,7 +205,7 @@ def test_wrong_input_shape_names_the_expected_shape():
 
 
 def test_token_groups_follow_the_paper_order():
-    with torch.device("meta"):                     # the token counts need no weights
+    with torch.device("meta"):  # the token counts need no weights
         model = build_model(load_config("paper").model, load_pretrained=False)
         wide = build_model(load_config("wider_view").model, load_pretrained=False)
     assert model.token_groups == {"prediction": (0, 2), "measurement": (2, 5), "focus": (5, 21), "main": (21, 37)}
@@ -223,7 +241,9 @@ def test_imagenet_weights_of_another_variant_are_refused_with_the_keys_named(tmp
     state["extra.weight"] = torch.zeros(1)
     path = tmp_path / "m1.safetensors"
     save_file({k: v.contiguous() for k, v in state.items()}, str(path))
-    with pytest.raises(PretrainedWeightsError, match=r"unexpected keys: \['extra.weight'\].*mismatched shapes: \['patch_embed"):
+    with pytest.raises(
+        PretrainedWeightsError, match=r"unexpected keys: \['extra.weight'\].*mismatched shapes: \['patch_embed"
+    ):
         EfficientVitBackbone("efficientvit_m0", (256, 256)).load_pretrained(str(path))
 
 
@@ -236,13 +256,16 @@ def test_pretrained_named_in_the_config_is_loaded(tmp_path):
         state = timm.create_model(name, pretrained=False).state_dict()
         paths[name] = tmp_path / f"{name}.safetensors"
         save_file({k: v.contiguous() for k, v in state.items()}, str(paths[name]))
-    cfg = load_config("paper", [f"model.pretrained={paths['efficientvit_m1']}",
-                                f"model.focus_pretrained={paths['efficientvit_m0']}"])
+    cfg = load_config(
+        "paper", [f"model.pretrained={paths['efficientvit_m1']}", f"model.focus_pretrained={paths['efficientvit_m0']}"]
+    )
     model = build_model(cfg.model)
     from safetensors.torch import load_file
 
     ref = load_file(str(paths["efficientvit_m0"]))
-    assert torch.equal(model.focus_backbone.state_dict()["patch_embed.conv1.conv.weight"], ref["patch_embed.conv1.conv.weight"])
+    assert torch.equal(
+        model.focus_backbone.state_dict()["patch_embed.conv1.conv.weight"], ref["patch_embed.conv1.conv.weight"]
+    )
 
 
 def test_checkpoint_round_trip_and_strict_loading(tmp_path):
@@ -280,8 +303,9 @@ def test_checkpoint_without_config_and_pickles_are_refused(tmp_path):
         load_checkpoint(tmp_path / "b" / "evil.ckpt")
 
 
-@pytest.mark.parametrize("name,size", [("efficientvit_m1", (256, 256)), ("efficientvit_m0", (256, 768)),
-                                       ("efficientvit_m0", (128, 128))])
+@pytest.mark.parametrize(
+    "name,size", [("efficientvit_m1", (256, 256)), ("efficientvit_m0", (256, 768)), ("efficientvit_m0", (128, 128))]
+)
 def test_window_attention_equals_timm(name, size):
     import timm
     from timm.models.efficientvit_msra import LocalWindowAttention
@@ -291,11 +315,12 @@ def test_window_attention_equals_timm(name, size):
     torch.manual_seed(0)
     ref = timm.create_model(name, pretrained=False, num_classes=0, img_size=size).eval()
     for p in ref.parameters():
-        torch.nn.init.normal_(p, std=0.1)          # non-trivial everywhere (timm zero-inits some)
+        torch.nn.init.normal_(p, std=0.1)  # non-trivial everywhere (timm zero-inits some)
     backbone = EfficientVitBackbone(name, size).eval()
     assert not any(isinstance(m, LocalWindowAttention) for m in backbone.modules())
-    assert sum(isinstance(m, WindowAttention) for m in backbone.modules()) == sum(ref.stages[i].blocks.__len__()
-                                                                                 for i in range(3))
+    assert sum(isinstance(m, WindowAttention) for m in backbone.modules()) == sum(
+        ref.stages[i].blocks.__len__() for i in range(3)
+    )
     backbone.load_state_dict({k: v for k, v in ref.state_dict().items() if not k.startswith("head.")})
     x = torch.rand(2, 3, *size)
     with torch.no_grad():
@@ -309,9 +334,11 @@ def test_an_attention_window_the_size_of_the_grid_attends_unpadded(monkeypatch):
 
     torch.manual_seed(0)
     padded, whole = (bb.EfficientVitBackbone("efficientvit_m0", (128, 128), window).eval() for window in (7, 8))
-    windows = {w: [m.attn.resolution for m in b.modules() if isinstance(m, bb.WindowAttention)]
-               for w, b in ((7, padded), (8, whole))}
-    assert windows == {7: [7, 4, 4, 2, 2, 2], 8: [8, 4, 4, 2, 2, 2]}     # stages 1-2: one window anyway
+    windows = {
+        w: [m.attn.resolution for m in b.modules() if isinstance(m, bb.WindowAttention)]
+        for w, b in ((7, padded), (8, whole))
+    }
+    assert windows == {7: [7, 4, 4, 2, 2, 2], 8: [8, 4, 4, 2, 2, 2]}  # stages 1-2: one window anyway
     shapes = {k: v.shape for k, v in padded.state_dict().items()}
     changed = {k for k, v in whole.state_dict().items() if v.shape != shapes[k]}
     assert changed and all(k.startswith("stages.0.") and "attention_bias" in k for k in changed)
@@ -320,7 +347,7 @@ def test_an_attention_window_the_size_of_the_grid_attends_unpadded(monkeypatch):
     x = torch.rand(2, 3, 128, 128)
     with torch.no_grad():
         assert whole(x)[-1].shape == padded(x)[-1].shape == (2, 192, 2, 2)
-    assert pads == [(0, 0, 0, 6, 0, 6)]            # only the 7-window stage-0 block padded, 8 -> 14
+    assert pads == [(0, 0, 0, 6, 0, 6)]  # only the 7-window stage-0 block padded, 8 -> 14
 
 
 def test_pointwise_convolutions_train_as_matrix_products_equal_to_timms_to_rounding(monkeypatch):
@@ -332,8 +359,9 @@ def test_pointwise_convolutions_train_as_matrix_products_equal_to_timms_to_round
     from efficientfuser.model import backbone as bb
 
     torch.manual_seed(0)
-    ref = timm.create_model("efficientvit_m0", pretrained=False, num_classes=0, img_size=(128, 128),
-                            window_size=(8, 8, 8)).train()
+    ref = timm.create_model(
+        "efficientvit_m0", pretrained=False, num_classes=0, img_size=(128, 128), window_size=(8, 8, 8)
+    ).train()
     for p in ref.parameters():
         torch.nn.init.normal_(p, std=0.1)
     backbone = bb.EfficientVitBackbone("efficientvit_m0", (128, 128), 8).train()
@@ -345,7 +373,7 @@ def test_pointwise_convolutions_train_as_matrix_products_equal_to_timms_to_round
     backbone.to(memory_format=torch.channels_last)
     calls, linear = [], bb.F.linear
     monkeypatch.setattr(bb.F, "linear", lambda *a: calls.append(1) or linear(*a))
-    channels_last = []                             # the convolutions given a unit channel stride
+    channels_last = []  # the convolutions given a unit channel stride
     for m in pointwise:
         m.register_forward_pre_hook(lambda m, inp: channels_last.append(inp[0].stride(1) == 1))
     x = torch.rand(4, 3, 128, 128).contiguous(memory_format=torch.channels_last)
@@ -357,8 +385,8 @@ def test_pointwise_convolutions_train_as_matrix_products_equal_to_timms_to_round
     grads = dict(ref.named_parameters())
     ours_g = torch.cat([p.grad.flatten() for _, p in backbone.named_parameters()])
     theirs_g = torch.cat([grads[name].grad.flatten() for name, _ in backbone.named_parameters()])
-    assert (ours_g - theirs_g).norm() <= 1e-4 * theirs_g.norm()   # ~1e-5 measured
+    assert (ours_g - theirs_g).norm() <= 1e-4 * theirs_g.norm()  # ~1e-5 measured
     calls.clear()
     with torch.no_grad():
-        backbone.eval()(x)                         # evaluation (and export): the convolution itself
+        backbone.eval()(x)  # evaluation (and export): the convolution itself
     assert calls == []

@@ -1,4 +1,5 @@
 """The matrix-peak probe and the compute shares that ``bench --json`` reports."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,13 +16,14 @@ def test_the_peak_probe_computes_the_product_it_times(threads):
 
 
 def test_a_rate_is_macs_over_time():
-    assert gmac_per_s(512 ** 3, 1.0) == pytest.approx(134.2, abs=0.05)    # 134.2 M MACs in 1 ms
+    assert gmac_per_s(512**3, 1.0) == pytest.approx(134.2, abs=0.05)  # 134.2 M MACs in 1 ms
 
 
 def test_the_shares_are_each_rate_over_the_peak_on_all_cores():
     # a 512-cube product in 1.3 ms on one thread and 0.65 on two: 103.2 and 206.5 GMAC/s
-    shares = compute_shares({1: 1.3, 2: 0.65}, 512, our_macs=515_000_000, our_ms=8.0,
-                            ref_macs=17_050_000_000, ref_ms=82.0).as_dict()
+    shares = compute_shares(
+        {1: 1.3, 2: 0.65}, 512, our_macs=515_000_000, our_ms=8.0, ref_macs=17_050_000_000, ref_ms=82.0
+    ).as_dict()
     assert shares["peak_gmac_s"] == {"1": 103.2, "2": 206.5}
     assert shares["efficientfuser_gmac_s"] == 64.4
     assert shares["reference_gmac_s"] == 207.9

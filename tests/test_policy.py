@@ -1,5 +1,6 @@
 """DrivingPolicy with a fake model: the normal path with hand-computed controls, every safety
 case, controls in range over random outputs, and the mixing rule chosen by the config."""
+
 from __future__ import annotations
 
 import logging
@@ -16,9 +17,11 @@ ROUTE = [((0.0, 0.0), 4), ((10.0, 0.0), 4), ((50.0, 0.0), 3), ((100.0, 0.0), 4)]
 
 
 def small_config(mixing: str = "dynamic") -> Config:
-    return Config(model=ModelConfig(main_size=(64, 64), focus_size=(32, 32)),
-                  data=DataConfig(camera_size=CAMERA, augment=False),
-                  control=ControlConfig(mixing=mixing))
+    return Config(
+        model=ModelConfig(main_size=(64, 64), focus_size=(32, 32)),
+        data=DataConfig(camera_size=CAMERA, augment=False),
+        control=ControlConfig(mixing=mixing),
+    )
 
 
 class FakeModel:
@@ -49,8 +52,14 @@ def stamps_at(t: float, **override) -> dict[str, float]:
 
 def readings(**override) -> SensorReadings:
     t = override.get("timestamp", 10.0)
-    base = dict(front_rgb=np.full((*CAMERA, 3), 100, np.uint8), speed=3.0, position=(0.0, 0.0),
-                compass=0.0, timestamp=t, stamps=stamps_at(t))
+    base = dict(
+        front_rgb=np.full((*CAMERA, 3), 100, np.uint8),
+        speed=3.0,
+        position=(0.0, 0.0),
+        compass=0.0,
+        timestamp=t,
+        stamps=stamps_at(t),
+    )
     base.update(override)
     return SensorReadings(**base)
 
@@ -77,7 +86,7 @@ def test_normal_step_dynamic_hand_numbers():
     assert controls.steer == pytest.approx(0.0) and controls.brake == 0.0
     assert diag["branch"] == "ctrl" and diag["control_weight"] == pytest.approx(p)
     assert diag["reason"] is None
-    assert diag["target_point"] == pytest.approx((10.0, 0.0))   # north of us, facing north
+    assert diag["target_point"] == pytest.approx((10.0, 0.0))  # north of us, facing north
     assert diag["ctrl"]["throttle"] == pytest.approx(1 / 3) and diag["traj"]["throttle"] == 0.75
     assert diag["pred_loss_control"] == pytest.approx(0.1)
     assert diag["prefer"] == pytest.approx(p) and diag["prefer_network"] == pytest.approx(0.6)
@@ -103,7 +112,7 @@ def test_tcp_mixing_switches_to_control_branch_when_turning():
     # not turning: final steer 0.3 * 0.6 = 0.18 > 0.1; after 11 such steps TCP calls it turning
     assert [d["branch"] for _, d in steps] == ["traj"] * 11 + ["ctrl"]
     assert steps[0][0].steer == pytest.approx(0.18)
-    assert steps[11][0].steer == pytest.approx(0.42)     # 0.7 * 0.6
+    assert steps[11][0].steer == pytest.approx(0.42)  # 0.7 * 0.6
     p.reset()
     assert p.step(readings())[1]["branch"] == "traj"
 
@@ -118,14 +127,14 @@ def test_beta_decode_chosen_by_config():
     p.set_route(ROUTE)
     diag = p.step(readings())[1]
     assert diag["ctrl"]["steer"] == pytest.approx(2 * 2.0 / 2.9 - 1)
-    assert diag["ctrl"]["throttle"] == pytest.approx(2 * 3.0 / 5.0 - 1)   # the mean, not the mode's 1/3
+    assert diag["ctrl"]["throttle"] == pytest.approx(2 * 3.0 / 5.0 - 1)  # the mean, not the mode's 1/3
     with pytest.raises(ValueError, match="control.beta_decode"):
         ControlConfig(beta_decode="mode")
 
 
 def test_prefer_computed_from_losses_when_model_gives_none():
     controls, diag = policy(FakeModel(prefer=None)).step(readings())
-    assert diag["prefer"] == pytest.approx(1 / (1 + math.exp(-0.4)))   # sigmoid(0.5 - 0.1)
+    assert diag["prefer"] == pytest.approx(1 / (1 + math.exp(-0.4)))  # sigmoid(0.5 - 0.1)
     assert diag["prefer_network"] is None
 
 
@@ -152,23 +161,26 @@ def test_gps_position():
     assert diag["target_point"] == pytest.approx((11.132460662786, 0.0))
 
 
-@pytest.mark.parametrize("override, reason", [
-    (dict(front_rgb=None), "missing front_rgb"),
-    (dict(speed=None), "missing speed"),
-    (dict(speed=float("nan")), "speed is not finite"),
-    (dict(speed=float("inf")), "speed is not finite"),
-    (dict(stamps=stamps_at(10.0, speed=9.0)), "stale speed"),
-    (dict(stamps=stamps_at(10.0, front_rgb=9.2)), "stale front_rgb"),
-    (dict(front_rgb=np.zeros((*CAMERA, 4), np.uint8)), "malformed front_rgb"),
-    (dict(front_rgb=np.zeros(CAMERA, np.uint8)), "malformed front_rgb"),
-    (dict(front_rgb=np.zeros((*CAMERA, 3), np.float32)), "malformed front_rgb"),
-    (dict(front_rgb=np.zeros((50, 50, 3), np.uint8)), "bad input: front_rgb"),
-    (dict(front_rgb="not an image"), "malformed front_rgb"),
-    (dict(position=None), "missing position"),
-    (dict(position=(float("nan"), 0.0)), "position"),
-    (dict(compass=None), "missing compass"),
-    (dict(compass=float("inf")), "compass is not finite"),
-])
+@pytest.mark.parametrize(
+    "override, reason",
+    [
+        (dict(front_rgb=None), "missing front_rgb"),
+        (dict(speed=None), "missing speed"),
+        (dict(speed=float("nan")), "speed is not finite"),
+        (dict(speed=float("inf")), "speed is not finite"),
+        (dict(stamps=stamps_at(10.0, speed=9.0)), "stale speed"),
+        (dict(stamps=stamps_at(10.0, front_rgb=9.2)), "stale front_rgb"),
+        (dict(front_rgb=np.zeros((*CAMERA, 4), np.uint8)), "malformed front_rgb"),
+        (dict(front_rgb=np.zeros(CAMERA, np.uint8)), "malformed front_rgb"),
+        (dict(front_rgb=np.zeros((*CAMERA, 3), np.float32)), "malformed front_rgb"),
+        (dict(front_rgb=np.zeros((50, 50, 3), np.uint8)), "bad input: front_rgb"),
+        (dict(front_rgb="not an image"), "malformed front_rgb"),
+        (dict(position=None), "missing position"),
+        (dict(position=(float("nan"), 0.0)), "position"),
+        (dict(compass=None), "missing compass"),
+        (dict(compass=float("inf")), "compass is not finite"),
+    ],
+)
 def test_bad_readings_give_full_brake(override, reason, caplog):
     model = FakeModel()
     with caplog.at_level(logging.WARNING, logger="efficientfuser.control.policy"):
@@ -183,15 +195,18 @@ def test_nan_compass_reads_as_north():
     assert diag["reason"] is None and diag["target_point"] == pytest.approx((10.0, 0.0))
 
 
-@pytest.mark.parametrize("override, reason", [
-    (dict(waypoints=np.array([[[2.0, np.nan], [4, 0], [6, 0], [8, 0]]])), "'waypoints' is not finite"),
-    (dict(alpha=np.array([[np.inf, 2.0]])), "'alpha' is not finite"),
-    (dict(pred_loss_control=np.array([[np.nan]])), "'pred_loss_control' is not finite"),
-    (dict(prefer=np.array([[np.nan]])), "'prefer' is not finite"),
-    (dict(beta=np.array([[0.0, 2.0]])), "must be > 0"),
-    (dict(waypoints=np.zeros((1, 4, 3))), "expected (1, N>=2, 2)"),
-    (dict(alpha=None), "lacks 'alpha'"),
-])
+@pytest.mark.parametrize(
+    "override, reason",
+    [
+        (dict(waypoints=np.array([[[2.0, np.nan], [4, 0], [6, 0], [8, 0]]])), "'waypoints' is not finite"),
+        (dict(alpha=np.array([[np.inf, 2.0]])), "'alpha' is not finite"),
+        (dict(pred_loss_control=np.array([[np.nan]])), "'pred_loss_control' is not finite"),
+        (dict(prefer=np.array([[np.nan]])), "'prefer' is not finite"),
+        (dict(beta=np.array([[0.0, 2.0]])), "must be > 0"),
+        (dict(waypoints=np.zeros((1, 4, 3))), "expected (1, N>=2, 2)"),
+        (dict(alpha=None), "lacks 'alpha'"),
+    ],
+)
 def test_bad_model_outputs_give_full_brake(override, reason):
     assert_full_brake(*policy(FakeModel(**override)).step(readings()), reason)
 
@@ -229,8 +244,9 @@ def test_controls_stay_in_range_over_random_outputs(mixing):
             "pred_loss_waypoint": rng.normal(0, 5, size=(1, 1)),
             "prefer": rng.uniform(-0.5, 1.5, size=(1, 1)),
         }
-        controls, diag = p.step(readings(speed=float(rng.uniform(0, 15)),
-                                         compass=float(rng.uniform(-math.pi, math.pi))))
+        controls, diag = p.step(
+            readings(speed=float(rng.uniform(0, 15)), compass=float(rng.uniform(-math.pi, math.pi)))
+        )
         assert 0.0 <= controls.throttle <= cfg.control.max_throttle
         assert -1.0 <= controls.steer <= 1.0 and 0.0 <= controls.brake <= 1.0
         assert diag["reason"] is None, diag["reason"]
@@ -245,7 +261,7 @@ def test_to_moves_a_torch_network_and_leaves_any_other_as_it_is():
     p = DrivingPolicy(TorchModel(module), small_config())
     assert p.to("cpu") is p and p.model.device == "cpu" and module.weight.device.type == "cpu"
     fake = FakeModel()
-    assert DrivingPolicy(fake, small_config()).to("cpu").model is fake     # not a torch network
+    assert DrivingPolicy(fake, small_config()).to("cpu").model is fake  # not a torch network
 
 
 def test_torch_model_adapter():
@@ -254,10 +270,14 @@ def test_torch_model_adapter():
     class Tiny(torch.nn.Module):
         def forward(self, main, focus, speed, target_point, command):
             b = main.shape[0]
-            return {"waypoints": torch.tensor([[[2.0, 0.0], [4.0, 0.0], [6.0, 0.0], [8.0, 0.0]]]).expand(b, -1, -1),
-                    "alpha": torch.full((b, 2), 2.0), "beta": torch.full((b, 2), 2.0),
-                    "pred_loss_control": speed * 0, "pred_loss_waypoint": speed * 0 + 1.0,
-                    "prefer": torch.full((b, 1), 0.7)}
+            return {
+                "waypoints": torch.tensor([[[2.0, 0.0], [4.0, 0.0], [6.0, 0.0], [8.0, 0.0]]]).expand(b, -1, -1),
+                "alpha": torch.full((b, 2), 2.0),
+                "beta": torch.full((b, 2), 2.0),
+                "pred_loss_control": speed * 0,
+                "pred_loss_waypoint": speed * 0 + 1.0,
+                "prefer": torch.full((b, 1), 0.7),
+            }
 
     controls, diag = policy(TorchModel(Tiny())).step(readings())
     # ctrl: acc 0, steer 0; tracker throttle 0.75; Prefer p = sigmoid(1 - 0): p * 0 + (1 - p) * 0.75
@@ -312,28 +332,29 @@ def test_creep_unit_timing():
 
 
 def test_creep_in_policy_after_standing():
-    braking = FakeModel(waypoints=np.zeros((1, 4, 2)), alpha=np.array([[1.5, 2.0]]),
-                        beta=np.array([[6.0, 2.0]]))    # stand: zero waypoints, braking Beta
+    braking = FakeModel(
+        waypoints=np.zeros((1, 4, 2)), alpha=np.array([[1.5, 2.0]]), beta=np.array([[6.0, 2.0]])
+    )  # stand: zero waypoints, braking Beta
     cfg = small_config()
     cfg.control = ControlConfig(creep_after_s=2.0, creep_for_s=0.5, creep_throttle=0.3)
     p = DrivingPolicy(braking, cfg)
     p.set_route(ROUTE)
-    out = [p.step(readings(speed=0.0, timestamp=t))
-           for t in np.arange(0.0, 3.0, 0.2)]
+    out = [p.step(readings(speed=0.0, timestamp=t)) for t in np.arange(0.0, 3.0, 0.2)]
     branches = [d["branch"] for _, d in out]
     first = branches.index("creep")
-    assert first == 10                                  # 2.0 s of standing
-    assert branches[first:first + 3] == ["creep"] * 3   # 2.0, 2.2, 2.4 < 2.5
+    assert first == 10  # 2.0 s of standing
+    assert branches[first : first + 3] == ["creep"] * 3  # 2.0, 2.2, 2.4 < 2.5
     assert branches[first + 3] != "creep"
-    for (c, d), b in zip(out, branches):
+    for (c, _), b in zip(out, branches):
         if b == "creep":
             assert (c.throttle, c.brake) == (0.3, 0.0)
         else:
             assert c.throttle == 0.0 and c.brake > 0
     # off by default; bad settings are refused with the field named
-    assert "creep" not in [policy(braking).step(readings(speed=0.0, timestamp=t))[1]["branch"]
-                           for t in np.arange(0.0, 30.0, 1.0)]
+    assert "creep" not in [
+        policy(braking).step(readings(speed=0.0, timestamp=t))[1]["branch"] for t in np.arange(0.0, 30.0, 1.0)
+    ]
     with pytest.raises(ValueError, match="control.creep_throttle"):
-        ControlConfig(creep_throttle=0.9)          # above max_throttle 0.75
+        ControlConfig(creep_throttle=0.9)  # above max_throttle 0.75
     with pytest.raises(ValueError, match="control.creep_after_s"):
         ControlConfig(creep_after_s=-1.0)

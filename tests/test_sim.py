@@ -1,20 +1,25 @@
 """Embedded simulator: views, coordinates, control mapping, infractions, determinism, expert."""
+
 from __future__ import annotations
 
 import json
 
 import numpy as np
 import pytest
-
 from highway_env.vehicle.kinematics import Vehicle
 
-from efficientfuser.config import Config, ConfigError, config_from_dict
-from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, OUTSIDE_ROUTE_LANES, ROUTE_DEV,
-                                         ROUTE_TIMEOUT, VEHICLE_BLOCKED)
+from efficientfuser.config import Config, ConfigError, SimConfig, config_from_dict
+from efficientfuser.eval.records import (
+    COLLISIONS_LAYOUT,
+    COLLISIONS_VEHICLE,
+    OUTSIDE_ROUTE_LANES,
+    ROUTE_DEV,
+    ROUTE_TIMEOUT,
+    VEHICLE_BLOCKED,
+)
 from efficientfuser.road_option import LANEFOLLOW, LEFT, RIGHT, STRAIGHT
 from efficientfuser.sim import topdown
 from efficientfuser.sim.collect import collect
-from efficientfuser.config import SimConfig
 from efficientfuser.sim.drivers import BaselineDriver, Expert
 from efficientfuser.sim.suites import Route, Traffic, get_suite, training_routes
 from efficientfuser.sim.world import SimWorld, run_episode
@@ -39,7 +44,7 @@ def test_suites_are_fixed_and_complete():
     assert len(SHORT) == 32 and len(long) == 10
     assert len({r.route_id for r in SHORT + long}) == 42
     assert {r.scenario.split("-")[0] for r in SHORT} == {"intersection", "signal", "roundabout", "merge"}
-    assert get_suite("sim-short") == SHORT            # rebuilt identically
+    assert get_suite("sim-short") == SHORT  # rebuilt identically
     for r in long:
         assert 250 < r.path().length < 800
 
@@ -47,23 +52,27 @@ def test_suites_are_fixed_and_complete():
 def test_training_routes_mix_traffic_like_the_suite():
     from collections import Counter
 
-    pairs = lambda routes: Counter((r.scenario, r.density) for r in routes)   # noqa: E731
+    pairs = lambda routes: Counter((r.scenario, r.density) for r in routes)  # noqa: E731
     train = training_routes(64)
-    assert pairs(train[:32]) == pairs(SHORT)                  # sim-short's route x density mix
+    assert pairs(train[:32]) == pairs(SHORT)  # sim-short's route x density mix
     assert not {r.seed for r in train} & {r.seed for r in SHORT}
-    three_laps = training_routes(96)                          # each route in each density once
+    three_laps = training_routes(96)  # each route in each density once
     assert len(set(pairs(three_laps))) == len(set((r.scenario, d) for r in SHORT for d in ("low", "medium", "high")))
     assert Counter(r.density for r in three_laps) == {"low": 32, "medium": 32, "high": 32}
     lap2 = [(a.density, b.density) for a, b in zip(train[:32], train[32:])]
-    assert all(a != b for a, b in lap2)                       # the second lap moves each route on
+    assert all(a != b for a, b in lap2)  # the second lap moves each route on
     assert {r.density for r in training_routes(8, waiting=True)} == {"high"}
 
 
 def test_plan_commands_follow_the_turn():
     by = {r.scenario: r for r in SHORT}
-    for scenario, cmd in (("intersection-left", LEFT), ("intersection-right", RIGHT),
-                          ("intersection-straight", STRAIGHT), ("roundabout-exit1", RIGHT),
-                          ("roundabout-exit3", LEFT)):
+    for scenario, cmd in (
+        ("intersection-left", LEFT),
+        ("intersection-right", RIGHT),
+        ("intersection-straight", STRAIGHT),
+        ("roundabout-exit1", RIGHT),
+        ("roundabout-exit3", LEFT),
+    ):
         plan = by[scenario].path().global_plan(50.0)
         cmds = [c for _, c in plan]
         assert cmds[0] == LANEFOLLOW and cmds[-1] == LANEFOLLOW
@@ -75,15 +84,18 @@ def test_plan_has_a_point_at_every_arm_of_a_roundabout_ring():
     there; the sim's ring is one junction, and ``junction_lanes`` adds those points (an
     intersection turn, one lane, is unchanged)."""
     by = {r.scenario: r.path() for r in SHORT}
-    gaps = lambda plan: [float(np.hypot(*np.subtract(a[0], b[0]))) for a, b in zip(plan, plan[1:])]
+
+    def gaps(plan):
+        return [float(np.hypot(*np.subtract(a[0], b[0]))) for a, b in zip(plan, plan[1:])]
+
     for scenario in ("intersection-left", "intersection-straight", "intersection-right"):
         assert by[scenario].global_plan(50.0, True) == by[scenario].global_plan(50.0)
     for scenario, n_old, n_new in (("roundabout-exit2", 5, 8), ("roundabout-exit3", 5, 10)):
         old, new = by[scenario].global_plan(50.0), by[scenario].global_plan(50.0, True)
         assert (len(old), len(new)) == (n_old, n_new)
-        assert old[:2] == new[:2] and old[-2:] == new[-2:]       # the same up to the ring and after it
+        assert old[:2] == new[:2] and old[-2:] == new[-2:]  # the same up to the ring and after it
         assert {c for _, c in new} == {c for _, c in old}
-        assert max(gaps(old)[1:-2]) > 35 and max(gaps(new)[1:-2]) < 16              # inside the ring
+        assert max(gaps(old)[1:-2]) > 35 and max(gaps(new)[1:-2]) < 16  # inside the ring
     assert len(by["roundabout-exit1"].global_plan(50.0, True)) == len(by["roundabout-exit1"].global_plan(50.0)) + 2
     assert SimConfig().plan_ring_points
 
@@ -101,15 +113,20 @@ def test_sim_config_validates_with_dotted_names():
 
 
 def test_a_config_written_with_extra_sim_reads_it_as_the_sim_section():
-    old = {"extra": {"sim": {"trail_s": 0.6, "planner_min_distance": 4.0, "planner_max_distance": 50.0},
-                     "note": "kept"}}
+    old = {
+        "extra": {"sim": {"trail_s": 0.6, "planner_min_distance": 4.0, "planner_max_distance": 50.0}, "note": "kept"}
+    }
     cfg = config_from_dict(old)
     assert cfg.sim.trail_s == 0.6 and cfg.extra == {"note": "kept"}
-    assert config_from_dict(cfg.to_dict()) == cfg                          # saved as the section
+    assert config_from_dict(cfg.to_dict()) == cfg  # saved as the section
     with pytest.raises(ConfigError, match="extra.sim.planner_min_distance: 6.0 differs from agent"):
         config_from_dict({"extra": {"sim": {"planner_min_distance": 6.0}}})
-    assert config_from_dict({"agent": {"planner_min_distance": 6.0},
-                             "extra": {"sim": {"planner_min_distance": 6.0}}}).agent.planner_min_distance == 6.0
+    assert (
+        config_from_dict(
+            {"agent": {"planner_min_distance": 6.0}, "extra": {"sim": {"planner_min_distance": 6.0}}}
+        ).agent.planner_min_distance
+        == 6.0
+    )
     with pytest.raises(ConfigError, match="extra.sim: the simulator's settings are the sim section now"):
         config_from_dict({"sim": {}, "extra": {"sim": {}}})
 
@@ -122,7 +139,7 @@ def test_views_have_configured_shapes_and_offroad_differs():
     assert obs.focus_rgb.shape == (64, 48, 3) and obs.focus_rgb.dtype == np.uint8
     # ego on a straight spur, heading up: the road runs up the middle, grass at the sides
     img = obs.front_rgb
-    road_px = img[10, 160 // 2 - 3]          # ahead, on the ego's own lane
+    road_px = img[10, 160 // 2 - 3]  # ahead, on the ego's own lane
     grass_px = img[10, 2]
     assert tuple(road_px) == topdown.ROAD
     assert tuple(grass_px) == topdown.OFFROAD
@@ -133,27 +150,31 @@ def test_views_have_configured_shapes_and_offroad_differs():
 
 
 def test_coordinates_and_steering_sign(world):
-    obs = world.reset(_empty(SHORT[0]))         # starts on the south arm, driving north
+    obs = world.reset(_empty(SHORT[0]))  # starts on the south arm, driving north
     assert abs(obs.compass) < 1e-6
     n0, e0 = obs.position
     for _ in range(5):
         obs = world.step((0.5, 0.0, 0.0))
-    assert obs.position[0] > n0 + 2 and abs(obs.position[1] - e0) < 1e-6   # north = forward
+    assert obs.position[0] > n0 + 2 and abs(obs.position[1] - e0) < 1e-6  # north = forward
     c0 = obs.compass
     for _ in range(3):
-        obs = world.step((0.3, 0.5, 0.0))    # positive steer = right = clockwise compass
+        obs = world.step((0.3, 0.5, 0.0))  # positive steer = right = clockwise compass
     assert obs.compass > c0 + 0.05 and obs.position[1] > e0
     for _ in range(20):
         obs = world.step((0.0, 0.0, 1.0))
-    assert obs.speed == 0.0                   # braking never reverses the car
+    assert obs.speed == 0.0  # braking never reverses the car
 
 
 def test_same_seed_and_actions_give_the_same_episode():
     controls = [(0.6, 0.02 * np.sin(i / 3), 0.0) for i in range(25)]
     runs = []
     for _ in range(2):
-        res = run_episode(SHORT[9].with_(density="high"), ScriptedDriver(controls),
-                          SimConfig(views="topdown", timeout_base_s=5.0, timeout_per_m_s=0.0), record_frames=True)
+        res = run_episode(
+            SHORT[9].with_(density="high"),
+            ScriptedDriver(controls),
+            SimConfig(views="topdown", timeout_base_s=5.0, timeout_per_m_s=0.0),
+            record_frames=True,
+        )
         runs.append(res)
     a, b = runs
     assert a.steps == b.steps and a.infractions == b.infractions
@@ -161,18 +182,18 @@ def test_same_seed_and_actions_give_the_same_episode():
     for (fa, ca), (fb, cb) in zip(a.frames, b.frames):
         assert np.array_equal(fa, fb) and np.array_equal(ca, cb)
     others = [np.any(np.all(f == topdown.OTHER, axis=-1)) for f, _ in a.frames]
-    assert any(others)                        # traffic was there and was identical
+    assert any(others)  # traffic was there and was identical
 
 
 def test_collision_is_counted_and_ends_the_route(world):
-    obs = world.reset(_empty(SHORT[7]))
+    world.reset(_empty(SHORT[7]))
     ego = world.ego
     lane = world.env.road_map.lane(world.path.lanes[0])
     s = lane.local_coordinates(ego.position)[0] + 15.0
     parked = Vehicle(world.env.road, lane.position(s, 0.0), lane.heading_at(s), 0.0)
     world.env.road.vehicles.append(parked)
     while not world.done:
-        obs = world.step((1.0, 0.0, 0.0))
+        world.step((1.0, 0.0, 0.0))
     res = world.result()
     assert len(res.infractions[COLLISIONS_VEHICLE]) == 1 and res.crashed
     assert res.route_completion < 50
@@ -190,7 +211,7 @@ def test_trail_shows_where_a_moving_car_was(speed):
         s = lane.local_coordinates(w.ego.position)[0] + 25.0
         w.env.road.vehicles.append(Vehicle(w.env.road, lane.position(s, 0.0), lane.heading_at(s), speed))
         for _ in range(4):
-            obs = w.step((0.0, 0.0, 1.0))              # the ego stands; the other car drives on
+            obs = w.step((0.0, 0.0, 1.0))  # the ego stands; the other car drives on
         w.close()
         return int(np.all(obs.front_rgb == topdown.TRAIL, axis=-1).sum())
 
@@ -205,8 +226,7 @@ def test_trail_shows_where_a_moving_car_was(speed):
 
 
 def test_offroad_gives_layout_outside_lanes_and_deviation(world):
-    res = run_episode(_empty(SHORT[7]), ScriptedDriver([(0.5, 0.0, 0.0)] * 4 + [(0.5, -0.35, 0.0)]),
-                      world=world)
+    res = run_episode(_empty(SHORT[7]), ScriptedDriver([(0.5, 0.0, 0.0)] * 4 + [(0.5, -0.35, 0.0)]), world=world)
     assert res.infractions[COLLISIONS_LAYOUT]
     assert res.infractions[ROUTE_DEV] and not res.completed
     assert res.outside_lanes_percent > 0
@@ -252,7 +272,7 @@ def test_a_driver_that_does_not_look_drives_the_same_episode_without_images(worl
     assert all(seen[False]) and not any(seen[True])
     assert blind.controls == drawn.controls and blind.steps == drawn.steps > 10
     assert blind.infractions == drawn.infractions and blind.route_completion == drawn.route_completion
-    assert world.draw_views                     # the world is handed back drawing
+    assert world.draw_views  # the world is handed back drawing
 
 
 def test_expert_waits_for_crossing_traffic(world):
@@ -263,7 +283,7 @@ def test_expert_waits_for_crossing_traffic(world):
 
     def watch(obs, control, w):
         waited.append(expert.waiting)
-        assert (expert.conflict is not None) == expert.waiting   # it names the car it waits for
+        assert (expert.conflict is not None) == expert.waiting  # it names the car it waits for
         if expert.conflict is not None:
             assert expert.conflict is not w.ego and expert.conflict in w.env.road.vehicles
             yielded_to.add(id(expert.conflict))
@@ -279,7 +299,7 @@ def test_run_on_makes_every_frame_up_to_the_routes_end_a_sample(tmp_path):
     from efficientfuser.data.sources import needed_future
 
     cfg = load_config("sim_demo")
-    k = needed_future(cfg)                                    # 8: 4 waypoints x stride 2
+    k = needed_future(cfg)  # 8: 4 waypoints x stride 2
     route = _empty(SHORT[0]).with_(route_id="t0")
     plain = collect([route], tmp_path / "plain", SimConfig(), noise_fraction=0.0)
     longer = collect([route], tmp_path / "run_on", SimConfig(), noise_fraction=0.0, run_on=k)
@@ -336,7 +356,7 @@ def test_road_shortcuts_agree_with_highway_env():
             if w.done:
                 break
             obs = w.step(expert.step(obs))
-        assert checked > 300 and found > 200 and touching > 0   # queued cars come within the pre-check
+        assert checked > 300 and found > 200 and touching > 0  # queued cars come within the pre-check
     finally:
         w.close()
 

@@ -1,5 +1,6 @@
 """The simulator's cameras (pinhole geometry, occlusion, the narrow camera, one rig for CARLA and
 the sim) and its traffic lights (phases, traffic stopping, the expert, red-light infractions)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,7 +19,7 @@ from efficientfuser.sim.traffic import TrafficVehicle
 from efficientfuser.sim.world import SimWorld, run_episode
 from tests.sim_drivers import ScriptedDriver
 
-PARAMS = CameraParams(fog_m=1e9)          # no fog: a face's colour does not depend on distance
+PARAMS = CameraParams(fog_m=1e9)  # no fog: a face's colour does not depend on distance
 SIGNAL_ROUTES = [r for r in get_suite("sim-short") if r.map_name == "signal"]
 
 
@@ -52,7 +53,7 @@ def silhouette(v: CameraView, boxes) -> np.ndarray:
 
 # -- geometry --------------------------------------------------------------------------------------
 def test_a_box_lands_where_the_pinhole_model_puts_it():
-    v = view()                                  # f = 64 px, principal point (64, 64), camera 2 m up
+    v = view()  # f = 64 px, principal point (64, 64), camera 2 m up
     rows, cols = silhouette(v, [box_at(20.0, 3.0)])
     f, z = 64.0, 2.0
     # front face 19 m ahead, from 2 to 4 m right, 0 to 1 m up; the top face and the left face
@@ -65,10 +66,10 @@ def test_a_box_lands_where_the_pinhole_model_puts_it():
 
 def test_the_horizon_is_the_middle_row_with_pitch_zero():
     v = view(height=96)
-    cam = v.to_camera(np.array([[5000.0, 0.0, 2.0]]), (0.0, 0.0), 0.0)      # far, at camera height
+    cam = v.to_camera(np.array([[5000.0, 0.0, 2.0]]), (0.0, 0.0), 0.0)  # far, at camera height
     assert v.project(cam)[0] == pytest.approx([64.0, 48.0], abs=0.1)
-    assert (v.pix // v.w).min() >= 48                        # only rows below it see the ground
-    assert np.all(v.background[:48, :, 2] > v.background[:48, :, 0])   # sky above it
+    assert (v.pix // v.w).min() >= 48  # only rows below it see the ground
+    assert np.all(v.background[:48, :, 2] > v.background[:48, :, 0])  # sky above it
 
 
 def test_a_nearer_box_hides_a_farther_one_whatever_the_order():
@@ -82,14 +83,14 @@ def test_a_nearer_box_hides_a_farther_one_whatever_the_order():
         rows, cols = silhouette(v, [near])
         assert np.array_equal(both[rows, cols], alone[rows, cols])
     far_rows, far_cols = silhouette(v, [far])
-    assert len(far_rows) > len(rows)                          # the far box shows around it
+    assert len(far_rows) > len(rows)  # the far box shows around it
 
 
 def test_the_narrow_camera_magnifies_by_the_ratio_of_focal_lengths():
     wide, narrow = view(fov=100.0), view(fov=40.0)
     box = [box_at(40.0, 1.5, length=1.0, width=6.0, top=4.0)]
-    ratio = narrow.f / wide.f                                  # ~3.3
-    for axis in (0, 1):                      # rows, columns: extent and place about the centre
+    ratio = narrow.f / wide.f  # ~3.3
+    for axis in (0, 1):  # rows, columns: extent and place about the centre
         w_px, n_px = silhouette(wide, box)[axis], silhouette(narrow, box)[axis]
         # a wide pixel is `ratio` narrow ones: its rounding is worth that much
         assert n_px.max() - n_px.min() + 1 == pytest.approx((w_px.max() - w_px.min() + 1) * ratio, abs=1.5 * ratio)
@@ -109,7 +110,7 @@ def test_a_light_60_m_ahead_shows_its_colour_in_the_demo_focus_camera():
         img = focus.render(FlatGround(), ego, stop.heading, light_boxes(stop, state, cfg.sim.lights))
         lit = np.all(img == lamp, axis=-1)
         assert lit.sum() >= 4, state
-    assert float((stop.pole - lane_point) @ right) > 0          # the pole stands right of the lane
+    assert float((stop.pole - lane_point) @ right) > 0  # the pole stands right of the lane
 
 
 # -- one rig -----------------------------------------------------------------------------------
@@ -129,7 +130,7 @@ def test_the_sim_renders_the_cameras_the_carla_agent_asks_for():
     off = load_config("sim_demo", ["agent.focus_camera=false"])
     assert camera_rig(off).focus is None
     world = SimWorld(off.sim, off.agent, camera_rig(off))
-    assert world.reset(SIGNAL_ROUTES[0]).focus_rgb is None      # the policy crops the front
+    assert world.reset(SIGNAL_ROUTES[0]).focus_rgb is None  # the policy crops the front
     world.close()
 
 
@@ -145,8 +146,17 @@ def test_configs_written_before_the_cameras_stay_top_down():
 def test_a_light_cycles_green_yellow_red_and_the_groups_never_overlap():
     t = SignalTiming(green=(8.0, 6.0), yellow=3.0, all_red=1.5, offset=0.0)
     assert t.cycle == 8 + 6 + 2 * 4.5
-    assert [t.state(0, x) for x in (0.0, 7.9, 8.0, 10.9, 11.0, 12.4, 20.0, 22.9, 23.0)] == \
-        [GREEN, GREEN, YELLOW, YELLOW, RED, RED, RED, RED, GREEN]
+    assert [t.state(0, x) for x in (0.0, 7.9, 8.0, 10.9, 11.0, 12.4, 20.0, 22.9, 23.0)] == [
+        GREEN,
+        GREEN,
+        YELLOW,
+        YELLOW,
+        RED,
+        RED,
+        RED,
+        RED,
+        GREEN,
+    ]
     assert [t.state(1, x) for x in (12.4, 12.5, 18.4, 18.5, 21.4, 21.5)] == [RED, GREEN, GREEN, YELLOW, YELLOW, RED]
     for x in np.arange(0.0, 3 * t.cycle, 0.05):
         assert RED in (t.state(0, x), t.state(1, x))
@@ -182,19 +192,24 @@ def test_traffic_stops_at_a_red_light_and_drives_through_a_green(state):
     other = next(s for s in world.env.road_map.stop_lines if s.arm == (mine.arm + 1) % 4)
     force(world, other.group, state)
     lane = world.env.road_map.lane(other.lane)
-    car = TrafficVehicle(world.env.road, lane.position(lane.length - 45.0, 0.0), lane.heading_at(lane.length - 45.0),
-                         speed=8.0, target_speed=9.0)
+    car = TrafficVehicle(
+        world.env.road,
+        lane.position(lane.length - 45.0, 0.0),
+        lane.heading_at(lane.length - 45.0),
+        speed=8.0,
+        target_speed=9.0,
+    )
     car.route = [other.lane]
     car.target_lane_index = other.lane
     world.env.road.vehicles.append(car)
-    for _ in range(75):                                   # 15 s, the ego standing
+    for _ in range(75):  # 15 s, the ego standing
         world.step((0.0, 0.0, 1.0))
     world.close()
     gap = float((other.point - car.position) @ other.direction) - car.LENGTH / 2
     if state == RED:
         assert car.speed < 0.1 and 0.0 < gap < 3.0 and car.light_stop
     else:
-        assert gap < -20.0                                  # long through the junction
+        assert gap < -20.0  # long through the junction
 
 
 @pytest.mark.parametrize("state, count", [(RED, 1), (GREEN, 0)])
@@ -233,7 +248,7 @@ def test_the_expert_waits_for_green_and_runs_no_red_light():
     world.close()
     assert result.completed and not result.infractions[RED_LIGHT]
     at_red = [(nose, v) for t, nose, v in waits if 15.0 < t < 20.0]
-    assert all(v < 0.05 and -3.0 < nose < 0.0 for nose, v in at_red)      # stopped before the line
+    assert all(v < 0.05 and -3.0 < nose < 0.0 for nose, v in at_red)  # stopped before the line
 
 
 def test_sim_render_writes_the_frames_a_gif_and_the_rig(tmp_path):
@@ -243,10 +258,14 @@ def test_sim_render_writes_the_frames_a_gif_and_the_rig(tmp_path):
 
     from efficientfuser.sim.look import render_command
 
-    assert render_command(route=SIGNAL_ROUTES[0].index, out=tmp_path, every=10,
-                          set=["sim.timeout_base_s=4", "sim.timeout_per_m_s=0"]) == 0
+    assert (
+        render_command(
+            route=SIGNAL_ROUTES[0].index, out=tmp_path, every=10, set=["sim.timeout_base_s=4", "sim.timeout_per_m_s=0"]
+        )
+        == 0
+    )
     fronts, focuses = sorted((tmp_path / "front").glob("*.png")), sorted((tmp_path / "focus").glob("*.png"))
-    assert len(fronts) == len(focuses) == 2                  # 4 s at 5 Hz, every 10th step
+    assert len(fronts) == len(focuses) == 2  # 4 s at 5 Hz, every 10th step
     assert Image.open(fronts[0]).size == (128, 128) and (tmp_path / "drive.gif").stat().st_size > 0
     rig = json.loads((tmp_path / "camera.json").read_text())["cameras"]
     assert [c["id"] for c in rig] == ["rgb", "rgb_focus"]
@@ -260,15 +279,15 @@ def test_the_expert_does_not_yield_to_a_car_waiting_at_its_red_light():
     route = _quiet(next(r for r in SIGNAL_ROUTES if r.scenario == "signal-right"))
     world.reset(route)
     mine = _stops(world)[0]
-    exit_arm = int(world.path.lanes[-1][1][-1])             # the right turn leaves by this arm ...
-    waiting = next(s for s in world.env.road_map.stop_lines if s.arm == exit_arm)   # ... beside its approach
+    exit_arm = int(world.path.lanes[-1][1][-1])  # the right turn leaves by this arm ...
+    waiting = next(s for s in world.env.road_map.stop_lines if s.arm == exit_arm)  # ... beside its approach
     assert waiting.group != mine.group
     cars, expert, yielded = [], Expert(world.cfg), []
 
     def hold(obs, control, w):
         yielded.append(bool(cars) and expert.conflict is cars[0])
-        force(w, mine.group, GREEN)                           # the ego's green, the car's red
-        if not cars:                                          # the car stands at its line
+        force(w, mine.group, GREEN)  # the ego's green, the car's red
+        if not cars:  # the car stands at its line
             lane = w.env.road_map.lane(waiting.lane)
             s = lane.length - TrafficVehicle.LENGTH / 2 - LightParams().traffic_jam_m
             car = TrafficVehicle(w.env.road, lane.position(s, 0.0), lane.heading_at(s), speed=0.0, target_speed=9.0)
@@ -278,7 +297,7 @@ def test_the_expert_does_not_yield_to_a_car_waiting_at_its_red_light():
 
     result = run_episode(route, expert, world=world, on_step=hold)
     world.close()
-    assert cars[0].light_stop and cars[0].speed < 0.1 and cars[0] in world.env.road.vehicles   # waits on
+    assert cars[0].light_stop and cars[0].speed < 0.1 and cars[0] in world.env.road.vehicles  # waits on
     assert result.completed and not result.infractions[RED_LIGHT] and not any(yielded)
 
 
@@ -292,8 +311,13 @@ def test_the_recorded_sample_is_what_the_policy_is_handed(tmp_path):
     route = SIGNAL_ROUTES[0]
     seen = []
     world = SimWorld(cfg.sim, cfg.agent, rig)
-    run_episode(route, Expert(cfg.sim), world=world, views=True,
-                on_step=lambda obs, control, w: seen.append((obs.front_rgb, obs.focus_rgb, obs.speed)))
+    run_episode(
+        route,
+        Expert(cfg.sim),
+        world=world,
+        views=True,
+        on_step=lambda obs, control, w: seen.append((obs.front_rgb, obs.focus_rgb, obs.speed)),
+    )
     world.close()
     collect([route], tmp_path, cfg.sim, noise_fraction=0.0, agent_cfg=cfg.agent, rig=rig)
     data = DrivingDataset(tmp_path, cfg, train=False)

@@ -1,6 +1,7 @@
 """``efficientfuser collect`` / ``evaluate`` on the embedded simulator (issue 5): worker
 processes change nothing, the collector's output is what the dataset reads, a checkpoint
 drives and is scored and reported."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -52,8 +53,8 @@ def test_collect_is_read_by_dataset_and_independent_of_workers(tmp_path):
     stats2 = collect_routes(routes, tmp_path / "w2", cfg, noise_fraction=0.5, seed=3, workers=2, progress=False)
     assert stats1 == stats2 and stats1.episodes == 2 and stats1.kept >= 1
     tree1, tree2 = _tree(tmp_path / "w1"), _tree(tmp_path / "w2")
-    assert tree1.keys() == tree2.keys() and tree1 == tree2     # same episodes, same bytes
-    assert any("_noise/" in k for k in tree1)                 # ... the noisy one included
+    assert tree1.keys() == tree2.keys() and tree1 == tree2  # same episodes, same bytes
+    assert any("_noise/" in k for k in tree1)  # ... the noisy one included
 
     data = DrivingDataset(tmp_path / "w1", cfg, train=False)
     assert len(data) > 0
@@ -63,8 +64,8 @@ def test_collect_is_read_by_dataset_and_independent_of_workers(tmp_path):
         s, raw = data[i], data.raw(i)
         assert raw.focus_image is not None and raw.focus_image.parent.name == "rgb_focus"
         assert tuple(s["main"].shape[-2:]) == (H, W)
-        assert not np.allclose(s["focus"].numpy(), s["main"].numpy())   # the zoomed render, not a copy
-        if raw.ego.speed > 2.0:                              # the expert drives forward here
+        assert not np.allclose(s["focus"].numpy(), s["main"].numpy())  # the zoomed render, not a copy
+        if raw.ego.speed > 2.0:  # the expert drives forward here
             wp = s["waypoints"].numpy()
             assert wp[-1, 0] > 1.0 and wp[-1, 0] > abs(wp[-1, 1]), wp
             assert np.all(np.diff(wp[:, 0]) > -0.2), wp
@@ -88,8 +89,7 @@ def test_model_checkpoint_evaluates_scores_and_reports(tmp_path):
     from efficientfuser.sim.report import write_report
 
     # a short timeout keeps the untrained model's drive (and its GIF) short
-    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=3",
-                                   "sim.timeout_per_m_s=0.02"])
+    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=3", "sim.timeout_per_m_s=0.02"])
     ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
     out = tmp_path / "eval" / "results.json"
     summary = evaluate("model", "sim-short", out, checkpoint=ckpt, workers=1, progress=False, limit=1)
@@ -108,36 +108,46 @@ def test_model_checkpoint_evaluates_scores_and_reports(tmp_path):
     import imageio.v2 as imageio
 
     frames = imageio.mimread(gif)
-    assert len(frames) >= 2 and frames[0].shape[1] > frames[0].shape[0]   # main | focus side by side
+    assert len(frames) >= 2 and frames[0].shape[1] > frames[0].shape[0]  # main | focus side by side
 
 
 def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
     import os
 
     from efficientfuser.checkpoint import save_checkpoint
-    from efficientfuser.model import build_model
     from efficientfuser.demo import demo_command, prepare_checkpoint
+    from efficientfuser.model import build_model
 
-    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=3",
-                                   "sim.timeout_per_m_s=0.02"])
+    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=3", "sim.timeout_per_m_s=0.02"])
     folder = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
     prepare_checkpoint(folder, "onnx")
     graph = folder / "model.onnx"
     stamp = graph.stat().st_mtime_ns
-    prepare_checkpoint(folder, "onnx")                                   # up to date: not written again
+    prepare_checkpoint(folder, "onnx")  # up to date: not written again
     assert graph.stat().st_mtime_ns == stamp
     weights = folder / "model.safetensors"
-    os.utime(weights, ns=(stamp + 10**9, stamp + 10**9))       # newer weights: exported again
+    os.utime(weights, ns=(stamp + 10**9, stamp + 10**9))  # newer weights: exported again
     prepare_checkpoint(folder, "onnx")
     assert graph.stat().st_mtime_ns > stamp
     with pytest.raises(ConfigError, match="demo.backend"):
-        demo_command(out=tmp_path / "demo", set=["demo.backend=tensorrt"])     # refused before any work
+        demo_command(out=tmp_path / "demo", set=["demo.backend=tensorrt"])  # refused before any work
     with pytest.raises(ConfigError, match="demo.intervention_weight: must be >= 0, got -1"):
         demo_command(out=tmp_path / "demo", set=["demo.intervention_weight=-1"])
     assert not (tmp_path / "demo").exists()
 
-    runs = {b: evaluate("model", "sim-short", tmp_path / b / "r.json", checkpoint=folder, workers=1,
-                        progress=False, limit=1, backend=b) for b in ("torch", "onnx")}
+    runs = {
+        b: evaluate(
+            "model",
+            "sim-short",
+            tmp_path / b / "r.json",
+            checkpoint=folder,
+            workers=1,
+            progress=False,
+            limit=1,
+            backend=b,
+        )
+        for b in ("torch", "onnx")
+    }
     for key in ("driving_score", "route_completion", "infraction_penalty"):
         assert runs["onnx"][key] == pytest.approx(runs["torch"][key], abs=1e-3), key
 
@@ -191,7 +201,7 @@ def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
     tunes = round_configs(cfg, 3, 1, 2, weights)
     assert [t.train.epochs for t in tunes] == [1, 1, 2]
     assert all(t.data.weights == weights for t in tunes)
-    assert [t.train.epochs for t in round_configs(cfg, 2, 1, 0, weights)] == [1, 1]   # 0: as the others
+    assert [t.train.epochs for t in round_configs(cfg, 2, 1, 0, weights)] == [1, 1]  # 0: as the others
     assert round_configs(cfg, 0, 1, 2, weights) == []
     with pytest.raises(ConfigError, match="demo.last_finetune_epochs: must be >= 0, got -1"):
         demo_command(out=Path("/nonexistent/demo"), set=["demo.last_finetune_epochs=-1"])
@@ -202,8 +212,9 @@ def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
 
 def test_tracker_driver_follows_the_experts_plan_with_the_recipes_tracker(tmp_path):
     # the sim recipe's tracker on perfect waypoints drives the first routes without a fault
-    summary = evaluate("tracker", "sim-short", tmp_path / "r.json", limit=2, progress=False,
-                       cfg=load_config("sim_demo"))
+    summary = evaluate(
+        "tracker", "sim-short", tmp_path / "r.json", limit=2, progress=False, cfg=load_config("sim_demo")
+    )
     assert summary["routes"] == 2 and summary["driving_score"] == pytest.approx(100.0)
 
 
@@ -213,66 +224,96 @@ def test_onnx_and_expert_workers_import_no_torch():
     import subprocess
     import sys
 
-    code = ("import sys\n"
-            "import efficientfuser.sim.commands, efficientfuser.sim.evaluation, efficientfuser.sim.collect_routes\n"
-            "import efficientfuser.agents.sim_agent, efficientfuser.deploy.runtime, efficientfuser.checkpoint\n"
-            "print(sorted(m for m in ('torch', 'timm', 'lightning') if m in sys.modules))\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=Path(__file__).resolve().parents[1])
+    code = (
+        "import sys\n"
+        "import efficientfuser.sim.commands, efficientfuser.sim.evaluation, efficientfuser.sim.collect_routes\n"
+        "import efficientfuser.agents.sim_agent, efficientfuser.deploy.runtime, efficientfuser.checkpoint\n"
+        "print(sorted(m for m in ('torch', 'timm', 'lightning') if m in sys.modules))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert out.stdout.strip() == "[]"
 
 
 def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_path, monkeypatch):
     # round r drives the r-th block: other traffic each round, and over three rounds of 24 every
     # scenario of sim-short (the first 24 routes are intersections and roundabouts, no merge)
-    from efficientfuser.sim import collect_routes, commands
     from efficientfuser.demo import round_configs, train_and_tune
+    from efficientfuser.sim import collect_routes, commands
     from efficientfuser.sim.collect import InterventionStats
     from efficientfuser.train import run
 
     driven = []
-    monkeypatch.setattr(collect_routes, "intervention_routes",
-                        lambda routes, out, *a, **kw: driven.append(routes) or InterventionStats())
-    commands.interventions_command(checkpoint=tmp_path, out=tmp_path / "i", episodes=24, waiting_episodes=8,
-                                   route_block=2)
+    monkeypatch.setattr(
+        collect_routes,
+        "intervention_routes",
+        lambda routes, out, *a, **kw: driven.append(routes) or InterventionStats(),
+    )
+    commands.interventions_command(
+        checkpoint=tmp_path, out=tmp_path / "i", episodes=24, waiting_episodes=8, route_block=2
+    )
     (block,) = driven
-    assert [r.route_id for r in block] == ([f"train_{i:04d}" for i in range(48, 72)]
-                                           + [f"train-wait_{i:04d}" for i in range(16, 24)])
-    assert [(r.seed, r.density) for r in block[:24]] == [(r.seed, r.density) for r in
-                                                        training_routes(72, seed0=TRAFFIC_SEED0["interventions"])[48:]]
+    assert [r.route_id for r in block] == (
+        [f"train_{i:04d}" for i in range(48, 72)] + [f"train-wait_{i:04d}" for i in range(16, 24)]
+    )
+    assert [(r.seed, r.density) for r in block[:24]] == [
+        (r.seed, r.density) for r in training_routes(72, seed0=TRAFFIC_SEED0["interventions"])[48:]
+    ]
     with pytest.raises(ConfigError, match="--route-block: must be >= 0, got -1$"):
         commands.interventions_command(checkpoint=tmp_path, out=tmp_path / "i", route_block=-1)
     assert not (tmp_path / "i").exists()
-    scenarios = lambda start: {r.scenario for r in training_routes(24, start=start)}   # noqa: E731
+    scenarios = lambda start: {r.scenario for r in training_routes(24, start=start)}  # noqa: E731
     assert not any(s.startswith("merge") for s in scenarios(0))
     assert scenarios(0) | scenarios(24) | scenarios(48) == {r.scenario for r in get_suite("sim-short")}
 
     calls = []
-    monkeypatch.setattr(collect_routes, "intervention_block",
-                        lambda **kw: calls.append((kw["out"].name, kw["block"], kw["checkpoint"].parent.name))
-                        or InterventionStats())
+    monkeypatch.setattr(
+        collect_routes,
+        "intervention_block",
+        lambda **kw: calls.append((kw["out"].name, kw["block"], kw["checkpoint"].parent.name)) or InterventionStats(),
+    )
     monkeypatch.setattr(run, "fit", lambda cfg, data, val, out, **kw: None)
     tunes = round_configs(load_config("sim_demo"), 3, 1, 2, {})
     demo = ["demo.backend=torch", "demo.workers=1"]
     last = train_and_tune(load_config("sim_demo", demo + ["demo.rotate_routes=true"]), tunes, tmp_path / "demo")
     assert last == tmp_path / "demo" / "model_tuned_3" / "best"
-    assert calls == [("interventions", 0, "model"), ("interventions_2", 1, "model_tuned"),
-                     ("interventions_3", 2, "model_tuned_2")]
+    assert calls == [
+        ("interventions", 0, "model"),
+        ("interventions_2", 1, "model_tuned"),
+        ("interventions_3", 2, "model_tuned_2"),
+    ]
     calls.clear()
-    train_and_tune(load_config("sim_demo", demo), tunes, tmp_path / "demo")     # the default
+    train_and_tune(load_config("sim_demo", demo), tunes, tmp_path / "demo")  # the default
     assert [block for _, block, _ in calls] == [0, 0, 0]
 
 
 def test_the_traffic_seed_blocks_keep_their_values_and_do_not_overlap():
-    assert TRAFFIC_SEED0 == {"sim-short": 1000, "sim-long": 2000, "expert": 50_000, "expert-waiting": 90_000,
-                             "interventions": 60_000, "interventions-waiting": 100_000, "heldout": 70_000,
-                             "heldout-waiting": 80_000}
+    assert TRAFFIC_SEED0 == {
+        "sim-short": 1000,
+        "sim-long": 2000,
+        "expert": 50_000,
+        "expert-waiting": 90_000,
+        "interventions": 60_000,
+        "interventions-waiting": 100_000,
+        "heldout": 70_000,
+        "heldout-waiting": 80_000,
+    }
     assert [r.seed for r in get_suite("sim-short")] == list(range(1000, 1032))
     assert [r.seed for r in get_suite("sim-long")] == list(range(2000, 2010))
     assert [r.seed for r in repeated(get_suite("sim-long")[:2], 2)] == [2000, 2001, 2000 + 7919, 2001 + 7919]
     expert = data_routes("expert", 3, 2)
-    assert [r.route_id for r in expert] == ["train_0000", "train_0001", "train_0002", "train-wait_0000",
-                                            "train-wait_0001"]
+    assert [r.route_id for r in expert] == [
+        "train_0000",
+        "train_0001",
+        "train_0002",
+        "train-wait_0000",
+        "train-wait_0001",
+    ]
     assert [r.seed for r in expert] == [50_000, 50_001, 50_002, 90_000, 90_001]
     assert [r.seed for r in data_routes("heldout", 1, 1)] == [70_000, 80_000]
     assert [r.seed for r in data_routes("interventions", 2, 1, block=1)] == [60_002, 60_003, 100_001]

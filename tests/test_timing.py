@@ -1,4 +1,5 @@
 """The benchmarks' timer: how many calls it makes, and what it counts (on a fake clock)."""
+
 from __future__ import annotations
 
 import types
@@ -18,7 +19,7 @@ def fake_clock(monkeypatch) -> types.SimpleNamespace:
 def test_it_makes_the_runs_asked_and_more_until_the_seconds_pass(monkeypatch):
     clock = fake_clock(monkeypatch)
 
-    def call():                                          # each call takes 2 ms
+    def call():  # each call takes 2 ms
         clock.now += 0.002
 
     assert timing.call_times_ms(call, runs=7) == [2.0] * 7
@@ -33,7 +34,7 @@ def test_the_sync_is_inside_the_timed_call_and_the_median_is_the_middle(monkeypa
     def call():
         clock.now += next(costs)
 
-    def sync():                                          # the queued work finishes here
+    def sync():  # the queued work finishes here
         clock.now += 0.004
 
-    assert timing.median_ms(call, runs=3, sync=sync) == pytest.approx(7.0)      # 5, 13, 7 ms
+    assert timing.median_ms(call, runs=3, sync=sync) == pytest.approx(7.0)  # 5, 13, 7 ms

@@ -32,6 +32,7 @@ the options no checkpoint holds: ``backend`` (``torch`` / ``onnx``, overrides
 ``control.backend``), ``device`` (torch device; default ``cuda`` when available) and
 ``run_every`` (default 1).
 """
+
 from __future__ import annotations
 
 import logging
@@ -55,15 +56,27 @@ from efficientfuser.rig import FOCUS_ID, FRONT_ID, camera_rig
 
 log = logging.getLogger("efficientfuser.agents.carla_leaderboard")
 
-__all__ = ["ENTRY_POINT", "get_entry_point", "agent_class", "sensor_specs", "bgra_to_rgb",
-           "route_from_plan", "FrameClock", "FRAME_RATE"]
+__all__ = [
+    "ENTRY_POINT",
+    "get_entry_point",
+    "agent_class",
+    "sensor_specs",
+    "bgra_to_rgb",
+    "route_from_plan",
+    "FrameClock",
+    "FRAME_RATE",
+]
 
 ENTRY_POINT = "EfficientFuserAgent"
-FRAME_RATE = 20.0            # Hz: the leaderboard's fixed_delta_seconds is 1/20 s
+FRAME_RATE = 20.0  # Hz: the leaderboard's fixed_delta_seconds is 1/20 s
 
 IMU_ID, GNSS_ID, SPEED_ID = "imu", "gps", "speed"
 CAMERA_TYPE, IMU_TYPE, GNSS_TYPE, SPEED_TYPE = (
-    "sensor.camera.rgb", "sensor.other.imu", "sensor.other.gnss", "sensor.speedometer")
+    "sensor.camera.rgb",
+    "sensor.other.imu",
+    "sensor.other.gnss",
+    "sensor.speedometer",
+)
 
 
 def get_entry_point() -> str:
@@ -74,14 +87,27 @@ def get_entry_point() -> str:
 # ----------------------------------------------------------------------------------------------
 # pure helpers (no carla, no leaderboard)
 
+
 def sensor_specs(cfg: Config) -> list[dict[str, Any]]:
     """The leaderboard sensor list for ``cfg``: the cameras of its rig
     (:func:`efficientfuser.rig.camera_rig`: front, and the narrow focus camera when
     ``agent.focus_camera``), IMU, GNSS and speedometer (TCP's ids and sampling rates)."""
     specs: list[dict[str, Any]] = [
-        {"type": CAMERA_TYPE, "x": cam.x, "y": cam.y, "z": cam.z, "roll": 0.0, "pitch": 0.0, "yaw": 0.0,
-         "width": cam.width, "height": cam.height, "fov": cam.fov, "id": cam.id}
-        for cam in camera_rig(cfg).cameras]
+        {
+            "type": CAMERA_TYPE,
+            "x": cam.x,
+            "y": cam.y,
+            "z": cam.z,
+            "roll": 0.0,
+            "pitch": 0.0,
+            "yaw": 0.0,
+            "width": cam.width,
+            "height": cam.height,
+            "fov": cam.fov,
+            "id": cam.id,
+        }
+        for cam in camera_rig(cfg).cameras
+    ]
     origin = {"x": 0.0, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}
     specs += [
         {"type": IMU_TYPE, **origin, "sensor_tick": 0.05, "id": IMU_ID},
@@ -95,8 +121,7 @@ def bgra_to_rgb(image: np.ndarray) -> np.ndarray:
     """CARLA's (H, W, 4) uint8 BGRA camera image (or BGR) -> contiguous (H, W, 3) RGB."""
     if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] not in (3, 4):
         shape = getattr(image, "shape", None)
-        raise ValueError(f"expected an (H, W, 4) BGRA image, got {type(image).__name__} "
-                         f"with shape {shape}")
+        raise ValueError(f"expected an (H, W, 4) BGRA image, got {type(image).__name__} with shape {shape}")
     if image.dtype != np.uint8:
         raise ValueError(f"expected a uint8 image, got {image.dtype}")
     return np.ascontiguousarray(image[:, :, 2::-1])
@@ -112,8 +137,9 @@ def route_from_plan(global_plan: Any) -> list[tuple[tuple[float, float], int]]:
             lat, lon = float(point["lat"]), float(point["lon"])
             value = int(getattr(option, "value", option))
         except (TypeError, ValueError, KeyError) as exc:
-            raise ValueError(f"global plan point {i}: expected ({{'lat', 'lon', 'z'}}, "
-                             f"RoadOption), got {item!r} ({exc})") from None
+            raise ValueError(
+                f"global plan point {i}: expected ({{'lat', 'lon', 'z'}}, RoadOption), got {item!r} ({exc})"
+            ) from None
         route.append(((lat, lon), value))
     return route
 
@@ -136,8 +162,7 @@ class FrameClock:
         if not frames or not math.isfinite(timestamp):
             return
         newest = max(frames)
-        if (self.anchor is None or timestamp < self.anchor[1]
-                or self.stamp(newest) > timestamp + 1.0 / self.rate):
+        if self.anchor is None or timestamp < self.anchor[1] or self.stamp(newest) > timestamp + 1.0 / self.rate:
             self.anchor = (newest, float(timestamp))
 
     def stamp(self, frame: int) -> float:
@@ -183,6 +208,7 @@ def _frame_number(frame: Any) -> int:
 # ----------------------------------------------------------------------------------------------
 # the agent
 
+
 @dataclass
 class RunOptions:
     """What ``--agent-config`` names: a checkpoint, or a YAML file with these keys."""
@@ -193,7 +219,7 @@ class RunOptions:
     run_every: int = 1
 
     @classmethod
-    def from_path(cls, path: str) -> "RunOptions":
+    def from_path(cls, path: str) -> RunOptions:
         p = Path(path)
         if p.suffix not in (".yaml", ".yml") or p.name == "config.yaml":
             return cls(checkpoint=str(p))
@@ -202,11 +228,13 @@ class RunOptions:
         data = yaml.safe_load(p.read_text()) or {}
         unknown = sorted(set(data) - {"checkpoint", "backend", "device", "run_every"})
         if unknown or "checkpoint" not in data:
-            raise ValueError(f"{p}: a run file holds checkpoint (required), backend, device, run_every; "
-                             f"got {sorted(data)}")
+            raise ValueError(
+                f"{p}: a run file holds checkpoint (required), backend, device, run_every; got {sorted(data)}"
+            )
         ckpt = Path(data["checkpoint"])
         data["checkpoint"] = str(ckpt if ckpt.is_absolute() else p.parent / ckpt)
         return cls(**data)
+
 
 class _AgentMixin:
     """The agent's behaviour; combined with the leaderboard's base class by :func:`agent_class`."""
@@ -227,8 +255,12 @@ class _AgentMixin:
         self.last_controls: Optional[Controls] = None
         self.last_diagnostics: dict[str, Any] = {}
         self.route_error: Optional[str] = None
-        log.info("EfficientFuser agent: checkpoint %s (%s backend), run every %d tick(s)",
-                 self.checkpoint, self.cfg.control.backend, self.run_every)
+        log.info(
+            "EfficientFuser agent: checkpoint %s (%s backend), run every %d tick(s)",
+            self.checkpoint,
+            self.cfg.control.backend,
+            self.run_every,
+        )
 
     def sensors(self) -> list[dict[str, Any]]:
         return sensor_specs(self.cfg)
@@ -240,7 +272,7 @@ class _AgentMixin:
             self.policy.set_route(route, gps=True)
             self.route_error = None
             log.info("route set: %d points after downsampling", len(route))
-        except Exception as exc:   # a bad plan must not end the evaluation: brake instead
+        except Exception as exc:  # a bad plan must not end the evaluation: brake instead
             self.route_error = f"{type(exc).__name__}: {exc}"
             log.error("could not set the route (%s); the policy will brake", self.route_error)
             if self.policy is not None:
@@ -260,11 +292,16 @@ class _AgentMixin:
                 controls, diagnostics = self.policy.step(readings)
                 diagnostics["held"] = False
             diagnostics["sensor_problems"] = problems
-        except Exception as exc:   # the adapter itself must never end a route
+        except Exception as exc:  # the adapter itself must never end a route
             log.exception("agent step %d failed; full brake", self.step_count)
             controls = Controls(0.0, 0.0, 1.0)
-            diagnostics = {"step": self.step_count, "reason": f"agent error: {type(exc).__name__}: {exc}",
-                           "branch": "safety", "held": False, "sensor_problems": []}
+            diagnostics = {
+                "step": self.step_count,
+                "reason": f"agent error: {type(exc).__name__}: {exc}",
+                "branch": "safety",
+                "held": False,
+                "sensor_problems": [],
+            }
         self.last_controls = controls
         self.last_diagnostics = diagnostics
         return _vehicle_control(controls)
@@ -320,9 +357,15 @@ class _AgentMixin:
                 stamps[name] = self.clock.stamp(frame)
         if problems:
             log.debug("tick %d sensor problems: %s", self.step_count, "; ".join(problems))
-        readings = SensorReadings(front_rgb=values.get("front_rgb"), focus_rgb=values.get("focus_rgb"),
-                                  speed=values.get("speed"), gps=values.get("gps"),
-                                  compass=values.get("compass"), timestamp=now, stamps=stamps)
+        readings = SensorReadings(
+            front_rgb=values.get("front_rgb"),
+            focus_rgb=values.get("focus_rgb"),
+            speed=values.get("speed"),
+            gps=values.get("gps"),
+            compass=values.get("compass"),
+            timestamp=now,
+            stamps=stamps,
+        )
         return readings, problems
 
     def _may_hold(self, readings: SensorReadings, problems: list[str]) -> bool:
@@ -351,7 +394,7 @@ def _parse_imu(data: Any) -> float:
     values = np.asarray(data, dtype=np.float64).reshape(-1)
     if values.size != 7:
         raise ValueError(f"IMU needs 7 values [acc xyz, gyro xyz, compass], got {values.size}")
-    return float(values[-1])        # NaN stays NaN: the policy reads it as 0, as TCP does
+    return float(values[-1])  # NaN stays NaN: the policy reads it as 0, as TCP does
 
 
 def _parse_speed(data: Any) -> float:
@@ -363,12 +406,18 @@ def _parse_speed(data: Any) -> float:
     return float(speed)
 
 
-_PARSERS = {"front_rgb": _parse_image, "focus_rgb": _parse_image, "gps": _parse_gnss,
-            "compass": _parse_imu, "speed": _parse_speed}
+_PARSERS = {
+    "front_rgb": _parse_image,
+    "focus_rgb": _parse_image,
+    "gps": _parse_gnss,
+    "compass": _parse_imu,
+    "speed": _parse_speed,
+}
 
 
 # ----------------------------------------------------------------------------------------------
 # building the class against whatever base is importable
+
 
 class StandaloneAgent:
     """The leaderboard's ``AutonomousAgent`` interface, for use without the leaderboard
@@ -412,10 +461,14 @@ def agent_class() -> type:
     base = module.AutonomousAgent if module is not None else StandaloneAgent
     cls = _CLASSES.get(base)
     if cls is None:
-        cls = type(ENTRY_POINT, (_AgentMixin, base), {
-            "__doc__": "EfficientFuser on the CARLA leaderboard 1.0 (SENSORS track).",
-            "__module__": __name__,
-        })
+        cls = type(
+            ENTRY_POINT,
+            (_AgentMixin, base),
+            {
+                "__doc__": "EfficientFuser on the CARLA leaderboard 1.0 (SENSORS track).",
+                "__module__": __name__,
+            },
+        )
         _CLASSES[base] = cls
     return cls
 

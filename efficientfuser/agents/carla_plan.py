@@ -1,5 +1,6 @@
 """The plan of a ``carla-eval`` run: its options, the shards of the routes file (one a CARLA
 server), their ports, files and commands, and what their results files say of their progress."""
+
 from __future__ import annotations
 
 import copy
@@ -26,30 +27,31 @@ class CarlaEvalError(UserError, RuntimeError):
 class CarlaEvalOptions:
     """How ``carla-eval`` runs, beside its six paths; each field is the flag of its name."""
 
-    servers: int = 1                  # CARLA servers, one shard of the routes each
-    base_port: int = 2000             # shard k's RPC port: base_port + port_step * k
+    servers: int = 1  # CARLA servers, one shard of the routes each
+    base_port: int = 2000  # shard k's RPC port: base_port + port_step * k
     port_step: int = 10
-    base_tm_port: int = 8000          # shard k's traffic manager port: base_tm_port + port_step * k
+    base_tm_port: int = 8000  # shard k's traffic manager port: base_tm_port + port_step * k
     repetitions: int = 1
-    resume: bool = True               # continue the shards where they stopped, skip finished ones
-    dry_run: bool = False             # print the commands only
-    scenario_runner_root: Optional[Path] = None   # default: $SCENARIO_RUNNER_ROOT or beside the leaderboard
-    python: str = sys.executable      # the evaluator's interpreter
+    resume: bool = True  # continue the shards where they stopped, skip finished ones
+    dry_run: bool = False  # print the commands only
+    scenario_runner_root: Optional[Path] = None  # default: $SCENARIO_RUNNER_ROOT or beside the leaderboard
+    python: str = sys.executable  # the evaluator's interpreter
     carla_egg: Optional[Path] = None  # default: the CARLA root's PythonAPI egg
-    gpus: list[int] = field(default_factory=list)   # shard k on gpus[k % len(gpus)]
-    offscreen: str = "opengl"         # opengl (CARLA 0.9.10) | render-offscreen (0.9.12+) | none
+    gpus: list[int] = field(default_factory=list)  # shard k on gpus[k % len(gpus)]
+    offscreen: str = "opengl"  # opengl (CARLA 0.9.10) | render-offscreen (0.9.12+) | none
     server_args: list[str] = field(default_factory=list)
-    server_wait: float = 120.0        # s for a server's port to open
-    stall_timeout: float = 7200.0     # s without a results write: restart the shard
-    max_restarts: int = 3             # failures in a row without a finished route: give the shard up
-    client_timeout: float = 200.0     # the evaluator's --timeout
+    server_wait: float = 120.0  # s for a server's port to open
+    stall_timeout: float = 7200.0  # s without a results write: restart the shard
+    max_restarts: int = 3  # failures in a row without a finished route: give the shard up
+    client_timeout: float = 200.0  # the evaluator's --timeout
 
     def __post_init__(self) -> None:
-        for flag, ok, what in (("--servers", self.servers >= 1, "must be >= 1"),
-                               ("--repetitions", self.repetitions >= 1, "must be >= 1"),
-                               ("--port-step", self.port_step >= 3, "must be >= 3 (a server uses its port and the next)"),
-                               ("--offscreen", self.offscreen in OFFSCREEN_MODES,
-                                f"must be one of {', '.join(OFFSCREEN_MODES)}")):
+        for flag, ok, what in (
+            ("--servers", self.servers >= 1, "must be >= 1"),
+            ("--repetitions", self.repetitions >= 1, "must be >= 1"),
+            ("--port-step", self.port_step >= 3, "must be >= 3 (a server uses its port and the next)"),
+            ("--offscreen", self.offscreen in OFFSCREEN_MODES, f"must be one of {', '.join(OFFSCREEN_MODES)}"),
+        ):
             if not ok:
                 raise CarlaEvalError(f"{flag} {what}, got {getattr(self, flag[2:].replace('-', '_'))!r}")
 
@@ -90,8 +92,7 @@ def read_route_ids(routes: Path) -> tuple[ET.ElementTree, list[ET.Element]]:
     return tree, elements
 
 
-def split_routes(routes: Path, n: int, directory: Path, write: bool = True
-                 ) -> list[tuple[list[str], Path]]:
+def split_routes(routes: Path, n: int, directory: Path, write: bool = True) -> list[tuple[list[str], Path]]:
     """``min(n, routes)`` shard routes files (round robin): their route ids and paths, written
     to ``directory`` unless ``write`` is false."""
     tree, elements = read_route_ids(routes)
@@ -140,7 +141,7 @@ class EvalPlan:
 
     def server_env(self, shard: Shard, base: Optional[dict[str, str]] = None) -> dict[str, str]:
         env = dict(os.environ if base is None else base)
-        if self.offscreen == "opengl":        # CARLA 0.9.10's headless mode
+        if self.offscreen == "opengl":  # CARLA 0.9.10's headless mode
             env.pop("DISPLAY", None)
             env["SDL_VIDEODRIVER"] = "offscreen"
         if shard.gpu is not None:
@@ -149,7 +150,8 @@ class EvalPlan:
 
     def evaluator_command(self, shard: Shard, resume: bool) -> list[str]:
         argv = [
-            self.python, str(self.leaderboard_root / "leaderboard" / "leaderboard_evaluator.py"),
+            self.python,
+            str(self.leaderboard_root / "leaderboard" / "leaderboard_evaluator.py"),
             f"--routes={shard.routes_file}",
             f"--scenarios={self.scenarios}",
             f"--agent={AGENT_FILE}",
@@ -176,15 +178,21 @@ class EvalPlan:
         env = dict(os.environ if base is None else base)
         existing = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
         env["PYTHONPATH"] = os.pathsep.join(self.python_path() + existing)
-        env.update(CARLA_ROOT=str(self.carla_root), LEADERBOARD_ROOT=str(self.leaderboard_root),
-                   SCENARIO_RUNNER_ROOT=str(self.scenario_runner_root))
+        env.update(
+            CARLA_ROOT=str(self.carla_root),
+            LEADERBOARD_ROOT=str(self.leaderboard_root),
+            SCENARIO_RUNNER_ROOT=str(self.scenario_runner_root),
+        )
         if shard.gpu is not None:
             env["CUDA_VISIBLE_DEVICES"] = str(shard.gpu)
         return env
 
     def to_json(self) -> dict:
-        return {"routes": str(self.routes), "repetitions": self.repetitions,
-                "shards": [s.route_ids for s in self.shards]}
+        return {
+            "routes": str(self.routes),
+            "repetitions": self.repetitions,
+            "shards": [s.route_ids for s in self.shards],
+        }
 
 
 def find_carla_egg(carla_root: Path) -> Optional[Path]:
@@ -200,15 +208,24 @@ def _checkpoint_ok(path: Path) -> bool:
     return weights.is_file() and (weights.parent / "config.yaml").is_file()
 
 
-def make_plan(checkpoint: Path, carla_root: Path, leaderboard_root: Path, routes: Path,
-              scenarios: Path, out: Path, options: Optional[CarlaEvalOptions] = None) -> EvalPlan:
+def make_plan(
+    checkpoint: Path,
+    carla_root: Path,
+    leaderboard_root: Path,
+    routes: Path,
+    scenarios: Path,
+    out: Path,
+    options: Optional[CarlaEvalOptions] = None,
+) -> EvalPlan:
     """Check the inputs, split the routes (writing the shard files, unless a dry run) and lay
     out ports and files."""
     o = options or CarlaEvalOptions()
     checkpoint = Path(checkpoint).resolve()
     if not _checkpoint_ok(checkpoint):
-        raise CarlaEvalError(f"{checkpoint}: not a checkpoint (a folder with model.safetensors and "
-                             f"config.yaml, or the weights file in one)")
+        raise CarlaEvalError(
+            f"{checkpoint}: not a checkpoint (a folder with model.safetensors and "
+            f"config.yaml, or the weights file in one)"
+        )
     routes, scenarios, out = Path(routes).resolve(), Path(scenarios).resolve(), Path(out).resolve()
     if not scenarios.is_file():
         raise CarlaEvalError(f"{scenarios}: no such scenarios file")
@@ -221,16 +238,35 @@ def make_plan(checkpoint: Path, carla_root: Path, leaderboard_root: Path, routes
 
     shards = []
     for k, (ids, path) in enumerate(split_routes(routes, o.servers, out / "shards", not o.dry_run)):
-        shards.append(Shard(index=k, route_ids=ids, routes_file=path,
-                            results_file=out / f"shard_{k}.json",
-                            port=o.base_port + o.port_step * k, tm_port=o.base_tm_port + o.port_step * k,
-                            server_log=out / "logs" / f"server_{k}.log",
-                            evaluator_log=out / "logs" / f"evaluator_{k}.log",
-                            gpu=o.gpus[k % len(o.gpus)] if o.gpus else None))
-    return EvalPlan(checkpoint=checkpoint, carla_root=carla_root, leaderboard_root=leaderboard_root,
-                    scenario_runner_root=Path(runner_root).resolve(), routes=routes, scenarios=scenarios,
-                    out=out, repetitions=o.repetitions, python=o.python, carla_egg=egg, shards=shards,
-                    offscreen=o.offscreen, server_args=list(o.server_args), client_timeout=o.client_timeout)
+        shards.append(
+            Shard(
+                index=k,
+                route_ids=ids,
+                routes_file=path,
+                results_file=out / f"shard_{k}.json",
+                port=o.base_port + o.port_step * k,
+                tm_port=o.base_tm_port + o.port_step * k,
+                server_log=out / "logs" / f"server_{k}.log",
+                evaluator_log=out / "logs" / f"evaluator_{k}.log",
+                gpu=o.gpus[k % len(o.gpus)] if o.gpus else None,
+            )
+        )
+    return EvalPlan(
+        checkpoint=checkpoint,
+        carla_root=carla_root,
+        leaderboard_root=leaderboard_root,
+        scenario_runner_root=Path(runner_root).resolve(),
+        routes=routes,
+        scenarios=scenarios,
+        out=out,
+        repetitions=o.repetitions,
+        python=o.python,
+        carla_egg=egg,
+        shards=shards,
+        offscreen=o.offscreen,
+        server_args=list(o.server_args),
+        client_timeout=o.client_timeout,
+    )
 
 
 def missing_paths(plan: EvalPlan) -> list[str]:
@@ -242,16 +278,21 @@ def missing_paths(plan: EvalPlan) -> list[str]:
     if not evaluator.is_file():
         problems.append(f"{evaluator}: no leaderboard (--leaderboard-root)")
     if not (plan.scenario_runner_root / "srunner").is_dir():
-        problems.append(f"{plan.scenario_runner_root / 'srunner'}: no scenario_runner "
-                        f"(--scenario-runner-root or SCENARIO_RUNNER_ROOT)")
+        problems.append(
+            f"{plan.scenario_runner_root / 'srunner'}: no scenario_runner "
+            f"(--scenario-runner-root or SCENARIO_RUNNER_ROOT)"
+        )
     if plan.carla_egg is None:
-        problems.append(f"{plan.carla_root / 'PythonAPI/carla/dist'}: no carla-*.egg (--carla-egg), "
-                        f"unless carla is installed for {plan.python}")
+        problems.append(
+            f"{plan.carla_root / 'PythonAPI/carla/dist'}: no carla-*.egg (--carla-egg), "
+            f"unless carla is installed for {plan.python}"
+        )
     return problems
 
 
 # ----------------------------------------------------------------------------------------------
 # results files
+
 
 def read_progress(path: Path) -> Optional[tuple[int, int]]:
     """``_checkpoint.progress`` of a leaderboard results file, or None (missing, unreadable,

@@ -25,6 +25,7 @@ Note: the leaderboard's ``--resume`` is parsed with ``type=bool``, so any non-em
 (even ``False``) turns it on; the command passes ``--resume=1`` to resume and leaves the flag
 out otherwise.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,21 +35,44 @@ import signal
 import socket
 import subprocess
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional, Protocol, Sequence
+from typing import Optional, Protocol
 
-from efficientfuser.agents.carla_plan import (AGENT_FILE, REPO_ROOT, CarlaEvalError, CarlaEvalOptions, EvalPlan,
-                                              Shard, done_count, make_plan, missing_paths, mtime, read_progress,
-                                              shard_finished, split_routes)
+from efficientfuser.agents.carla_plan import (
+    AGENT_FILE,
+    REPO_ROOT,
+    CarlaEvalError,
+    CarlaEvalOptions,
+    EvalPlan,
+    Shard,
+    done_count,
+    make_plan,
+    missing_paths,
+    mtime,
+    read_progress,
+    shard_finished,
+    split_routes,
+)
 from efficientfuser.atomic import write_text
 
-__all__ = ["AGENT_FILE", "REPO_ROOT", "CarlaEvalError", "CarlaEvalOptions", "Runner", "carla_eval_command",
-           "make_plan", "score_shards", "split_routes"]
+__all__ = [
+    "AGENT_FILE",
+    "REPO_ROOT",
+    "CarlaEvalError",
+    "CarlaEvalOptions",
+    "Runner",
+    "carla_eval_command",
+    "make_plan",
+    "score_shards",
+    "split_routes",
+]
 
 
 # ----------------------------------------------------------------------------------------------
 # processes (injectable, so that tests run without CARLA)
+
 
 class Process(Protocol):
     pid: int
@@ -71,9 +95,15 @@ class PopenProcess:
         self._log = open(log, "ab")
         self._log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} $ {shlex.join(argv)}\n".encode())
         self._log.flush()
-        self.popen = subprocess.Popen(argv, env=env, cwd=str(cwd), stdout=self._log,
-                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                      start_new_session=True)
+        self.popen = subprocess.Popen(
+            argv,
+            env=env,
+            cwd=str(cwd),
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
         self.pid = self.popen.pid
 
     def poll(self) -> Optional[int]:
@@ -81,7 +111,7 @@ class PopenProcess:
 
     def _signal(self, sig: int) -> None:
         try:
-            os.killpg(self.pid, sig)        # the group this child leads (start_new_session)
+            os.killpg(self.pid, sig)  # the group this child leads (start_new_session)
         except (ProcessLookupError, PermissionError):
             pass
 
@@ -94,7 +124,7 @@ class PopenProcess:
                 self._signal(signal.SIGKILL)
                 self.popen.wait()
         else:
-            self._signal(signal.SIGKILL)    # what the child left behind in its group
+            self._signal(signal.SIGKILL)  # what the child left behind in its group
         self._log.close()
 
 
@@ -111,22 +141,23 @@ def port_open(port: int, host: str = "127.0.0.1") -> bool:
         return False
 
 
-def _sleep(seconds: float) -> None:   # tests replace it
+def _sleep(seconds: float) -> None:  # tests replace it
     time.sleep(seconds)
 
 
 # ----------------------------------------------------------------------------------------------
 # running
 
+
 @dataclass
 class ShardState:
     shard: Shard
-    status: str = "pending"          # pending | starting | running | done | failed
+    status: str = "pending"  # pending | starting | running | done | failed
     server: Optional[Process] = None
     evaluator: Optional[Process] = None
-    since: float = 0.0               # when the current phase began (monotonic clock)
+    since: float = 0.0  # when the current phase began (monotonic clock)
     resume: bool = False
-    failures: int = 0                # failures in a row without a new finished route
+    failures: int = 0  # failures in a row without a new finished route
     done_at_start: int = 0
     last_change: float = 0.0
     last_mtime: float = 0.0
@@ -139,12 +170,20 @@ class Runner:
     """Runs every shard to the end: start the server, wait for its port, start the evaluator,
     watch both, restart and resume on failure."""
 
-    def __init__(self, plan: EvalPlan, launcher: Optional[Launcher] = None,
-                 ready: Optional[Callable[[int], bool]] = None,
-                 sleep: Optional[Callable[[float], None]] = None,
-                 clock: Optional[Callable[[], float]] = None, server_wait: float = 120.0,
-                 settle: float = 10.0, poll_interval: float = 5.0, stall_timeout: float = 7200.0,
-                 max_restarts: int = 3, log: Callable[[str], None] = print):
+    def __init__(
+        self,
+        plan: EvalPlan,
+        launcher: Optional[Launcher] = None,
+        ready: Optional[Callable[[int], bool]] = None,
+        sleep: Optional[Callable[[float], None]] = None,
+        clock: Optional[Callable[[], float]] = None,
+        server_wait: float = 120.0,
+        settle: float = 10.0,
+        poll_interval: float = 5.0,
+        stall_timeout: float = 7200.0,
+        max_restarts: int = 3,
+        log: Callable[[str], None] = print,
+    ):
         self.plan = plan
         # looked up now, not at definition, so that tests can replace the module's functions
         self.launcher = launcher or popen_launcher
@@ -187,10 +226,13 @@ class Runner:
     def _start_evaluator(self, st: ShardState) -> None:
         shard = st.shard
         argv = self.plan.evaluator_command(shard, st.resume)
-        self.log(f"[shard {shard.index}] evaluator ({shard.expected} routes x {self.plan.repetitions}"
-                 f"{', resuming' if st.resume else ''}): {shlex.join(argv)}")
-        st.evaluator = self.launcher(argv, self.plan.evaluator_env(shard), shard.evaluator_log,
-                                     self.plan.leaderboard_root)
+        self.log(
+            f"[shard {shard.index}] evaluator ({shard.expected} routes x {self.plan.repetitions}"
+            f"{', resuming' if st.resume else ''}): {shlex.join(argv)}"
+        )
+        st.evaluator = self.launcher(
+            argv, self.plan.evaluator_env(shard), shard.evaluator_log, self.plan.leaderboard_root
+        )
         st.evaluator_starts += 1
         st.status = "running"
         st.since = st.last_change = self.clock()
@@ -205,7 +247,7 @@ class Runner:
                 self._failed(st, f"server exited with {code} while starting")
             elif self.ready(st.shard.port):
                 if self.settle > 0:
-                    self.sleep(self.settle)        # the RPC port opens before the world is loaded
+                    self.sleep(self.settle)  # the RPC port opens before the world is loaded
                 self._start_evaluator(st)
             elif now - st.since > self.server_wait:
                 self._failed(st, f"server port {st.shard.port} not open after {self.server_wait:.0f} s")
@@ -222,13 +264,13 @@ class Runner:
                 self._stop(st)
                 st.status = "done"
             else:
-                self._failed(st, f"evaluator exited with {code} before the end "
-                                 f"(progress {read_progress(st.shard.results_file)})")
+                self._failed(
+                    st, f"evaluator exited with {code} before the end (progress {read_progress(st.shard.results_file)})"
+                )
         elif st.server.poll() is not None:
             self._failed(st, f"server crashed (exit {st.server.poll()})")
         elif now - st.last_change > self.stall_timeout:
-            self._failed(st, f"nothing written to {st.shard.results_file.name} for "
-                             f"{self.stall_timeout:.0f} s")
+            self._failed(st, f"nothing written to {st.shard.results_file.name} for {self.stall_timeout:.0f} s")
 
     def _failed(self, st: ShardState, reason: str) -> None:
         shard = st.shard
@@ -238,11 +280,14 @@ class Runner:
         st.messages.append(reason)
         if st.failures > self.max_restarts:
             st.status = "failed"
-            self.log(f"[shard {shard.index}] {reason}; giving up after {st.failures} failures in a "
-                     f"row without progress (see {shard.server_log} and {shard.evaluator_log})")
+            self.log(
+                f"[shard {shard.index}] {reason}; giving up after {st.failures} failures in a "
+                f"row without progress (see {shard.server_log} and {shard.evaluator_log})"
+            )
             return
-        self.log(f"[shard {shard.index}] {reason}; restarting the server and resuming "
-                 f"({st.failures}/{self.max_restarts})")
+        self.log(
+            f"[shard {shard.index}] {reason}; restarting the server and resuming ({st.failures}/{self.max_restarts})"
+        )
         st.resume = shard.results_file.exists()
         st.done_at_start = done_count(shard)
         self._start_server(st)
@@ -261,6 +306,7 @@ class Runner:
 # ----------------------------------------------------------------------------------------------
 # scoring
 
+
 def score_shards(plan: EvalPlan, states: Sequence[ShardState]) -> dict:
     """Merge and score the shard results; writes ``summary.json`` and ``merged_results.json``."""
     from efficientfuser.eval.results import merge_results, write_results
@@ -269,24 +315,36 @@ def score_shards(plan: EvalPlan, states: Sequence[ShardState]) -> dict:
     files = [st.shard.results_file for st in states if st.shard.results_file.exists()]
     expected = sum(s.expected for s in plan.shards) * plan.repetitions
     if not files:
-        raise CarlaEvalError("no shard produced a results file; see the logs in "
-                             f"{plan.out / 'logs'}")
+        raise CarlaEvalError(f"no shard produced a results file; see the logs in {plan.out / 'logs'}")
     records = merge_results(files)
     summary = summarize(records)
-    summary.update(files=[str(f) for f in files], expected_routes=expected,
-                   complete=len(records) == expected and all(st.status == "done" for st in states),
-                   shards=[{"index": st.shard.index, "status": st.status, "routes": st.shard.route_ids,
-                            "port": st.shard.port, "server_starts": st.server_starts,
-                            "problems": st.messages} for st in states])
+    summary.update(
+        files=[str(f) for f in files],
+        expected_routes=expected,
+        complete=len(records) == expected and all(st.status == "done" for st in states),
+        shards=[
+            {
+                "index": st.shard.index,
+                "status": st.status,
+                "routes": st.shard.route_ids,
+                "port": st.shard.port,
+                "server_starts": st.server_starts,
+                "problems": st.messages,
+            }
+            for st in states
+        ],
+    )
     write_results(plan.out / "merged_results.json", records, total_routes=max(expected, len(records)))
     write_text(plan.out / "summary.json", json.dumps(summary, indent=2, sort_keys=True))
     return summary
 
 
 def _print_summary(summary: dict) -> None:
-    print(f"driving score {summary['driving_score']:.2f}  route completion "
-          f"{summary['route_completion']:.2f}  infraction penalty {summary['infraction_penalty']:.3f}  "
-          f"({summary['routes']}/{summary['expected_routes']} routes, {summary['completed']} completed)")
+    print(
+        f"driving score {summary['driving_score']:.2f}  route completion "
+        f"{summary['route_completion']:.2f}  infraction penalty {summary['infraction_penalty']:.3f}  "
+        f"({summary['routes']}/{summary['expected_routes']} routes, {summary['completed']} completed)"
+    )
     if not summary["complete"]:
         print("warning: the evaluation is incomplete; run the command again to resume")
 
@@ -299,9 +357,11 @@ def _check_plan_file(plan: EvalPlan, resume: bool) -> None:
         except ValueError:
             old = None
         if old is not None and old != plan.to_json():
-            raise CarlaEvalError(f"{path}: this output folder was run with another shard split "
-                                 f"(routes, --servers or --repetitions differ); use the same "
-                                 f"settings, another --out, or --no-resume to start over")
+            raise CarlaEvalError(
+                f"{path}: this output folder was run with another shard split "
+                f"(routes, --servers or --repetitions differ); use the same "
+                f"settings, another --out, or --no-resume to start over"
+            )
     if not resume:
         for shard in plan.shards:
             shard.results_file.unlink(missing_ok=True)
@@ -311,8 +371,16 @@ def _check_plan_file(plan: EvalPlan, resume: bool) -> None:
 # ----------------------------------------------------------------------------------------------
 # the command
 
-def carla_eval_command(checkpoint: Path, carla_root: Path, leaderboard_root: Path, routes: Path,
-                       scenarios: Path, out: Path, options: Optional[CarlaEvalOptions] = None) -> int:
+
+def carla_eval_command(
+    checkpoint: Path,
+    carla_root: Path,
+    leaderboard_root: Path,
+    routes: Path,
+    scenarios: Path,
+    out: Path,
+    options: Optional[CarlaEvalOptions] = None,
+) -> int:
     """Evaluate a checkpoint on the CARLA leaderboard 1.0 (e.g. Town05 Short/Long) with several servers.
 
     Splits ROUTES into one shard per server (ports BASE_PORT + PORT_STEP*k, traffic manager
@@ -332,8 +400,9 @@ def carla_eval_command(checkpoint: Path, carla_root: Path, leaderboard_root: Pat
         raise CarlaEvalError("; ".join(problems))
     plan.out.mkdir(parents=True, exist_ok=True)
     _check_plan_file(plan, o.resume)
-    states = Runner(plan, server_wait=o.server_wait, stall_timeout=o.stall_timeout,
-                    max_restarts=o.max_restarts).run(o.resume)
+    states = Runner(plan, server_wait=o.server_wait, stall_timeout=o.stall_timeout, max_restarts=o.max_restarts).run(
+        o.resume
+    )
     summary = score_shards(plan, states)
     _print_summary(summary)
     return 0 if summary["complete"] else 1
@@ -347,7 +416,9 @@ def _print_commands(plan: EvalPlan, resume: bool, problems: list[str]) -> None:
         print(f"# shard {shard.index}: routes {', '.join(shard.route_ids)}")
         print(f"{prefix + ' ' if prefix else ''}{shlex.join(plan.server_command(shard))} &")
         resume_now = resume and shard.results_file.exists()
-        print(f"PYTHONPATH={shlex.quote(os.pathsep.join(plan.python_path()))} "
-              f"{shlex.join(plan.evaluator_command(shard, resume_now))}")
+        print(
+            f"PYTHONPATH={shlex.quote(os.pathsep.join(plan.python_path()))} "
+            f"{shlex.join(plan.evaluator_command(shard, resume_now))}"
+        )
     for problem in problems:
         print(f"# warning: {problem}")

@@ -13,6 +13,7 @@ train, control, agent), ``sim`` (the embedded simulator), ``demo`` (what ``make 
 ``recipes`` (found by name, their bases merged in), ``loading`` (``Config``, overrides,
 ``config.yaml``).
 """
+
 from efficientfuser.config.demo import DemoConfig
 from efficientfuser.config.loading import Config, config_from_dict, load_config
 from efficientfuser.config.recipes import RECIPES_DIR, recipe_names, recipe_overrides, recipe_summary, resolve_recipe
@@ -34,8 +35,34 @@ from efficientfuser.config.sections import (
 from efficientfuser.config.sim import CameraParams, ExpertParams, LightParams, SimConfig, TrafficParams
 from efficientfuser.config.validation import ConfigError, ConfigSection
 
-__all__ = ["BACKENDS", "BETA_DECODES", "FUTURE_HEADS", "IMAGENET_WINDOW", "IMAGE_STAGES", "MIXINGS", "PRECISIONS",
-           "RECIPES_DIR", "AgentConfig", "CameraParams", "Config", "ConfigError", "ConfigSection", "ControlConfig",
-           "DataConfig", "DemoConfig", "ExpertParams", "LightParams", "LossConfig", "ModelConfig", "SimConfig",
-           "TrafficParams", "TrainConfig", "config_from_dict", "load_config", "recipe_names", "recipe_overrides",
-           "recipe_summary", "resolve_recipe"]
+__all__ = [
+    "BACKENDS",
+    "BETA_DECODES",
+    "FUTURE_HEADS",
+    "IMAGENET_WINDOW",
+    "IMAGE_STAGES",
+    "MIXINGS",
+    "PRECISIONS",
+    "RECIPES_DIR",
+    "AgentConfig",
+    "CameraParams",
+    "Config",
+    "ConfigError",
+    "ConfigSection",
+    "ControlConfig",
+    "DataConfig",
+    "DemoConfig",
+    "ExpertParams",
+    "LightParams",
+    "LossConfig",
+    "ModelConfig",
+    "SimConfig",
+    "TrafficParams",
+    "TrainConfig",
+    "config_from_dict",
+    "load_config",
+    "recipe_names",
+    "recipe_overrides",
+    "recipe_summary",
+    "resolve_recipe",
+]

@@ -1,6 +1,7 @@
 """The whole configuration (``Config``), and YAML in and out: a recipe's fields, ``--set`` overrides and
 the ``config.yaml`` saved beside each checkpoint (older checkpoints' ``extra.sim`` is read as
 the ``sim`` section)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -34,7 +35,7 @@ class Config:
     agent: AgentConfig = field(default_factory=AgentConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
-    extra: dict = field(default_factory=dict)   # free-form notes, kept as they are
+    extra: dict = field(default_factory=dict)  # free-form notes, kept as they are
 
     def to_dict(self) -> dict[str, Any]:
         return _to_plain(self)
@@ -46,6 +47,7 @@ class Config:
 
 # ----------------------------------------------------------------------------------------------
 # dict <-> dataclass
+
 
 def _to_plain(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj):
@@ -64,7 +66,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if value is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]
-        for alternative in inner[:-1]:         # the first that takes the value (bool | str)
+        for alternative in inner[:-1]:  # the first that takes the value (bool | str)
             try:
                 return _coerce(value, alternative, where)
             except ConfigError:
@@ -79,7 +81,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             raise ConfigError(f"{where}: must be a list, got {value!r}")
         if origin is list or not args:
             return list(value) if origin is list else tuple(value)
-        if len(value) != len(args):    # a fixed-length tuple: [height, width], [lat, lon]
+        if len(value) != len(args):  # a fixed-length tuple: [height, width], [lat, lon]
             raise ConfigError(f"{where}: must be a list of {len(args)} values, got {list(value)!r}")
         return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
     if hint is bool:
@@ -153,8 +155,10 @@ def _moved_sim(data: dict) -> dict:
             if name in sim:
                 value = sim.pop(name)
                 if value != agent.get(name, getattr(AgentConfig, name)):
-                    raise ConfigError(f"extra.sim.{name}: {value} differs from agent.{name}; the route planner "
-                                      f"has one pair of distances now: set agent.{name}")
+                    raise ConfigError(
+                        f"extra.sim.{name}: {value} differs from agent.{name}; the route planner "
+                        f"has one pair of distances now: set agent.{name}"
+                    )
     return {**data, "sim": sim, "extra": extra}
 
 

@@ -9,6 +9,7 @@ what the recipe is, which ``efficientfuser ablate`` shows beside each variant). 
 mapping is what :func:`~efficientfuser.config.loading.load_config` builds a ``Config`` from,
 so the ``config.yaml`` saved beside the weights holds every field and names no base.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,7 +20,7 @@ import yaml
 from efficientfuser.config.validation import ConfigError
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
-META_KEYS = ("base", "summary")     # about a recipe, not fields of the configuration
+META_KEYS = ("base", "summary")  # about a recipe, not fields of the configuration
 
 
 def recipe_names() -> list[str]:
@@ -33,8 +34,10 @@ def resolve_recipe(name_or_path: str | Path) -> Path:
     if path.is_dir():
         if (path / "config.yaml").is_file():
             return path / "config.yaml"
-        raise ConfigError(f"--config {path}: a folder without a config.yaml (give a recipe name, "
-                          "a YAML file, or a run or checkpoint folder)")
+        raise ConfigError(
+            f"--config {path}: a folder without a config.yaml (give a recipe name, "
+            "a YAML file, or a run or checkpoint folder)"
+        )
     if path.suffix in (".yaml", ".yml") and path.is_file():
         return path
     candidate = RECIPES_DIR / f"{name_or_path}.yaml"
@@ -116,7 +119,7 @@ def recipe_summary(name: str) -> str:
 def _dotted(data: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
     items = []
     for key, value in data.items():
-        if isinstance(value, dict):                 # (an empty mapping changes nothing)
+        if isinstance(value, dict):  # (an empty mapping changes nothing)
             items += _dotted(value, f"{prefix}{key}.")
         else:
             items.append((f"{prefix}{key}", value))

@@ -3,6 +3,7 @@ episode rules and the traffic. Saved in ``config.yaml`` with the rest, so a chec
 in the simulator it was trained in; the route planner's distances are the agent's
 (``agent.planner_min_distance`` / ``planner_max_distance``), one pair for the CARLA agent and the
 simulator alike."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,54 +24,58 @@ class ExpertParams(ConfigSection):
 
     _section: ClassVar[str] = "sim.expert"
     cruise_speed: float = 8.0
-    lookahead_m: float = 2.5        # pure pursuit's look-ahead: lookahead_m + lookahead_s x speed,
-    lookahead_s: float = 0.6        # clipped to [lookahead_min_m, lookahead_max_m]
+    lookahead_m: float = 2.5  # pure pursuit's look-ahead: lookahead_m + lookahead_s x speed,
+    lookahead_s: float = 0.6  # clipped to [lookahead_min_m, lookahead_max_m]
     lookahead_min_m: float = 4.0
     lookahead_max_m: float = 9.0
     curve_lookahead_m: float = 35.0  # the curvature ahead that caps the speed, this far
-    lat_accel: float = 2.2          # m/s^2 allowed in curves
-    comfort_brake: float = 2.5      # m/s^2 used to plan slowing for curves / stops
-    go_accel: float = 2.0           # m/s^2 of the predicted "go" profile
-    horizon: float = 5.0            # s of prediction
+    lat_accel: float = 2.2  # m/s^2 allowed in curves
+    comfort_brake: float = 2.5  # m/s^2 used to plan slowing for curves / stops
+    go_accel: float = 2.0  # m/s^2 of the predicted "go" profile
+    horizon: float = 5.0  # s of prediction
     pred_dt: float = 0.25
-    margin_long: float = 1.5        # m added around cars in the conflict test
+    margin_long: float = 1.5  # m added around cars in the conflict test
     margin_lat: float = 0.6
-    stop_buffer: float = 2.0        # m kept between the ego's nose and a conflict
-    follow_gap: float = 4.0         # IDM jam distance (m)
-    follow_time: float = 1.2        # IDM time headway (s)
-    consider_radius: float = 70.0   # m: vehicles farther away are ignored
-    time_buffer: float = 1.0        # s: a crossing car within this time of the ego conflicts
-    other_accel: float = 2.0        # m/s^2: others are also predicted speeding up at this ...
-    other_slow: float = 8.5         # ... when slower than this (m/s)
-    speed_gain: float = 1.5         # 1/s: acceleration per m/s below the target speed
-    on_route_lateral: float = 2.3   # m and ...
-    on_route_heading_deg: float = 50.0   # ... deg from the route: a car on the route (a leader
-                                    # or a follower, not a crossing car)
-    idm_accel: float = 3.0          # IDM's maximum acceleration a ...
-    idm_decel: float = 4.0          # ... and comfortable deceleration b (m/s^2)
-    idm_min_gap: float = 0.1        # m: the gap IDM divides by is at least this ...
-    idm_min_speed: float = 0.5      # ... and the desired speed (m/s)
-    junction_stop_m: float = 1.0    # m before a junction's entry where a yielding ego stops
-    stop_room_min: float = 0.3      # m: with less room than this to the stop, no stop is planned
-    brake_reserve: float = 0.95     # a stop may need up to this share of sim.max_brake
-    stop_slack_m: float = 0.5       # m short of the stop the approach speed plans for
-    approach_gain: float = 2.0      # 1/s: acceleration per m/s over the approach speed
-    creep_room_m: float = 3.0       # m: closer to the stop than this, no acceleration
+    stop_buffer: float = 2.0  # m kept between the ego's nose and a conflict
+    follow_gap: float = 4.0  # IDM jam distance (m)
+    follow_time: float = 1.2  # IDM time headway (s)
+    consider_radius: float = 70.0  # m: vehicles farther away are ignored
+    time_buffer: float = 1.0  # s: a crossing car within this time of the ego conflicts
+    other_accel: float = 2.0  # m/s^2: others are also predicted speeding up at this ...
+    other_slow: float = 8.5  # ... when slower than this (m/s)
+    speed_gain: float = 1.5  # 1/s: acceleration per m/s below the target speed
+    on_route_lateral: float = 2.3  # m and ...
+    on_route_heading_deg: float = 50.0  # ... deg from the route: a car on the route (a leader
+    # or a follower, not a crossing car)
+    idm_accel: float = 3.0  # IDM's maximum acceleration a ...
+    idm_decel: float = 4.0  # ... and comfortable deceleration b (m/s^2)
+    idm_min_gap: float = 0.1  # m: the gap IDM divides by is at least this ...
+    idm_min_speed: float = 0.5  # ... and the desired speed (m/s)
+    junction_stop_m: float = 1.0  # m before a junction's entry where a yielding ego stops
+    stop_room_min: float = 0.3  # m: with less room than this to the stop, no stop is planned
+    brake_reserve: float = 0.95  # a stop may need up to this share of sim.max_brake
+    stop_slack_m: float = 0.5  # m short of the stop the approach speed plans for
+    approach_gain: float = 2.0  # 1/s: acceleration per m/s over the approach speed
+    creep_room_m: float = 3.0  # m: closer to the stop than this, no acceleration
     hard_brake_margin: float = 1.1  # a stop needing more than comfort_brake brakes this much more
-    arrive_m: float = 1.0           # m before the route's end: no more acceleration
-    hold_speed: float = 0.2         # m/s: slower than this while slowing, brake at least ...
-    hold_brake: float = 0.5         # ... this much (stand still)
-    light_stop_m: float = 1.0       # m: it stops its nose this far before a red light's line,
-    light_lookahead_m: float = 60.0 # m: looking this far ahead for the next line,
-    yellow_brake: float = 3.0       # m/s^2: and stops for a yellow that needs at most this
+    arrive_m: float = 1.0  # m before the route's end: no more acceleration
+    hold_speed: float = 0.2  # m/s: slower than this while slowing, brake at least ...
+    hold_brake: float = 0.5  # ... this much (stand still)
+    light_stop_m: float = 1.0  # m: it stops its nose this far before a red light's line,
+    light_lookahead_m: float = 60.0  # m: looking this far ahead for the next line,
+    yellow_brake: float = 3.0  # m/s^2: and stops for a yellow that needs at most this
     stop_line_clear_m: float = 1.0  # m: yielding astride a stop line, it plans to stop with its
-                                    # tail this far over (it stops up to stop_slack_m short)
+    # tail this far over (it stops up to stop_slack_m short)
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
             _check(getattr(self, f.name) >= 0, self._section, f.name, f"must be >= 0, got {getattr(self, f.name)}")
-        _check(self.pred_dt > 0 and self.horizon >= self.pred_dt, self._section, "pred_dt",
-               f"must be > 0 and at most sim.expert.horizon, got {self.pred_dt}")
+        _check(
+            self.pred_dt > 0 and self.horizon >= self.pred_dt,
+            self._section,
+            "pred_dt",
+            f"must be > 0 and at most sim.expert.horizon, got {self.pred_dt}",
+        )
 
 
 @dataclass
@@ -80,30 +85,30 @@ class TrafficParams(ConfigSection):
     are drawn uniformly."""
 
     _section: ClassVar[str] = "sim.traffic"
-    ego_start_speed: tuple[float, float] = (3.0, 6.0)   # the ego's speed when the route starts
-    speed: tuple[float, float] = (6.0, 9.0)            # a new car's speed
+    ego_start_speed: tuple[float, float] = (3.0, 6.0)  # the ego's speed when the route starts
+    speed: tuple[float, float] = (6.0, 9.0)  # a new car's speed
     initial_min_distance_m: float = 25.0  # the route's first cars appear at least this far from
-    spawn_min_distance_m: float = 60.0    # the ego, later ones this far (out of view)
-    initial_end_m: float = 8.0         # a first car's place: anywhere on its lane but the last metres
-    initial_tries: int = 60            # draws to place the route's first cars
-    spawn_along: float = 0.3           # a later car appears this fraction along a road between
-    spawn_along_max_m: float = 20.0    # junctions, at most this far (a spur's: at its start)
-    free_radius_m: float = 12.0        # no car appears closer than this to another
-    route_tries: int = 8               # draws of an exit for a new car's route
+    spawn_min_distance_m: float = 60.0  # the ego, later ones this far (out of view)
+    initial_end_m: float = 8.0  # a first car's place: anywhere on its lane but the last metres
+    initial_tries: int = 60  # draws to place the route's first cars
+    spawn_along: float = 0.3  # a later car appears this fraction along a road between
+    spawn_along_max_m: float = 20.0  # junctions, at most this far (a spur's: at its start)
+    free_radius_m: float = 12.0  # no car appears closer than this to another
+    route_tries: int = 8  # draws of an exit for a new car's route
     challenger_speed: tuple[float, float] = (7.0, 9.0)  # the car timed to meet the ego at its
-    challenger_timing: tuple[float, float] = (0.6, 1.3) # first junction, placed this share of
-                                       # its travel time from the ego's arrival ...
-    challenger_ego_speed_margin: float = 2.0   # ... reckoned at the ego's speed plus this,
-    challenger_ego_speed_min: float = 4.0      # and at least this
-    merge_challenger_speed: float = 8.0        # on the merge's main road, for an ego on the ramp,
-    merge_challenger_timing: tuple[float, float] = (0.7, 1.2)   # placed so against the ego's
-    merge_point_before_end_m: float = 80.0     # distance to the merge point, this far before
-                                               # the route's end
-    leave_beyond_m: float = 20.0       # a car farther than sim.spawn_radius_m + this is taken away,
-    leave_at_end_m: float = 6.0        # ... and one within this of an exit's end,
-    stopped_speed: float = 1.0         # ... and one slower than this for stuck_s (a gridlock of
-    stuck_s: float = 10.0              # IDM traffic),
-    crashed_s: float = 3.0             # ... and one crashed into another for this long
+    challenger_timing: tuple[float, float] = (0.6, 1.3)  # first junction, placed this share of
+    # its travel time from the ego's arrival ...
+    challenger_ego_speed_margin: float = 2.0  # ... reckoned at the ego's speed plus this,
+    challenger_ego_speed_min: float = 4.0  # and at least this
+    merge_challenger_speed: float = 8.0  # on the merge's main road, for an ego on the ramp,
+    merge_challenger_timing: tuple[float, float] = (0.7, 1.2)  # placed so against the ego's
+    merge_point_before_end_m: float = 80.0  # distance to the merge point, this far before
+    # the route's end
+    leave_beyond_m: float = 20.0  # a car farther than sim.spawn_radius_m + this is taken away,
+    leave_at_end_m: float = 6.0  # ... and one within this of an exit's end,
+    stopped_speed: float = 1.0  # ... and one slower than this for stuck_s (a gridlock of
+    stuck_s: float = 10.0  # IDM traffic),
+    crashed_s: float = 3.0  # ... and one crashed into another for this long
 
     def validate(self) -> None:
         s = self._section
@@ -127,14 +132,14 @@ class LightParams(ConfigSection):
 
     _section: ClassVar[str] = "sim.lights"
     green_s: tuple[float, float] = (7.0, 11.0)
-    yellow_s: float = 3.0                # CARLA's default yellow
+    yellow_s: float = 3.0  # CARLA's default yellow
     all_red_s: tuple[float, float] = (1.0, 2.0)
-    traffic_stop_decel: float = 5.0      # the other cars stop for yellow or red if they can
-                                         # within this deceleration, else drive through
-    traffic_jam_m: float = 1.0           # ... their nose this far before the stop line
-    red_light_radius_m: float = 15.0     # a red light is run only within this of its stop line
-    head_size_m: float = 1.0             # the lit head (sim.maps places its pole): width and
-    head_height_m: float = 4.5           # height, and its centre this high
+    traffic_stop_decel: float = 5.0  # the other cars stop for yellow or red if they can
+    # within this deceleration, else drive through
+    traffic_jam_m: float = 1.0  # ... their nose this far before the stop line
+    red_light_radius_m: float = 15.0  # a red light is run only within this of its stop line
+    head_size_m: float = 1.0  # the lit head (sim.maps places its pole): width and
+    head_height_m: float = 4.5  # height, and its centre this high
 
     def validate(self) -> None:
         s = self._section
@@ -154,12 +159,12 @@ class CameraParams(ConfigSection):
     ground raster, the far fog, what is drawn how far. Distances m."""
 
     _section: ClassVar[str] = "sim.camera"
-    ground_ppm: float = 8.0              # the finest ground raster, pixels per metre; coarser
-    ground_levels: int = 7               # ... halvings of it for pixels that cover more ground
-    max_range_m: float = 150.0           # ground beyond this, and every object, is not drawn
-    fog_m: float = 90.0                  # colours fade to the haze over this distance (1/e)
+    ground_ppm: float = 8.0  # the finest ground raster, pixels per metre; coarser
+    ground_levels: int = 7  # ... halvings of it for pixels that cover more ground
+    max_range_m: float = 150.0  # ground beyond this, and every object, is not drawn
+    fog_m: float = 90.0  # colours fade to the haze over this distance (1/e)
     car_height_m: float = 1.5
-    near_m: float = 0.2                  # faces nearer the camera than this are clipped
+    near_m: float = 0.2  # faces nearer the camera than this are clipped
 
     def validate(self) -> None:
         s = self._section
@@ -169,8 +174,15 @@ class CameraParams(ConfigSection):
 
 
 VIEWS = ("camera", "topdown")
-TOPDOWN_FIELDS = ("main_size", "main_range_m", "focus_size", "focus_range_m", "view_center_ahead_m",
-                  "draw_ego", "trail_s")
+TOPDOWN_FIELDS = (
+    "main_size",
+    "main_range_m",
+    "focus_size",
+    "focus_range_m",
+    "view_center_ahead_m",
+    "draw_ego",
+    "trail_s",
+)
 
 
 @dataclass
@@ -180,8 +192,8 @@ class SimConfig(ConfigSection):
     _section: ClassVar[str] = "sim"
 
     # --- stepping
-    policy_frequency: int = 5            # Hz: one observation/control per 1/policy_frequency s
-    simulation_frequency: int = 15       # Hz: highway-env integration steps
+    policy_frequency: int = 5  # Hz: one observation/control per 1/policy_frequency s
+    simulation_frequency: int = 15  # Hz: highway-env integration steps
     # --- what the driver sees: "camera" renders the rig of efficientfuser.rig (the cameras the
     # CARLA agent asks for: agent.camera_*, data.camera_size, agent.focus_camera / focus_fov,
     # model.focus_size) with sim.camera; "topdown" draws two ego-up maps with the fields below
@@ -192,33 +204,33 @@ class SimConfig(ConfigSection):
     main_range_m: float = 64.0
     focus_size: tuple[int, int] = (128, 128)
     focus_range_m: float = 32.0
-    view_center_ahead_m: float = 16.0    # both views are centred this far ahead of the ego
+    view_center_ahead_m: float = 16.0  # both views are centred this far ahead of the ego
     draw_ego: bool = True
-    trail_s: float = 0.0                 # other vehicles are also drawn, in a darker colour, where
-                                         # they were at each policy step of the last trail_s: one
-                                         # frame shows which cars move (Roach's BEV, TCP's expert
-                                         # input, draws past time steps too); 0: off
+    trail_s: float = 0.0  # other vehicles are also drawn, in a darker colour, where
+    # they were at each policy step of the last trail_s: one
+    # frame shows which cars move (Roach's BEV, TCP's expert
+    # input, draws past time steps too); 0: off
     # --- control mapping (CARLA throttle/steer/brake -> highway-env acceleration/steering)
-    max_accel: float = 4.0               # throttle 1 -> +max_accel
-    max_brake: float = 6.0               # brake 1 -> -max_brake
-    max_steer_rad: float = 0.785398      # steer 1 -> front-wheel angle (pi/4), positive = right
-    max_speed: float = 15.0              # the ego's speed is clipped to [0, max_speed]
+    max_accel: float = 4.0  # throttle 1 -> +max_accel
+    max_brake: float = 6.0  # brake 1 -> -max_brake
+    max_steer_rad: float = 0.785398  # steer 1 -> front-wheel angle (pi/4), positive = right
+    max_speed: float = 15.0  # the ego's speed is clipped to [0, max_speed]
     # --- route plan given to the driver (like the leaderboard's global plan)
-    plan_spacing_m: float = 50.0         # dense route downsampled to this, keeping command changes
-    plan_ring_points: bool = True        # and a point at every arm of a roundabout's ring, as
-                                         # CARLA's roundabouts (a junction at each arm) give one
+    plan_spacing_m: float = 50.0  # dense route downsampled to this, keeping command changes
+    plan_ring_points: bool = True  # and a point at every arm of a roundabout's ring, as
+    # CARLA's roundabouts (a junction at each arm) give one
     # --- episode rules (leaderboard-like)
-    timeout_base_s: float = 15.0         # route timeout = base + length * per_m
+    timeout_base_s: float = 15.0  # route timeout = base + length * per_m
     timeout_per_m_s: float = 0.4
-    route_dev_m: float = 10.0            # farther than this from the planned lanes: route_dev
-    blocked_s: float = 20.0              # slower than blocked_speed for this long ...
+    route_dev_m: float = 10.0  # farther than this from the planned lanes: route_dev
+    blocked_s: float = 20.0  # slower than blocked_speed for this long ...
     blocked_speed: float = 0.5
-    blocked_clear_m: float = 20.0        # ... with no vehicle within this distance ahead: blocked
-    arrive_tolerance_m: float = 2.0      # completed once this close to the route's end
-    stop_on_collision: bool = True       # a crashed highway-env car cannot drive on: end the route
+    blocked_clear_m: float = 20.0  # ... with no vehicle within this distance ahead: blocked
+    arrive_tolerance_m: float = 2.0  # completed once this close to the route's end
+    stop_on_collision: bool = True  # a crashed highway-env car cannot drive on: end the route
     # --- traffic
-    max_vehicles: int = 14               # other vehicles alive at once (nearest to the ego kept)
-    spawn_radius_m: float = 140.0        # traffic appears/persists only within this of the ego
+    max_vehicles: int = 14  # other vehicles alive at once (nearest to the ego kept)
+    spawn_radius_m: float = 140.0  # traffic appears/persists only within this of the ego
     expert: ExpertParams = field(default_factory=ExpertParams)
     traffic: TrafficParams = field(default_factory=TrafficParams)
     lights: LightParams = field(default_factory=LightParams)
@@ -227,23 +239,37 @@ class SimConfig(ConfigSection):
         _sim_check(self.views in VIEWS, "views", f"must be one of {', '.join(VIEWS)}, got {self.views!r}")
         for name in ("main_size", "focus_size"):
             size = tuple(int(v) for v in getattr(self, name))
-            _sim_check(len(size) == 2 and min(size) >= 16, name,
-                   f"must be [height, width] >= 16, got {list(size)}")
+            _sim_check(len(size) == 2 and min(size) >= 16, name, f"must be [height, width] >= 16, got {list(size)}")
             setattr(self, name, size)
         _sim_check(self.policy_frequency >= 1, "policy_frequency", "must be >= 1")
-        _sim_check(self.simulation_frequency >= self.policy_frequency
-               and self.simulation_frequency % self.policy_frequency == 0,
-               "simulation_frequency",
-               f"must be a multiple of sim.policy_frequency={self.policy_frequency}")
-        for name in ("main_range_m", "focus_range_m", "max_accel", "max_brake", "max_steer_rad",
-                     "max_speed", "plan_spacing_m", "route_dev_m",
-                     "blocked_s", "blocked_clear_m", "spawn_radius_m"):
+        _sim_check(
+            self.simulation_frequency >= self.policy_frequency
+            and self.simulation_frequency % self.policy_frequency == 0,
+            "simulation_frequency",
+            f"must be a multiple of sim.policy_frequency={self.policy_frequency}",
+        )
+        for name in (
+            "main_range_m",
+            "focus_range_m",
+            "max_accel",
+            "max_brake",
+            "max_steer_rad",
+            "max_speed",
+            "plan_spacing_m",
+            "route_dev_m",
+            "blocked_s",
+            "blocked_clear_m",
+            "spawn_radius_m",
+        ):
             _sim_check(float(getattr(self, name)) > 0, name, f"must be > 0, got {getattr(self, name)}")
         _sim_check(self.max_steer_rad < 1.5, "max_steer_rad", "must be < 1.5 rad")
         _sim_check(self.timeout_base_s >= 0, "timeout_base_s", "must be >= 0")
         _sim_check(self.timeout_per_m_s >= 0, "timeout_per_m_s", "must be >= 0")
-        _sim_check(self.timeout_base_s + self.timeout_per_m_s > 0, "timeout_base_s",
-               "sim.timeout_base_s and sim.timeout_per_m_s cannot both be 0")
+        _sim_check(
+            self.timeout_base_s + self.timeout_per_m_s > 0,
+            "timeout_base_s",
+            "sim.timeout_base_s and sim.timeout_per_m_s cannot both be 0",
+        )
         _sim_check(self.blocked_speed >= 0, "blocked_speed", "must be >= 0")
         _sim_check(self.trail_s >= 0, "trail_s", f"must be >= 0, got {self.trail_s}")
         _sim_check(self.arrive_tolerance_m >= 0, "arrive_tolerance_m", "must be >= 0")

@@ -1,4 +1,5 @@
 """The base of every config section: ``ConfigError``, and checks that name the dotted field."""
+
 from __future__ import annotations
 
 import dataclasses

@@ -7,13 +7,14 @@ teaches it that a car at rest stays at rest. After the car has stood still (spee
 with the policy's own steer; then the network drives again and the wait starts over when the
 car stands again. ``creep_after_s = 0`` (the default) turns it off.
 """
+
 from __future__ import annotations
 
 from typing import Optional
 
 from efficientfuser.control.mixing import Controls
 
-STAND_SPEED = 0.1        # m/s: slower than this counts as standing
+STAND_SPEED = 0.1  # m/s: slower than this counts as standing
 
 
 class Creep:
@@ -40,7 +41,7 @@ class Creep:
         if speed >= STAND_SPEED:
             self.standing_since = None
             return False
-        if self.standing_since is None or t < self.standing_since:   # a clock that went back
+        if self.standing_since is None or t < self.standing_since:  # a clock that went back
             self.standing_since = t
         if t - self.standing_since >= self.after_s:
             self.standing_since, self.until = None, t + self.for_s

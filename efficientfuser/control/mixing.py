@@ -19,19 +19,20 @@ The dynamic mix does not read the turning status: Prefer alone sets the weight, 
 Both mixes end the same way: throttle clipped to [0, max_throttle], steer to [-1, 1], brake to
 [0, 1], and a brake above 0.5 zeroes the throttle.
 """
+
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from efficientfuser.config import BETA_DECODES
 
-STEER_HISTORY = 20        # TCP keeps this many |steer| values
-TURNING_STEER = 0.1       # a |steer| above this counts as steering
-TURNING_COUNT = 10        # more than this many such values: turning
+STEER_HISTORY = 20  # TCP keeps this many |steer| values
+TURNING_STEER = 0.1  # a |steer| above this counts as steering
+TURNING_COUNT = 10  # more than this many such values: turning
 BRAKE_KILLS_THROTTLE = 0.5
 
 
@@ -70,8 +71,7 @@ def beta_points(alpha: np.ndarray, beta: np.ndarray, rule: str = "tcp") -> np.nd
         mean = a / np.maximum(a + b, 1e-5)
     if rule == "mean":
         return mean
-    return np.where((a > 1) & (b > 1), mode,
-                    np.where((a <= 1) & (b > 1), 0.0, np.where((b <= 1) & (a > 1), 1.0, mean)))
+    return np.where((a > 1) & (b > 1), mode, np.where((a <= 1) & (b > 1), 0.0, np.where((b <= 1) & (a > 1), 1.0, mean)))
 
 
 def decode_actions(alpha, beta, rule: str = "tcp") -> np.ndarray:
@@ -104,8 +104,7 @@ def prefer_batch(loss_control, loss_waypoint, k_c: float = 1.0, k_w: float = 1.0
     return np.where(z >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
 
 
-def prefer_from_losses(loss_control: float, loss_waypoint: float, k_c: float = 1.0,
-                       k_w: float = 1.0) -> float:
+def prefer_from_losses(loss_control: float, loss_waypoint: float, k_c: float = 1.0, k_w: float = 1.0) -> float:
     """One step's Prefer (:func:`prefer_batch`)."""
     return float(prefer_batch(float(loss_control), float(loss_waypoint), k_c, k_w))
 
@@ -154,8 +153,7 @@ def blend(ctrl: Controls, traj: Controls, w_ctrl: float, max_throttle: float) ->
     return _controls(blend_batch(np.array(ctrl.as_tuple()), np.array(traj.as_tuple()), w_ctrl, max_throttle))
 
 
-def mix_dynamic(ctrl: Controls, traj: Controls, prefer: float, max_throttle: float
-                ) -> tuple[Controls, dict]:
+def mix_dynamic(ctrl: Controls, traj: Controls, prefer: float, max_throttle: float) -> tuple[Controls, dict]:
     """The paper's dynamic mix; the branch with weight >= 0.5 is reported as the winner."""
     prefer = float(np.clip(prefer, 0.0, 1.0))
     out = blend(ctrl, clean_trajectory_controls(traj), prefer, max_throttle)
@@ -191,8 +189,7 @@ class TurningStatus:
         return self.turning
 
 
-def mix_tcp(ctrl: Controls, traj: Controls, turning: bool, alpha: float, max_throttle: float
-            ) -> tuple[Controls, dict]:
+def mix_tcp(ctrl: Controls, traj: Controls, turning: bool, alpha: float, max_throttle: float) -> tuple[Controls, dict]:
     """TCP's fixed rule: not turning, the waypoint branch gets ``1 - alpha`` (branch "traj");
     turning, the control branch does (branch "ctrl")."""
     w_ctrl = 1.0 - alpha if turning else alpha

@@ -22,12 +22,13 @@ The laws (TCP ``control_pid``), with the gains and thresholds of :class:`Control
 * throttle = clip(speed PID(clip(desired - speed, 0, clip_delta)), 0, max_throttle), 0 when
   braking.
 """
+
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
@@ -99,8 +100,9 @@ class WaypointTracker:
         self.turn.reset()
         self.speed.reset()
 
-    def step(self, waypoints: np.ndarray, speed: float, target_point: Sequence[float]
-             ) -> tuple[float, float, float, dict]:
+    def step(
+        self, waypoints: np.ndarray, speed: float, target_point: Sequence[float]
+    ) -> tuple[float, float, float, dict]:
         """(throttle, steer, brake, metadata) for waypoints (N, 2) and the target point, both
         in the ego frame (x forward, y left, m), at ``speed`` m/s. Brake is 0 or 1."""
         cfg = self.cfg
@@ -112,8 +114,10 @@ class WaypointTracker:
         angle = heading_angle(aim)
         angle_last = heading_angle(wp[-1] - wp[-2])
         angle_target = heading_angle(target)
-        use_target = cfg.target_fallback and (abs(angle_target) < abs(angle) or (
-            abs(angle_target - angle_last) > cfg.angle_thresh and target[0] < cfg.dist_thresh))
+        use_target = cfg.target_fallback and (
+            abs(angle_target) < abs(angle)
+            or (abs(angle_target - angle_last) > cfg.angle_thresh and target[0] < cfg.dist_thresh)
+        )
         angle_final = angle_target if use_target else angle
 
         steer = float(np.clip(self.turn.step(angle_final), -1.0, 1.0))

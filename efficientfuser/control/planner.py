@@ -10,10 +10,12 @@ farthest one still within ``min_distance`` of the ego marks how many points to d
 front (the route always keeps two); the target is then the route's second point. A route of
 one point returns that point.
 """
+
 from __future__ import annotations
 
 from collections import deque
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -26,11 +28,11 @@ def gps_to_local(lat: float, lon: float, gps_scale: Sequence[float]) -> np.ndarr
 
 
 class RoutePlanner:
-    def __init__(self, min_distance: float, max_distance: float,
-                 gps_scale: Sequence[float] = (111324.60662786, 111319.490945)):
+    def __init__(
+        self, min_distance: float, max_distance: float, gps_scale: Sequence[float] = (111324.60662786, 111319.490945)
+    ):
         if not 0 < min_distance < max_distance:
-            raise ValueError(f"RoutePlanner: need 0 < min_distance < max_distance, got "
-                             f"{min_distance}, {max_distance}")
+            raise ValueError(f"RoutePlanner: need 0 < min_distance < max_distance, got {min_distance}, {max_distance}")
         self.min_distance = float(min_distance)
         self.max_distance = float(max_distance)
         self.gps_scale = tuple(float(v) for v in gps_scale)

@@ -20,13 +20,15 @@ with the reason logged and in ``diagnostics["reason"]`` (``branch = "safety"``).
 ``step`` never raises and never returns a control out of range. A NaN compass is read as 0
 (CARLA's IMU sends NaN for a few frames at start; TCP does the same); an infinite one brakes.
 """
+
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -60,13 +62,13 @@ class SensorReadings:
     ``control.stale_after`` seconds, is stale, and one stamped after ``timestamp`` by more than
     ``control.future_tolerance`` is a clock fault."""
 
-    front_rgb: Optional[np.ndarray] = None            # (H, W, 3) uint8 RGB
-    focus_rgb: Optional[np.ndarray] = None            # (H, W, 3) uint8 RGB, narrow camera
-    speed: Optional[float] = None                     # m/s
-    gps: Optional[tuple[float, float]] = None         # (lat, lon) degrees
-    position: Optional[tuple[float, float]] = None    # (north, east) metres, used without gps
-    compass: Optional[float] = None                   # rad, clockwise from north
-    timestamp: float = 0.0                            # s
+    front_rgb: Optional[np.ndarray] = None  # (H, W, 3) uint8 RGB
+    focus_rgb: Optional[np.ndarray] = None  # (H, W, 3) uint8 RGB, narrow camera
+    speed: Optional[float] = None  # m/s
+    gps: Optional[tuple[float, float]] = None  # (lat, lon) degrees
+    position: Optional[tuple[float, float]] = None  # (north, east) metres, used without gps
+    compass: Optional[float] = None  # rad, clockwise from north
+    timestamp: float = 0.0  # s
     stamps: dict[str, float] = field(default_factory=dict)
 
 
@@ -82,7 +84,7 @@ class TorchModel:
         self.module = module.eval() if hasattr(module, "eval") else module
         self.device = device
 
-    def to(self, device: Optional[str] = None) -> "TorchModel":
+    def to(self, device: Optional[str] = None) -> TorchModel:
         """Move the module to ``device`` (default: cuda when available)."""
         import torch
 
@@ -96,14 +98,15 @@ class TorchModel:
         import torch
 
         with torch.inference_mode():
-            tensors = {k: torch.as_tensor(np.asarray(v), dtype=torch.float32, device=self.device)
-                       for k, v in inputs.items()}
+            tensors = {
+                k: torch.as_tensor(np.asarray(v), dtype=torch.float32, device=self.device) for k, v in inputs.items()
+            }
             out = self.module(**tensors)
         return {k: _to_numpy(v) for k, v in out.items()}
 
 
 def _to_numpy(value: Any) -> np.ndarray:
-    if hasattr(value, "detach"):           # a torch tensor
+    if hasattr(value, "detach"):  # a torch tensor
         value = value.detach().cpu().numpy()
     return np.asarray(value, dtype=np.float64)
 
@@ -173,8 +176,7 @@ class DrivingPolicy:
     def __init__(self, model: Callable[[dict], dict], cfg: Config):
         self.model = model
         self.cfg = cfg
-        self.planner = RoutePlanner(cfg.agent.planner_min_distance, cfg.agent.planner_max_distance,
-                                    cfg.data.gps_scale)
+        self.planner = RoutePlanner(cfg.agent.planner_min_distance, cfg.agent.planner_max_distance, cfg.data.gps_scale)
         self.tracker = WaypointTracker(cfg.control)
         self.status = TurningStatus()
         c = cfg.control
@@ -184,8 +186,9 @@ class DrivingPolicy:
 
     # ------------------------------------------------------------------------------------------
     @classmethod
-    def from_checkpoint(cls, path: str | Path, backend: Optional[str] = None,
-                        threads: Optional[int] = None) -> "DrivingPolicy":
+    def from_checkpoint(
+        cls, path: str | Path, backend: Optional[str] = None, threads: Optional[int] = None
+    ) -> DrivingPolicy:
         """A policy for a checkpoint folder (or its weights file), with the ``config.yaml`` beside
         the weights; ``backend`` ("torch" / "onnx") overrides ``control.backend``. The ONNX file
         is ``control.onnx_path`` (relative to the checkpoint folder; a single graph or a two-lane
@@ -216,7 +219,7 @@ class DrivingPolicy:
             onnx_path = weights.parent / onnx_path
         return cls(open_onnx(onnx_path, threads), cfg)
 
-    def to(self, device: Optional[str] = None) -> "DrivingPolicy":
+    def to(self, device: Optional[str] = None) -> DrivingPolicy:
         """Run the network on the torch ``device`` (default: cuda when available); an ONNX
         backend runs where its session was opened and is left as it is."""
         if isinstance(self.model, TorchModel):
@@ -240,14 +243,13 @@ class DrivingPolicy:
     def step(self, readings: SensorReadings) -> tuple[Controls, dict]:
         """Controls for this tick and diagnostics; never raises."""
         self.steps += 1
-        diagnostics: dict[str, Any] = {"step": self.steps, "mixing": self.cfg.control.mixing,
-                                       "reason": None}
+        diagnostics: dict[str, Any] = {"step": self.steps, "mixing": self.cfg.control.mixing, "reason": None}
         try:
             controls = self._step(readings, diagnostics)
             self._check_controls(controls)
         except SafetyStop as stop:
             return self._brake(str(stop), diagnostics)
-        except Exception as exc:   # never let anything out of step()
+        except Exception as exc:  # never let anything out of step()
             return self._brake(f"internal error: {type(exc).__name__}: {exc}", diagnostics)
         self.status.update(controls.steer)
         self._last_reason = None
@@ -267,12 +269,12 @@ class DrivingPolicy:
         values = (c.throttle, c.steer, c.brake)
         if not all(math.isfinite(v) for v in values):
             raise SafetyStop(f"non-finite control {values}")
-        if not (0.0 <= c.throttle <= self.cfg.control.max_throttle and -1.0 <= c.steer <= 1.0
-                and 0.0 <= c.brake <= 1.0):
+        if not (
+            0.0 <= c.throttle <= self.cfg.control.max_throttle and -1.0 <= c.steer <= 1.0 and 0.0 <= c.brake <= 1.0
+        ):
             raise SafetyStop(f"control out of range {values}")
 
-    def _check_readings(self, r: SensorReadings) -> tuple[np.ndarray, Optional[np.ndarray], float,
-                                                            np.ndarray, float]:
+    def _check_readings(self, r: SensorReadings) -> tuple[np.ndarray, Optional[np.ndarray], float, np.ndarray, float]:
         front = _check_image(r.front_rgb, "front_rgb")
         # the focus camera is read only when the model was trained with one (agent.focus_camera);
         # otherwise the focus view is cut from the front image, as in training
@@ -287,8 +289,13 @@ class DrivingPolicy:
         if r.compass is None:
             raise SafetyStop("missing compass")
         compass = _finite_number(r.compass if not _is_nan(r.compass) else 0.0, "compass")
-        used = ["front_rgb", *(["focus_rgb"] if focus is not None else []), "speed",
-                "gps" if r.gps is not None else "position", "compass"]
+        used = [
+            "front_rgb",
+            *(["focus_rgb"] if focus is not None else []),
+            "speed",
+            "gps" if r.gps is not None else "position",
+            "compass",
+        ]
         self._check_stamps(r, used)
         return front, focus, speed, position, compass
 
@@ -307,8 +314,10 @@ class DrivingPolicy:
             if age > c.stale_after:
                 raise SafetyStop(f"stale {name}: {age:.3f} s old (control.stale_after = {c.stale_after} s)")
             if age < -c.future_tolerance:
-                raise SafetyStop(f"clock fault: {name} stamped {-age:.3f} s after the tick's time "
-                                 f"(control.future_tolerance = {c.future_tolerance} s)")
+                raise SafetyStop(
+                    f"clock fault: {name} stamped {-age:.3f} s after the tick's time "
+                    f"(control.future_tolerance = {c.future_tolerance} s)"
+                )
 
     def _outputs(self, raw: Any) -> dict[str, np.ndarray]:
         if not isinstance(raw, dict):
@@ -345,8 +354,12 @@ class DrivingPolicy:
             raise SafetyStop("no route set (call set_route)")
         target_global, command = self.planner.run_step(position)
         target_ego = global_to_ego(target_global, position, compass)
-        diagnostics.update(position=tuple(position.tolist()), target_global=tuple(target_global.tolist()),
-                           target_point=tuple(float(v) for v in target_ego), command=command)
+        diagnostics.update(
+            position=tuple(position.tolist()),
+            target_global=tuple(target_global.tolist()),
+            target_point=tuple(float(v) for v in target_ego),
+            command=command,
+        )
         try:
             inputs = model_inputs(front, speed, target_ego, command, cfg, focus_rgb=focus)
         except ValueError as exc:

@@ -7,6 +7,7 @@ TCP trains with (:mod:`.tcp_augment`: blur, noise, dropout, brightness and contr
 grayscale, each with a probability). Images are (3, H, W) float32 in [0, 1], and stay so. No
 geometric augmentation: it would break the labels.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -38,22 +39,26 @@ def draw_jitter(seed: int, epoch: int, index: int) -> Jitter:
     """The jitter of sample ``index`` in ``epoch``: the same on every process and every resume."""
     rng = np.random.default_rng([abs(int(seed)), abs(int(epoch)), abs(int(index)), 0x5EED])
     b, c, s = rng.uniform(-1.0, 1.0, size=3)
-    return Jitter(brightness=1.0 + BRIGHTNESS * float(b), contrast=1.0 + CONTRAST * float(c),
-                  saturation=1.0 + SATURATION * float(s))
+    return Jitter(
+        brightness=1.0 + BRIGHTNESS * float(b),
+        contrast=1.0 + CONTRAST * float(c),
+        saturation=1.0 + SATURATION * float(s),
+    )
 
 
 def apply_jitter(image: np.ndarray, jitter: Jitter) -> np.ndarray:
     """(3, H, W) float32 in [0, 1] -> jittered (3, H, W) float32 in [0, 1]."""
     x = image * np.float32(jitter.brightness)
-    grey = (x * LUMA).sum(axis=0, keepdims=True)          # (1, H, W)
+    grey = (x * LUMA).sum(axis=0, keepdims=True)  # (1, H, W)
     x = (x - grey.mean()) * np.float32(jitter.contrast) + grey.mean()
     grey = (x * LUMA).sum(axis=0, keepdims=True)
     x = grey + (x - grey) * np.float32(jitter.saturation)
     return np.clip(x, 0.0, 1.0).astype(np.float32, copy=False)
 
 
-def draw_augmentation(mode: str, data: DataConfig, seed: int, epoch: int, index: int,
-                      epoch_length: int) -> Optional[Augmentation]:
+def draw_augmentation(
+    mode: str, data: DataConfig, seed: int, epoch: int, index: int, epoch_length: int
+) -> Optional[Augmentation]:
     """The augmentation of sample ``index`` of ``epoch`` (an epoch of ``epoch_length`` samples)
     under ``mode`` (``data.augment``); None for ``"none"``."""
     if mode == "none":

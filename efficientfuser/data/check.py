@@ -2,12 +2,13 @@
 
 A dataset is one root or several (:mod:`.roots`), checked one after the other into one report,
 which also counts the routes and frames of each CARLA town (:func:`.tcp.town_of`)."""
+
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from efficientfuser.config import Config
 
@@ -15,20 +16,30 @@ from .errors import MISSING_FILE, NO_SAMPLES, DataError
 from .images import read_rgb
 from .roots import DataSpec, data_roots, describe_roots
 from .sources import FolderSource, PackedSource, describe_empty, open_source
-from .tcp import (FOCUS_DIR, NO_TOWN, focus_image_path, image_path, list_frames, measurement_path,
-                  read_measurement, read_supervision, supervision_path, town_of)
+from .tcp import (
+    FOCUS_DIR,
+    NO_TOWN,
+    focus_image_path,
+    image_path,
+    list_frames,
+    measurement_path,
+    read_measurement,
+    read_supervision,
+    supervision_path,
+    town_of,
+)
 
 
 @dataclass
 class CheckReport:
     path: str
-    kind: str                      # "folders" or "packed" ("folders+packed" for both, "unknown")
+    kind: str  # "folders" or "packed" ("folders+packed" for both, "unknown")
     routes: int = 0
     frames: int = 0
     samples: int = 0
     problems: list[DataError] = field(default_factory=list)
     roots: list[str] = field(default_factory=list)
-    towns: dict[str, dict[str, int]] = field(default_factory=dict)   # town -> routes, frames
+    towns: dict[str, dict[str, int]] = field(default_factory=dict)  # town -> routes, frames
 
     @property
     def counts(self) -> dict[str, int]:
@@ -48,9 +59,18 @@ class CheckReport:
         return dict(sorted(self.towns.items(), key=lambda kv: (kv[0] == NO_TOWN, kv[0])))
 
     def as_dict(self) -> dict:
-        return {"path": self.path, "roots": self.roots, "source": self.kind, "routes": self.routes,
-                "frames": self.frames, "samples": self.samples, "towns": self.sorted_towns(),
-                "ok": self.ok, "counts": self.counts, "problems": [p.as_dict() for p in self.problems]}
+        return {
+            "path": self.path,
+            "roots": self.roots,
+            "source": self.kind,
+            "routes": self.routes,
+            "frames": self.frames,
+            "samples": self.samples,
+            "towns": self.sorted_towns(),
+            "ok": self.ok,
+            "counts": self.counts,
+            "problems": [p.as_dict() for p in self.problems],
+        }
 
 
 def _attempt(report: CheckReport, step: Callable[[], object]) -> bool:
@@ -79,8 +99,7 @@ def _check_folders(src: FolderSource, cfg: Config, report: CheckReport, decode: 
         for frame in frames:
             _attempt(report, lambda: read_measurement(measurement_path(route, frame)))
             _attempt(report, lambda: read_supervision(supervision_path(route, frame), dim))
-            _attempt(report, lambda: _check_image(image_path(route, frame), cfg.data.camera_size,
-                                                  decode, "rgb"))
+            _attempt(report, lambda: _check_image(image_path(route, frame), cfg.data.camera_size, decode, "rgb"))
             focus = focus_image_path(route, frame)
             if focus is not None:
                 _attempt(report, lambda: _check_image(focus, None, decode, FOCUS_DIR))
@@ -88,7 +107,7 @@ def _check_folders(src: FolderSource, cfg: Config, report: CheckReport, decode: 
 
 def _check_packed(src: PackedSource, cfg: Config, report: CheckReport, decode: bool) -> None:
     report.frames += len(src)
-    routes: dict[str, tuple[str, int]] = {}         # route -> (town, frames)
+    routes: dict[str, tuple[str, int]] = {}  # route -> (town, frames)
     for i in range(len(src)):
         raw = None
 
@@ -104,7 +123,7 @@ def _check_packed(src: PackedSource, cfg: Config, report: CheckReport, decode: b
         _attempt(report, lambda: _check_image(raw.image, cfg.data.camera_size, decode, "front_img"))
         if raw.focus_image is not None:
             _attempt(report, lambda: _check_image(raw.focus_image, None, decode, FOCUS_DIR))
-    report.routes += len(routes)                     # the image folders above rgb/
+    report.routes += len(routes)  # the image folders above rgb/
     for town, count in routes.values():
         report.add_town(town, 1, count)
 
@@ -121,9 +140,8 @@ def _check_root(root: Path, cfg: Config, report: CheckReport, decode: bool) -> s
         _check_packed(src, cfg, report, decode)
     else:
         _check_folders(src, cfg, report, decode)
-    if len(src) == 0:          # nothing to train on is a problem too
-        report.problems.append(DataError(root, None, f"no samples ({describe_empty(src, cfg)})",
-                                         kind=NO_SAMPLES))
+    if len(src) == 0:  # nothing to train on is a problem too
+        report.problems.append(DataError(root, None, f"no samples ({describe_empty(src, cfg)})", kind=NO_SAMPLES))
     return "packed" if isinstance(src, PackedSource) else "folders"
 
 

@@ -1,5 +1,6 @@
 """``efficientfuser data check | inspect``: plain typed functions for the CLI (``data
 throughput``, which also times the training step, is :mod:`efficientfuser.train.throughput`)."""
+
 from __future__ import annotations
 
 import json as _json
@@ -15,25 +16,29 @@ from .dataset import DrivingDataset
 from .features import COMMAND_NAMES
 
 
-def _config(config: Optional[str], set: Optional[list[str]]) -> Config:
+def command_config(config: Optional[str], set: Optional[list[str]]) -> Config:
     if config is None and not set:
         return Config()
     return load_config(config or "paper", set or [])
 
 
-def check_command(path: list[Path], json: bool = False, decode_images: bool = True,
-                  config: Optional[str] = None, set: Optional[list[str]] = None) -> int:
+def check_command(
+    path: list[Path],
+    json: bool = False,
+    decode_images: bool = True,
+    config: Optional[str] = None,
+    set: Optional[list[str]] = None,
+) -> int:
     """Scan a dataset (route folders or packed_data.npy; several, or .txt lists of them, as one)
     and report every problem, and the routes and frames of each town.
 
     Exit status 1 when any problem is found, 0 when the dataset is clean.
     """
-    report = check_dataset(path, _config(config, set), decode_images=decode_images)
+    report = check_dataset(path, command_config(config, set), decode_images=decode_images)
     if json:
         print(_json.dumps(report.as_dict(), indent=1))
     else:
-        print(f"{report.path}: {report.kind}, {report.routes} routes, {report.frames} frames, "
-              f"{report.samples} samples")
+        print(f"{report.path}: {report.kind}, {report.routes} routes, {report.frames} frames, {report.samples} samples")
         for town, n in report.sorted_towns().items():
             print(f"  {town}: {n['routes']} routes, {n['frames']} frames")
         for problem in report.problems:
@@ -51,26 +56,39 @@ def inspection(dataset: DrivingDataset, index: int) -> dict:
     return {
         "sample": dataset.describe(index),
         "image": str(raw.image),
-        "main_shape": list(s["main"].shape), "focus_shape": list(s["focus"].shape),
-        "speed": raw.ego.speed, "speed_input": float(s["speed"][0]),
+        "main_shape": list(s["main"].shape),
+        "focus_shape": list(s["focus"].shape),
+        "speed": raw.ego.speed,
+        "speed_input": float(s["speed"][0]),
         "target_point": s["target_point"].tolist(),
-        "command": cmd, "command_name": COMMAND_NAMES[cmd], "road_option": raw.ego.command,
+        "command": cmd,
+        "command_name": COMMAND_NAMES[cmd],
+        "road_option": raw.ego.command,
         "waypoints": s["waypoints"].tolist(),
         "action": s["action"].tolist(),
-        "action_alpha": s["action_alpha"].tolist(), "action_beta": s["action_beta"].tolist(),
-        "has_dist": bool(s["has_dist"]), "only_ap_brake": bool(s["only_ap_brake"]),
-        "has_feature": bool(s["has_feature"]), "feature_norm": float(s["feature"].norm()),
+        "action_alpha": s["action_alpha"].tolist(),
+        "action_beta": s["action_beta"].tolist(),
+        "has_dist": bool(s["has_dist"]),
+        "only_ap_brake": bool(s["only_ap_brake"]),
+        "has_feature": bool(s["has_feature"]),
+        "feature_norm": float(s["feature"].norm()),
         "value": float(s["value"]),
         "future_action": s["future_action"].tolist(),
-        "global": {"north": raw.ego.north, "east": raw.ego.east, "theta": raw.ego.theta,
-                   "target_north": raw.ego.target_north, "target_east": raw.ego.target_east},
+        "global": {
+            "north": raw.ego.north,
+            "east": raw.ego.east,
+            "theta": raw.ego.theta,
+            "target_north": raw.ego.target_north,
+            "target_east": raw.ego.target_east,
+        },
     }
 
 
-def inspect_command(path: Path, index: int = 0, json: bool = False,
-                    config: Optional[str] = None, set: Optional[list[str]] = None) -> int:
+def inspect_command(
+    path: Path, index: int = 0, json: bool = False, config: Optional[str] = None, set: Optional[list[str]] = None
+) -> int:
     """Print sample INDEX's model inputs and targets (ego frame: x forward, y left, metres)."""
-    dataset = DrivingDataset(path, _config(config, set), train=False)
+    dataset = DrivingDataset(path, command_config(config, set), train=False)
     info = inspection(dataset, index)
     if json:
         print(_json.dumps(info, indent=1))

@@ -1,5 +1,6 @@
 """``DrivingDataset``: TCP-layout data (route folders or a packed index, one root or several)
 as torch samples."""
+
 from __future__ import annotations
 
 import torch
@@ -11,8 +12,7 @@ from .augment import draw_augmentation
 from .errors import NO_SAMPLES, DataError
 from .roots import DataSpec, data_roots, describe_roots
 from .sample import SAMPLE_KEYS, sample_arrays, to_tensors
-from .sources import (RawSample, combine, describe_empty, open_source, sample_weights,
-                      stationary_subsample)
+from .sources import RawSample, combine, describe_empty, open_source, sample_weights, stationary_subsample
 
 __all__ = ["DrivingDataset", "SAMPLE_KEYS"]
 
@@ -33,7 +33,7 @@ class DrivingDataset(Dataset):
 
     def __init__(self, path: DataSpec, cfg: Config, train: bool) -> None:
         self.roots = data_roots(path)
-        self.path = self.roots[0]                    # the first root; :attr:`roots` holds all
+        self.path = self.roots[0]  # the first root; :attr:`roots` holds all
         self.cfg = cfg
         self.train = bool(train)
         self.augment = cfg.data.augment if self.train else "none"
@@ -45,8 +45,7 @@ class DrivingDataset(Dataset):
                 raise DataError(root, None, f"no samples ({describe_empty(source, cfg)})", kind=NO_SAMPLES)
         self.source = combine(sources)
         keep = cfg.data.stationary_keep
-        self.indices = (stationary_subsample(self.source, keep) if self.train and keep < 1.0
-                        else range(len(self.source)))
+        self.indices = stationary_subsample(self.source, keep) if self.train and keep < 1.0 else range(len(self.source))
         self.weights = sample_weights(self.source, self.indices, cfg.data.weights) if self.train else None
 
     def set_epoch(self, epoch: int) -> None:

@@ -1,4 +1,5 @@
 """The one error type of the data package: it names the file, the field and the kind."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,8 +24,7 @@ NO_SAMPLES = "no_samples"
 class DataError(UserError, ValueError):
     """Bad or missing data. ``str(err)`` reads ``<file>: <field>: <message>``."""
 
-    def __init__(self, path: str | Path | None, field: Optional[str], message: str,
-                 kind: str = BAD_VALUE) -> None:
+    def __init__(self, path: str | Path | None, field: Optional[str], message: str, kind: str = BAD_VALUE) -> None:
         self.path = None if path is None else str(path)
         self.field = field
         self.kind = kind

@@ -5,6 +5,7 @@ second, narrow camera for the focus view, the speed in m/s, the target point alr
 frame (x forward, y left, metres; use :func:`global_to_ego`) and a CARLA RoadOption value.
 Outputs are un-normalised float32 arrays in [0, 1] (the network applies ImageNet mean/std).
 """
+
 from __future__ import annotations
 
 import math
@@ -31,8 +32,9 @@ def _check_rgb(rgb: np.ndarray, field: str, expected_hw: Optional[tuple[int, int
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"{field}: must be (H, W, 3) RGB, got shape {tuple(rgb.shape)}")
     if expected_hw is not None and tuple(rgb.shape[:2]) != tuple(expected_hw):
-        raise ValueError(f"{field}: must be {expected_hw[0]}x{expected_hw[1]} (data.camera_size), "
-                         f"got {rgb.shape[0]}x{rgb.shape[1]}")
+        raise ValueError(
+            f"{field}: must be {expected_hw[0]}x{expected_hw[1]} (data.camera_size), got {rgb.shape[0]}x{rgb.shape[1]}"
+        )
 
 
 def _to_chw(rgb: np.ndarray) -> np.ndarray:
@@ -54,17 +56,18 @@ def focus_from_main(main_rgb: np.ndarray, cfg: Config) -> np.ndarray:
     return resize(centre_crop(main_rgb, crop_hw), cfg.model.focus_size)
 
 
-def views_from_images(front_rgb: np.ndarray, cfg: Config,
-                      focus_rgb: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def views_from_images(
+    front_rgb: np.ndarray, cfg: Config, focus_rgb: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Main (3, Hm, Wm) and focus (3, Hf, Wf) float32 views in [0, 1].
 
     The focus view comes from ``focus_rgb`` (a second camera, resized to model.focus_size)
     when given, else from the centre of the main view.
     """
     _check_rgb(front_rgb, "front_rgb", cfg.data.camera_size)
-    main = main_crop(front_rgb, cfg)                       # (Hm, Wm, 3) uint8
+    main = main_crop(front_rgb, cfg)  # (Hm, Wm, 3) uint8
     if focus_rgb is None:
-        focus = focus_from_main(main, cfg)                 # (Hf, Wf, 3) uint8
+        focus = focus_from_main(main, cfg)  # (Hf, Wf, 3) uint8
     else:
         _check_rgb(focus_rgb, "focus_rgb", None)
         focus = resize(focus_rgb, cfg.model.focus_size)
@@ -86,7 +89,7 @@ def global_to_ego(points_xy: np.ndarray, ego_xy: np.ndarray, theta: float) -> np
         raise ValueError(f"ego_xy: must be (2,) (north, east), got shape {ego.shape}")
     if not math.isfinite(float(theta)):
         raise ValueError(f"theta: must be finite, got {theta}")
-    d = points - ego                                       # (..., 2)
+    d = points - ego  # (..., 2)
     c, s = math.cos(theta), math.sin(theta)
     forward = c * d[..., 0] + s * d[..., 1]
     left = s * d[..., 0] - c * d[..., 1]
@@ -115,8 +118,14 @@ def _finite(value: np.ndarray | float, field: str) -> None:
         raise ValueError(f"{field}: must be finite, got {value}")
 
 
-def model_inputs(front_rgb: np.ndarray, speed: float, target_point_ego: np.ndarray, command: int,
-                 cfg: Config, focus_rgb: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def model_inputs(
+    front_rgb: np.ndarray,
+    speed: float,
+    target_point_ego: np.ndarray,
+    command: int,
+    cfg: Config,
+    focus_rgb: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """One unbatched model input: main (3,Hm,Wm), focus (3,Hf,Wf), speed (1,) = speed /
     data.speed_scale, target_point (2,) ego metres, command (6,) one-hot; all float32."""
     _finite(speed, "speed")

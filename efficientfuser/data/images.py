@@ -2,6 +2,7 @@
 
 Arrays are (H, W, 3) uint8 RGB here; :mod:`.features` turns them into (3, H, W) float32.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,8 +24,7 @@ def _is_16_bit(img: Image.Image) -> bool:
     return any(";16" in str(tile[3]) for tile in img.tile)
 
 
-def read_rgb(path: str | Path, expected_hw: Optional[tuple[int, int]] = None,
-             field: str = "image") -> np.ndarray:
+def read_rgb(path: str | Path, expected_hw: Optional[tuple[int, int]] = None, field: str = "image") -> np.ndarray:
     """Decode an image file to (H, W, 3) uint8 RGB; check its size against ``expected_hw``
     (from the header, before decoding: a header may claim any size) and that it is 8-bit."""
     path = Path(path)
@@ -34,19 +34,21 @@ def read_rgb(path: str | Path, expected_hw: Optional[tuple[int, int]] = None,
         with Image.open(path) as img:
             width, height = img.size
             if expected_hw is not None and (height, width) != tuple(expected_hw):
-                raise DataError(path, field, f"image is {height}x{width} (HxW), expected "
-                                f"{expected_hw[0]}x{expected_hw[1]} (data.camera_size)", kind=IMAGE_SIZE)
+                raise DataError(
+                    path,
+                    field,
+                    f"image is {height}x{width} (HxW), expected {expected_hw[0]}x{expected_hw[1]} (data.camera_size)",
+                    kind=IMAGE_SIZE,
+                )
             if img.mode not in EIGHT_BIT_MODES or _is_16_bit(img):
                 depth = "16-bit " if _is_16_bit(img) else ""
-                raise DataError(path, field, f"{depth}{img.mode} image: expected 8-bit RGB",
-                                kind=IMAGE_FORMAT)
+                raise DataError(path, field, f"{depth}{img.mode} image: expected 8-bit RGB", kind=IMAGE_FORMAT)
             img.load()
             rgb = np.asarray(img.convert("RGB"))
     except DataError:
         raise
     except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
-        raise DataError(path, field, f"unreadable or truncated image ({exc})",
-                        kind=UNREADABLE_IMAGE) from exc
+        raise DataError(path, field, f"unreadable or truncated image ({exc})", kind=UNREADABLE_IMAGE) from exc
     return rgb
 
 
@@ -70,7 +72,7 @@ def centre_crop(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
         raise ValueError(f"centre_crop: crop {ch}x{cw} larger than image {h}x{w}")
     top = (h - ch) // 2
     left = (w - cw) // 2
-    return rgb[top:top + ch, left:left + cw]
+    return rgb[top : top + ch, left : left + cw]
 
 
 def cover(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:

@@ -7,9 +7,11 @@ instead of the one line naming the file. Here the dataset is wrapped so that a w
 :class:`DataError` as a value; the loader's iterator raises that same error (file, field,
 kind) in the main process, whatever the number of workers.
 """
+
 from __future__ import annotations
 
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 from torch.utils.data import DataLoader, Dataset
 from torch.utils.data._utils.collate import default_collate

@@ -6,11 +6,13 @@ root a line, blank lines and lines starting with ``#`` skipped, relative roots t
 list file's folder. The same root twice (by its real path) is refused, as is a list without
 roots, so that no root is read twice or silently dropped.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence, Union
+from typing import Union
 
 from .errors import BAD_VALUE, MISSING_FILE, NO_SAMPLES, UNREADABLE_FILE, DataError
 
@@ -53,8 +55,9 @@ def read_list_file(path: Path) -> list[Path]:
             root = Path(entry)
             roots.append(root if root.is_absolute() else path.parent / root)
     if not roots:
-        raise DataError(path, None, "lists no data roots (one a line; blank lines and # comments "
-                        "are skipped)", kind=NO_SAMPLES)
+        raise DataError(
+            path, None, "lists no data roots (one a line; blank lines and # comments are skipped)", kind=NO_SAMPLES
+        )
     return roots
 
 

@@ -6,6 +6,7 @@ whatever that pickle names; here the pickle may only build NumPy arrays, dtypes 
 and plain containers and numbers. Anything else is refused with a :class:`DataError` naming
 the file.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -49,7 +50,7 @@ def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> Any:
 
 
 def _bytearray(*args: Any) -> bytearray:
-    if args and isinstance(args[0], int):          # bytearray(n): n zero bytes
+    if args and isinstance(args[0], int):  # bytearray(n): n zero bytes
         _refuse_allocation(args[0], "bytearray")
     return bytearray(*args)
 
@@ -68,7 +69,7 @@ _BUILTINS = {
 def _numpy_global(module: str, name: str) -> Any:
     for prefix in _NUMPY_MODULES:
         if module.startswith(prefix + "."):
-            sub = module[len(prefix) + 1:]
+            sub = module[len(prefix) + 1 :]
             if (sub, name) in _NUMPY_GLOBALS:
                 for real in ("numpy._core." + sub, "numpy.core." + sub):
                     try:
@@ -105,12 +106,19 @@ def safe_unpickle(data: bytes | io.BufferedIOBase, path: str | Path) -> Any:
     try:
         return _RestrictedUnpickler(stream).load()
     except pickle.UnpicklingError as exc:
-        raise DataError(path, None, f"unsafe or invalid pickle ({exc}); refused",
-                        kind=UNSAFE_PICKLE) from exc
-    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, OverflowError,
-            MemoryError, RecursionError) as exc:
-        raise DataError(path, None, f"unreadable pickle ({type(exc).__name__}: {exc})",
-                        kind=UNREADABLE_FILE) from None
+        raise DataError(path, None, f"unsafe or invalid pickle ({exc}); refused", kind=UNSAFE_PICKLE) from exc
+    except (
+        EOFError,
+        ValueError,
+        TypeError,
+        AttributeError,
+        IndexError,
+        KeyError,
+        OverflowError,
+        MemoryError,
+        RecursionError,
+    ) as exc:
+        raise DataError(path, None, f"unreadable pickle ({type(exc).__name__}: {exc})", kind=UNREADABLE_FILE) from None
 
 
 def load_npy(path: str | Path) -> Any:
@@ -130,8 +138,12 @@ def load_npy(path: str | Path) -> Any:
                 claimed = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
                 size = path.stat().st_size
                 if claimed > size:
-                    raise DataError(path, None, f"the header claims {claimed} bytes of data, the file "
-                                    f"holds {size}", kind=UNREADABLE_FILE)
+                    raise DataError(
+                        path,
+                        None,
+                        f"the header claims {claimed} bytes of data, the file holds {size}",
+                        kind=UNREADABLE_FILE,
+                    )
                 f.seek(0)
                 return npy_format.read_array(f, allow_pickle=False)
             array = safe_unpickle(f, path)
@@ -142,8 +154,7 @@ def load_npy(path: str | Path) -> Any:
     except (OSError, ValueError, EOFError, MemoryError) as exc:
         raise DataError(path, None, f"not a readable .npy file ({exc})", kind=UNREADABLE_FILE) from exc
     if not isinstance(array, np.ndarray):
-        raise DataError(path, None, f"pickle payload is {type(array).__name__}, not an array",
-                        kind=UNREADABLE_FILE)
+        raise DataError(path, None, f"pickle payload is {type(array).__name__}, not an array", kind=UNREADABLE_FILE)
     if array.ndim == 0 and array.dtype.hasobject:
         return array.item()
     return array

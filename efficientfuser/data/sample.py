@@ -3,6 +3,7 @@
 Inputs go through :func:`.features.model_inputs` (the path the driving policy uses too); the
 targets are converted into the ego frame here, at the loader, and nowhere else.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -20,23 +21,23 @@ from .sources import RawSample
 from .tcp import ONLY_AP_BRAKE_BETA, Supervision
 
 TARGET_KEYS = (
-    "waypoints",            # (num_waypoints, 2) ego metres (x forward, y left)
-    "speed_target",         # (1,) speed / data.speed_scale
-    "action",               # (3,) throttle, steer, brake
-    "action_alpha",         # (2,) Beta alpha of [acc, steer]
-    "action_beta",          # (2,) Beta beta of [acc, steer]
-    "has_dist",             # () 1 when the Beta targets exist
-    "only_ap_brake",        # () 1: acc target is Beta(0.8, 5.5) (already applied to alpha/beta)
-    "feature",              # (feature_dim,) expert latent, zeros when missing
-    "has_feature",          # ()
-    "value",                # () expert value, 0 when missing
-    "has_value",            # ()
-    "future_action",        # (F, 3)
-    "future_alpha",         # (F, 2)
-    "future_beta",          # (F, 2)
-    "future_has_dist",      # (F,)
-    "future_feature",       # (F, feature_dim)
-    "future_has_feature",   # (F,)
+    "waypoints",  # (num_waypoints, 2) ego metres (x forward, y left)
+    "speed_target",  # (1,) speed / data.speed_scale
+    "action",  # (3,) throttle, steer, brake
+    "action_alpha",  # (2,) Beta alpha of [acc, steer]
+    "action_beta",  # (2,) Beta beta of [acc, steer]
+    "has_dist",  # () 1 when the Beta targets exist
+    "only_ap_brake",  # () 1: acc target is Beta(0.8, 5.5) (already applied to alpha/beta)
+    "feature",  # (feature_dim,) expert latent, zeros when missing
+    "has_feature",  # ()
+    "value",  # () expert value, 0 when missing
+    "has_value",  # ()
+    "future_action",  # (F, 3)
+    "future_alpha",  # (F, 2)
+    "future_beta",  # (F, 2)
+    "future_has_dist",  # (F,)
+    "future_feature",  # (F, feature_dim)
+    "future_has_feature",  # (F,)
     "future_only_ap_brake",  # (F,)
 )
 SAMPLE_KEYS: tuple[str, ...] = INPUT_KEYS + TARGET_KEYS
@@ -52,7 +53,8 @@ def supervision_arrays(sup: Supervision, feature_dim: int) -> dict[str, np.ndarr
     has_feature = sup.feature is not None
     return {
         "action": sup.action.astype(np.float32),
-        "alpha": alpha.astype(np.float32), "beta": beta.astype(np.float32),
+        "alpha": alpha.astype(np.float32),
+        "beta": beta.astype(np.float32),
         "has_dist": np.float32(has_dist),
         "only_ap_brake": np.float32(sup.only_ap_brake),
         "feature": sup.feature.astype(np.float32) if has_feature else np.zeros(feature_dim, np.float32),
@@ -71,8 +73,10 @@ def _future_arrays(sups: list[Supervision], feature_dim: int) -> dict[str, np.nd
         return np.stack([r[key] for r in rows]).astype(np.float32)
 
     return {
-        "future_action": stack("action", (3,)), "future_alpha": stack("alpha", (2,)),
-        "future_beta": stack("beta", (2,)), "future_has_dist": stack("has_dist", ()),
+        "future_action": stack("action", (3,)),
+        "future_alpha": stack("alpha", (2,)),
+        "future_beta": stack("beta", (2,)),
+        "future_has_dist": stack("has_dist", ()),
         "future_feature": stack("feature", (feature_dim,)),
         "future_has_feature": stack("has_feature", ()),
         "future_only_ap_brake": stack("only_ap_brake", ()),
@@ -83,11 +87,15 @@ def sample_arrays(raw: RawSample, cfg: Config, augment: Optional[Augmentation] =
     """Read the images of ``raw`` and build every entry of :data:`SAMPLE_KEYS` as numpy; with
     ``augment`` (:mod:`.augment`), the views augmented."""
     front = read_rgb(raw.image, cfg.data.camera_size, field="rgb")
-    focus = None   # without a focus camera the focus view is cut from the front image
-    if cfg.agent.focus_camera:   # as the driving policy reads it: the same switch for both
+    focus = None  # without a focus camera the focus view is cut from the front image
+    if cfg.agent.focus_camera:  # as the driving policy reads it: the same switch for both
         if raw.focus_image is None:
-            raise DataError(raw.image, "rgb_focus", "agent.focus_camera is true but the route "
-                            "records no rgb_focus/ image for this frame", kind=MISSING_FILE)
+            raise DataError(
+                raw.image,
+                "rgb_focus",
+                "agent.focus_camera is true but the route records no rgb_focus/ image for this frame",
+                kind=MISSING_FILE,
+            )
         focus = read_rgb(raw.focus_image, None, field="rgb_focus")
     ego = raw.ego
     ego_xy = np.array([ego.north, ego.east])
@@ -98,14 +106,21 @@ def sample_arrays(raw: RawSample, cfg: Config, augment: Optional[Augmentation] =
         out["focus"] = apply_augmentation(out["focus"], augment, FOCUS_VIEW)
     dim = cfg.model.feature_dim
     sup = supervision_arrays(raw.supervision, dim)
-    out.update({
-        "waypoints": global_to_ego(raw.future_xy, ego_xy, ego.theta).astype(np.float32),
-        "speed_target": out["speed"].copy(),
-        "action": sup["action"], "action_alpha": sup["alpha"], "action_beta": sup["beta"],
-        "has_dist": sup["has_dist"], "only_ap_brake": sup["only_ap_brake"],
-        "feature": sup["feature"], "has_feature": sup["has_feature"],
-        "value": sup["value"], "has_value": sup["has_value"],
-    })
+    out.update(
+        {
+            "waypoints": global_to_ego(raw.future_xy, ego_xy, ego.theta).astype(np.float32),
+            "speed_target": out["speed"].copy(),
+            "action": sup["action"],
+            "action_alpha": sup["alpha"],
+            "action_beta": sup["beta"],
+            "has_dist": sup["has_dist"],
+            "only_ap_brake": sup["only_ap_brake"],
+            "feature": sup["feature"],
+            "has_feature": sup["has_feature"],
+            "value": sup["value"],
+            "has_value": sup["has_value"],
+        }
+    )
     out.update(_future_arrays(raw.future_supervision, dim))
     return out
 

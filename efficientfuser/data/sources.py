@@ -6,15 +6,17 @@ needs ``model.num_waypoints`` later frames in its route to be a sample. Several 
 (:mod:`.roots`) are one :class:`MultiSource`: their samples one after the other, in the order
 the roots are given.
 """
+
 from __future__ import annotations
 
 import bisect
 import fnmatch
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Sequence, Union
+from typing import Any, Optional, Union
 
 import numpy as np
 
@@ -23,9 +25,22 @@ from efficientfuser.config import Config
 from .errors import BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINITE, DataError
 from .roots import describe_roots
 from .safe_pickle import load_npy
-from .tcp import (FOCUS_DIR, MEAS_DIR, Measurement, Supervision, find_routes, focus_image_path, image_path,
-                  list_frames, measurement_path, parse_measurement, parse_supervision, read_measurement,
-                  read_supervision, supervision_path)
+from .tcp import (
+    FOCUS_DIR,
+    MEAS_DIR,
+    Measurement,
+    Supervision,
+    find_routes,
+    focus_image_path,
+    image_path,
+    list_frames,
+    measurement_path,
+    parse_measurement,
+    parse_supervision,
+    read_measurement,
+    read_supervision,
+    supervision_path,
+)
 
 log = logging.getLogger(__name__)
 
@@ -34,11 +49,11 @@ log = logging.getLogger(__name__)
 class RawSample:
     """One sample before conversion: ego state and futures in the global frame."""
 
-    where: str                        # for messages: the route frame or the packed entry
+    where: str  # for messages: the route frame or the packed entry
     image: Path
     focus_image: Optional[Path]
     ego: Measurement
-    future_xy: np.ndarray             # (num_waypoints, 2) north, east metres
+    future_xy: np.ndarray  # (num_waypoints, 2) north, east metres
     supervision: Supervision
     future_supervision: list[Supervision]  # future_steps entries
 
@@ -62,8 +77,8 @@ class FolderSource:
         self.frames: dict[Path, list[int]] = {r: list_frames(r) for r in self.routes}
         # (route, position of the frame in its route's frame list)
         self.index: list[tuple[Path, int]] = [
-            (route, pos) for route in self.routes
-            for pos in range(len(self.frames[route]) - n_future)]
+            (route, pos) for route in self.routes for pos in range(len(self.frames[route]) - n_future)
+        ]
         self._measurements: dict[tuple[Path, int], Measurement] = {}
         self._supervisions: dict[tuple[Path, int], Supervision] = {}
 
@@ -76,8 +91,7 @@ class FolderSource:
     def _supervision(self, route: Path, frame: int) -> Supervision:
         key = (route, frame)
         if key not in self._supervisions:
-            self._supervisions[key] = read_supervision(supervision_path(route, frame),
-                                                       self.cfg.model.feature_dim)
+            self._supervisions[key] = read_supervision(supervision_path(route, frame), self.cfg.model.feature_dim)
         return self._supervisions[key]
 
     def __len__(self) -> int:
@@ -104,28 +118,55 @@ class FolderSource:
         n_wp, n_fut = self.cfg.model.num_waypoints, self.cfg.model.future_steps
         k = self.cfg.data.waypoint_stride
         ego = self._measurement(route, frame)
-        future = [self._measurement(route, f) for f in frames[pos + k:pos + k * n_wp + 1:k]]
+        future = [self._measurement(route, f) for f in frames[pos + k : pos + k * n_wp + 1 : k]]
         sup = self._supervision(route, frame)
-        fut_sup = [self._supervision(route, f) for f in frames[pos + k:pos + k * n_fut + 1:k]]
+        fut_sup = [self._supervision(route, f) for f in frames[pos + k : pos + k * n_fut + 1 : k]]
         return RawSample(
-            where=f"{route} frame {frame:04d}", image=image_path(route, frame),
-            focus_image=focus_image_path(route, frame), ego=ego,
+            where=f"{route} frame {frame:04d}",
+            image=image_path(route, frame),
+            focus_image=focus_image_path(route, frame),
+            ego=ego,
             future_xy=np.array([[m.north, m.east] for m in future], dtype=np.float64).reshape(-1, 2),
-            supervision=sup, future_supervision=fut_sup)
+            supervision=sup,
+            future_supervision=fut_sup,
+        )
 
 
 # ----------------------------------------------------------------------------------------------
 # packed index
 
-PACKED_REQUIRED = ("front_img", "input_x", "input_y", "input_theta", "speed", "x_target",
-                   "y_target", "target_command", "action", "future_x", "future_y")
+PACKED_REQUIRED = (
+    "front_img",
+    "input_x",
+    "input_y",
+    "input_theta",
+    "speed",
+    "x_target",
+    "y_target",
+    "target_command",
+    "action",
+    "future_x",
+    "future_y",
+)
 # The packer swaps axes: input_x = meas['y'] (east), input_y = meas['x'] (north); same for the
 # targets and the future positions. Shown in errors under the packed name.
-_PACKED_MEAS_NAMES = {"x": "input_y", "y": "input_x", "theta": "input_theta", "speed": "speed",
-                      "x_target": "y_target", "y_target": "x_target",
-                      "target_command": "target_command"}
-_PACKED_SUP = {"action": "action", "action_mu": "action_mu", "action_sigma": "action_sigma",
-               "features": "feature", "only_ap_brake": "only_ap_brake", "value": "value"}
+_PACKED_MEAS_NAMES = {
+    "x": "input_y",
+    "y": "input_x",
+    "theta": "input_theta",
+    "speed": "speed",
+    "x_target": "y_target",
+    "y_target": "x_target",
+    "target_command": "target_command",
+}
+_PACKED_SUP = {
+    "action": "action",
+    "action_mu": "action_mu",
+    "action_sigma": "action_sigma",
+    "features": "feature",
+    "only_ap_brake": "only_ap_brake",
+    "value": "value",
+}
 
 
 def _is_list(value: Any) -> bool:
@@ -161,8 +202,12 @@ class PackedSource:
             if key not in data:
                 raise DataError(self.path, key, "missing key", kind=MISSING_KEY)
             if not _is_list(data[key]):
-                raise DataError(self.path, key, f"must be a list with an entry per sample, got "
-                                f"{type(data[key]).__name__}", kind=BAD_VALUE)
+                raise DataError(
+                    self.path,
+                    key,
+                    f"must be a list with an entry per sample, got {type(data[key]).__name__}",
+                    kind=BAD_VALUE,
+                )
         n = len(data["front_img"])
         for key, values in data.items():
             if _is_list(values) and len(values) != n:
@@ -214,8 +259,12 @@ class PackedSource:
             raise DataError(self.path, f"front_img[{i}]", str(exc)) from None
         path = self.base / rel
         if rel.is_absolute() or not path.resolve().is_relative_to(self.base.resolve()):
-            raise DataError(self.path, f"front_img[{i}]", f"{rel} lies outside the dataset root "
-                            f"{self.base} (TCP's index holds paths relative to it)", kind=BAD_VALUE)
+            raise DataError(
+                self.path,
+                f"front_img[{i}]",
+                f"{rel} lies outside the dataset root {self.base} (TCP's index holds paths relative to it)",
+                kind=BAD_VALUE,
+            )
         return path
 
     def _future(self, key: str, i: int, count: int) -> Sequence[Any]:
@@ -223,12 +272,17 @@ class PackedSource:
         values = self.data[key][i]
         k = self.cfg.data.waypoint_stride
         if not _is_list(values):
-            raise DataError(self.path, f"{key}[{i}]", f"must be a list of future steps, got "
-                            f"{type(values).__name__}", kind=BAD_VALUE)
+            raise DataError(
+                self.path, f"{key}[{i}]", f"must be a list of future steps, got {type(values).__name__}", kind=BAD_VALUE
+            )
         if len(values) < k * count:
-            raise DataError(self.path, f"{key}[{i}]", f"has {len(values)} steps, need {k * count}"
-                            + (f" (data.waypoint_stride {k})" if k > 1 else ""), kind=BAD_VALUE)
-        return values[k - 1:k * count:k]
+            raise DataError(
+                self.path,
+                f"{key}[{i}]",
+                f"has {len(values)} steps, need {k * count}" + (f" (data.waypoint_stride {k})" if k > 1 else ""),
+                kind=BAD_VALUE,
+            )
+        return values[k - 1 : k * count : k]
 
     def _supervision(self, i: int, step: Optional[int]) -> Supervision:
         d: dict[str, Any] = {}
@@ -255,13 +309,20 @@ class PackedSource:
         image = self._image(i)
         focus_dir = image.parent.parent / FOCUS_DIR
         focus = focus_dir / image.name if focus_dir.is_dir() else None
-        return RawSample(where=where, image=image, focus_image=focus, ego=ego, future_xy=future_xy,
-                         supervision=self._supervision(i, None),
-                         future_supervision=[self._supervision(i, k) for k in range(n_fut)])
+        return RawSample(
+            where=where,
+            image=image,
+            focus_image=focus,
+            ego=ego,
+            future_xy=future_xy,
+            supervision=self._supervision(i, None),
+            future_supervision=[self._supervision(i, k) for k in range(n_fut)],
+        )
 
 
 # ----------------------------------------------------------------------------------------------
 # several roots
+
 
 class MultiSource:
     """The samples of several sources (one a data root), one after the other in the order
@@ -315,15 +376,20 @@ def _refuse_shared_routes(sources: Sequence[FolderSource | PackedSource]) -> Non
         for route in source.routes:
             real = os.path.realpath(route)
             if real in first and first[real][1] != source.root:
-                raise DataError(route, None, f"the same route folder as {first[real][0]}: it lies under "
-                                f"two data roots ({first[real][1]} and {source.root})", kind=BAD_VALUE)
+                raise DataError(
+                    route,
+                    None,
+                    f"the same route folder as {first[real][0]}: it lies under "
+                    f"two data roots ({first[real][1]} and {source.root})",
+                    kind=BAD_VALUE,
+                )
             first.setdefault(real, (route, source.root))
 
 
 Source = Union[FolderSource, PackedSource, MultiSource]
 
 
-STATIONARY_SPEED = 0.5    # m/s: below this the ego stands
+STATIONARY_SPEED = 0.5  # m/s: below this the ego stands
 STATIONARY_THROTTLE = 0.1  # ... and with less throttle than this the expert keeps it standing
 
 
@@ -346,8 +412,7 @@ def stationary_subsample(source: Source, keep: float) -> list[int]:
     return indices
 
 
-def sample_weights(source: Source, indices: Sequence[int],
-                   weights: dict[str, float]) -> Optional[np.ndarray]:
+def sample_weights(source: Source, indices: Sequence[int], weights: dict[str, float]) -> Optional[np.ndarray]:
     """``data.weights`` resolved per sample: the weight of the first glob matching the sample's
     route folder, 1 where none does; None when every weight is 1. A glob that matches no route
     folder is logged, since a typo would otherwise change nothing silently."""
@@ -387,8 +452,10 @@ def describe_empty(source: Source, cfg: Config) -> str:
     if not source.routes:
         return f"no route folders (folders holding {MEAS_DIR}/) under it"
     need = needed_future(cfg) + 1
-    return (f"{len(source.routes)} route folder(s), none with more than {need - 1} frames: a sample needs "
-            f"{need - 1} later frames in its route (model.num_waypoints x data.waypoint_stride)")
+    return (
+        f"{len(source.routes)} route folder(s), none with more than {need - 1} frames: a sample needs "
+        f"{need - 1} later frames in its route (model.num_waypoints x data.waypoint_stride)"
+    )
 
 
 def open_source(path: str | Path, cfg: Config) -> FolderSource | PackedSource:

@@ -4,6 +4,7 @@ Each route drives a smooth arc at 2 Hz (positions consistent with the compass he
 camera-sized images of a sky/road scene that changes from frame to frame, Beta targets,
 256-d features and a varying command. Used by ``data throughput`` and by tests.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,7 +35,7 @@ def synthetic_image(hw: tuple[int, int], t: float, rng: np.random.Generator) -> 
     cx = int((0.5 + 0.3 * math.sin(t)) * w)
     cy = int((horizon + 0.15) * h)
     half = max(2, w // 30)
-    img[max(0, cy - half):cy + half, max(0, cx - half):cx + half] = (200.0, 30.0, 30.0)
+    img[max(0, cy - half) : cy + half, max(0, cx - half) : cx + half] = (200.0, 30.0, 30.0)
     img += rng.normal(0.0, 4.0, size=(h, w, 1)).astype(np.float32)
     return np.clip(img, 0, 255).astype(np.uint8)
 
@@ -43,20 +44,31 @@ def synthetic_route(writer: EpisodeWriter, frames: int, cfg: Config, rng: np.ran
     north, east = rng.uniform(-100, 100, size=2)
     theta = float(rng.uniform(-math.pi, math.pi))
     speed = float(rng.uniform(2.0, 8.0))
-    yaw_rate = float(rng.uniform(-0.1, 0.1))           # rad/s
+    yaw_rate = float(rng.uniform(-0.1, 0.1))  # rad/s
     dim = cfg.model.feature_dim
     for k in range(frames):
         target = (north + 20 * math.cos(theta + 0.2), east + 20 * math.sin(theta + 0.2))
         command = (-1, 1, 2, 3, 4, 5, 6)[k % 7]
-        meas = {"x": north, "y": east, "theta": theta, "speed": speed, "x_target": target[0],
-                "y_target": target[1], "target_command": command, "command": command,
-                "should_brake": 0}
+        meas = {
+            "x": north,
+            "y": east,
+            "theta": theta,
+            "speed": speed,
+            "x_target": target[0],
+            "y_target": target[1],
+            "target_command": command,
+            "command": command,
+            "should_brake": 0,
+        }
         steer = float(np.clip(yaw_rate * 3, -1, 1))
-        sup = {"action": np.array([0.5, steer, 0.0], np.float32),
-               "action_mu": rng.uniform(0.5, 5.0, size=2).astype(np.float32),
-               "action_sigma": rng.uniform(0.5, 5.0, size=2).astype(np.float32),
-               "features": rng.normal(size=dim).astype(np.float32),
-               "only_ap_brake": bool(k % 5 == 0), "value": float(rng.normal())}
+        sup = {
+            "action": np.array([0.5, steer, 0.0], np.float32),
+            "action_mu": rng.uniform(0.5, 5.0, size=2).astype(np.float32),
+            "action_sigma": rng.uniform(0.5, 5.0, size=2).astype(np.float32),
+            "features": rng.normal(size=dim).astype(np.float32),
+            "only_ap_brake": bool(k % 5 == 0),
+            "value": float(rng.normal()),
+        }
         writer.add(synthetic_image(cfg.data.camera_size, 0.3 * k, rng), meas, sup)
         north += speed * DT * math.cos(theta)
         east += speed * DT * math.sin(theta)

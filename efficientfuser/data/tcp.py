@@ -5,6 +5,7 @@ it. Folders whose name starts with ``.`` (among them the writer's ``.partial-*``
 routes. Positions stay in the global frame here (north, east metres); the conversion into the
 ego frame happens in :mod:`.sample`.
 """
+
 from __future__ import annotations
 
 import json
@@ -12,14 +13,14 @@ import logging
 import math
 import os
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Optional
 
 import numpy as np
 
-from .errors import (BAD_COMMAND, BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINITE,
-                     UNREADABLE_FILE, DataError)
+from .errors import BAD_COMMAND, BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINITE, UNREADABLE_FILE, DataError
 from .features import VALID_COMMANDS
 from .safe_pickle import load_npy
 
@@ -48,9 +49,9 @@ class Measurement:
 class Supervision:
     """One frame's expert labels. ``alpha``/``beta`` and ``feature`` are None when absent."""
 
-    action: np.ndarray            # (3,) throttle, steer, brake
-    alpha: Optional[np.ndarray]   # (2,) Beta alpha for [acc, steer] (TCP action_mu)
-    beta: Optional[np.ndarray]    # (2,) Beta beta (TCP action_sigma)
+    action: np.ndarray  # (3,) throttle, steer, brake
+    alpha: Optional[np.ndarray]  # (2,) Beta alpha for [acc, steer] (TCP action_mu)
+    beta: Optional[np.ndarray]  # (2,) Beta beta (TCP action_sigma)
     feature: Optional[np.ndarray]  # (feature_dim,) expert latent
     only_ap_brake: bool
     value: Optional[float]
@@ -58,6 +59,7 @@ class Supervision:
 
 # ----------------------------------------------------------------------------------------------
 # fields
+
 
 def _number(d: Mapping[str, Any], key: str, where: str, shown: str) -> float:
     if key not in d:
@@ -92,13 +94,15 @@ def _finite_number(x: float, where: str, shown: str) -> float:
 
 def parse_command(value: float, where: str, shown: str) -> int:
     if not math.isfinite(value) or value != int(value) or int(value) not in VALID_COMMANDS:
-        raise DataError(where, shown, f"must be a RoadOption value in {list(VALID_COMMANDS)}, "
-                        f"got {value}", kind=BAD_COMMAND)
+        raise DataError(
+            where, shown, f"must be a RoadOption value in {list(VALID_COMMANDS)}, got {value}", kind=BAD_COMMAND
+        )
     return int(value)
 
 
-def parse_measurement(d: Mapping[str, Any], where: str | Path,
-                      names: Optional[Mapping[str, str]] = None) -> Measurement:
+def parse_measurement(
+    d: Mapping[str, Any], where: str | Path, names: Optional[Mapping[str, str]] = None
+) -> Measurement:
     """TCP measurement dict (``x`` north, ``y`` east metres) -> :class:`Measurement`.
 
     ``names`` maps a TCP key to the name shown in errors (the packed index spells them
@@ -113,13 +117,20 @@ def parse_measurement(d: Mapping[str, Any], where: str | Path,
         v["theta"] = 0.0
     for k in ("x", "y", "theta", "speed", "x_target", "y_target"):
         _finite_number(v[k], str(where), shown[k])
-    return Measurement(north=v["x"], east=v["y"], theta=v["theta"], speed=v["speed"],
-                       target_north=v["x_target"], target_east=v["y_target"],
-                       command=parse_command(v["target_command"], str(where), shown["target_command"]))
+    return Measurement(
+        north=v["x"],
+        east=v["y"],
+        theta=v["theta"],
+        speed=v["speed"],
+        target_north=v["x_target"],
+        target_east=v["y_target"],
+        command=parse_command(v["target_command"], str(where), shown["target_command"]),
+    )
 
 
-def parse_supervision(d: Mapping[str, Any], where: str | Path, feature_dim: int,
-                      names: Optional[Mapping[str, str]] = None) -> Supervision:
+def parse_supervision(
+    d: Mapping[str, Any], where: str | Path, feature_dim: int, names: Optional[Mapping[str, str]] = None
+) -> Supervision:
     """TCP supervision dict -> :class:`Supervision`; ``action`` is required, the rest optional."""
     where = str(where)
     if not isinstance(d, Mapping):
@@ -141,17 +152,18 @@ def parse_supervision(d: Mapping[str, Any], where: str | Path, feature_dim: int,
         feature = _vector(d["features"], feature_dim, where, shown["features"])
     only = False
     if d.get("only_ap_brake") is not None:
-        only = bool(_finite_number(_number(d, "only_ap_brake", where, shown["only_ap_brake"]),
-                                   where, shown["only_ap_brake"]))
+        only = bool(
+            _finite_number(_number(d, "only_ap_brake", where, shown["only_ap_brake"]), where, shown["only_ap_brake"])
+        )
     value = None
     if d.get("value") is not None:
         value = _finite_number(_number(d, "value", where, shown["value"]), where, shown["value"])
-    return Supervision(action=action, alpha=alpha, beta=beta, feature=feature,
-                       only_ap_brake=only, value=value)
+    return Supervision(action=action, alpha=alpha, beta=beta, feature=feature, only_ap_brake=only, value=value)
 
 
 # ----------------------------------------------------------------------------------------------
 # files
+
 
 def read_json(path: str | Path) -> Any:
     path = Path(path)
@@ -182,8 +194,7 @@ def supervision_path(route: Path, frame: int) -> Path:
 def read_supervision_dict(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
-        raise DataError(path, None, "file is missing (no .npy or .npz supervision for this frame)",
-                        kind=MISSING_FILE)
+        raise DataError(path, None, "file is missing (no .npy or .npz supervision for this frame)", kind=MISSING_FILE)
     if path.suffix == ".npz":
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -244,8 +255,7 @@ def _walk(here: Path, path_reals: list[str], first: dict[str, Path], routes: lis
         if real in path_reals:
             raise DataError(child, None, f"symlink loop: {child} points back to {first[real]}", kind=BAD_VALUE)
         if real in first:
-            log.warning("%s is the folder %s again (links to one folder): read once, as %s",
-                        child, real, first[real])
+            log.warning("%s is the folder %s again (links to one folder): read once, as %s", child, real, first[real])
             continue
         first[real] = child
         _walk(child, path_reals + [real], first, routes)

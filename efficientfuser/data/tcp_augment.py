@@ -47,33 +47,34 @@ its own resolution (``view`` seeds them). The blur is imgaug 0.4.0's (the versio
 environment pins) on uint8 images: OpenCV's Gaussian kernel of size max(3.3 sigma, 5) (odd;
 5 x 5 for every sigma here), edges mirrored without repeating the edge pixel.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
 OPS = ("blur", "noise", "coarse_dropout", "dropout", "add", "multiply", "contrast", "grayscale")
 PER_CHANNEL_OPS = ("noise", "coarse_dropout", "dropout", "add", "multiply", "contrast")
-COARSE_SIZE = (0.08, 0.2)          # coarse dropout's grid, a fraction of the image's height
-                                   # and (drawn apart) of its width
-COARSE_MIN_CELLS = 4               # ... and at least this many cells a side
-BLUR_MIN_SIGMA = 0.001             # imgaug blurs only above this
-BATCH = 32                         # TCP's schedule counts in batches of 32 images
-LEVEL = 1.0 / 255.0                # one 8-bit level in [0, 1]
-LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32).reshape(3, 1, 1)   # grey = LUMA . rgb
+COARSE_SIZE = (0.08, 0.2)  # coarse dropout's grid, a fraction of the image's height
+# and (drawn apart) of its width
+COARSE_MIN_CELLS = 4  # ... and at least this many cells a side
+BLUR_MIN_SIGMA = 0.001  # imgaug blurs only above this
+BATCH = 32  # TCP's schedule counts in batches of 32 images
+LEVEL = 1.0 / 255.0  # one 8-bit level in [0, 1]
+LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32).reshape(3, 1, 1)  # grey = LUMA . rgb
 
 
 @dataclass(frozen=True)
 class TcpSchedule:
     """The magnitudes at one point of TCP's schedule."""
 
-    frequency: float                 # probability of each op
-    per_channel: float               # probability that an op draws one value (mask) a channel
-    dropout: float                   # largest dropout fraction, and noise std in levels
-    blur: float                      # largest blur sigma, pixels
-    add: float                       # largest |add|, levels
+    frequency: float  # probability of each op
+    per_channel: float  # probability that an op draws one value (mask) a channel
+    dropout: float  # largest dropout fraction, and noise std in levels
+    blur: float  # largest blur sigma, pixels
+    add: float  # largest |add|, levels
     multiply: tuple[float, float]
     contrast: tuple[float, float]
 
@@ -82,11 +83,14 @@ def tcp_schedule(reads: float) -> TcpSchedule:
     """TCP's ``hard(image_iteration)`` magnitudes after ``reads`` images."""
     it = float(reads) / BATCH
     return TcpSchedule(
-        frequency=min(0.05 + it / 200000.0, 1.0), per_channel=min(it / 1000000.0, 1.0),
+        frequency=min(0.05 + it / 200000.0, 1.0),
+        per_channel=min(it / 1000000.0, 1.0),
         dropout=0.198667 + (0.03856658 - 0.198667) / (1.0 + (it / 196416.6) ** 1.863486),
-        blur=min(0.5 + 0.5 * it / 100000.0, 1.0), add=10.0 + 10.0 * it / 100000.0,
+        blur=min(0.5 + 0.5 * it / 100000.0, 1.0),
+        add=10.0 + 10.0 * it / 100000.0,
         multiply=(1.0 - 0.91 * it / 500000.0, 1.0 + 2.5 * it / 200000.0),
-        contrast=(1.0 - 0.5 * it / 500000.0, 1.0 + 0.5 * it / 500000.0))
+        contrast=(1.0 - 0.5 * it / 500000.0, 1.0 + 0.5 * it / 500000.0),
+    )
 
 
 def tcp_reads(epoch: int, index: int, epoch_length: int, schedule: str, workers: int) -> float:
@@ -112,8 +116,8 @@ class Step:
 
 @dataclass(frozen=True)
 class TcpAugment:
-    steps: tuple[Step, ...]          # the ops applied, in order (those Sometimes chose)
-    seed: tuple[int, ...]            # of the pixel masks and noise, with the view
+    steps: tuple[Step, ...]  # the ops applied, in order (those Sometimes chose)
+    seed: tuple[int, ...]  # of the pixel masks and noise, with the view
 
 
 def draw_tcp(seed: int, epoch: int, index: int, reads: float) -> TcpAugment:
@@ -130,11 +134,18 @@ def draw_tcp(seed: int, epoch: int, index: int, reads: float) -> TcpAugment:
 
 def _draw_step(op: str, sch: TcpSchedule, rng: np.random.Generator) -> Step:
     per = op in PER_CHANNEL_OPS and bool(rng.random() < sch.per_channel)
-    ranges = {"blur": (0.0, sch.blur), "noise": (0.0, sch.dropout), "coarse_dropout": (0.0, sch.dropout),
-              "dropout": (0.0, sch.dropout), "add": (-sch.add, sch.add), "multiply": sch.multiply,
-              "contrast": sch.contrast, "grayscale": (0.0, 1.0)}
+    ranges = {
+        "blur": (0.0, sch.blur),
+        "noise": (0.0, sch.dropout),
+        "coarse_dropout": (0.0, sch.dropout),
+        "dropout": (0.0, sch.dropout),
+        "add": (-sch.add, sch.add),
+        "multiply": sch.multiply,
+        "contrast": sch.contrast,
+        "grayscale": (0.0, 1.0),
+    }
     low, high = ranges[op]
-    values = op in ("add", "multiply", "contrast") and per      # one value a channel
+    values = op in ("add", "multiply", "contrast") and per  # one value a channel
     amount = tuple(float(v) for v in rng.uniform(low, high, size=3 if values else 1))
     size = (0.0, 0.0)
     if op == "coarse_dropout":
@@ -153,6 +164,7 @@ def apply_tcp(image: np.ndarray, augment: TcpAugment, view: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------
 # the ops: (3, H, W) float32, the drawn step, the view's generator
+
 
 def _channels(x: np.ndarray, step: Step) -> tuple[int, int, int]:
     return (x.shape[0] if step.per_channel else 1, x.shape[1], x.shape[2])
@@ -173,9 +185,9 @@ def gaussian_blur(x: np.ndarray, sigma: float) -> np.ndarray:
     taps = (taps / taps.sum()).astype(np.float32)
     h, w = x.shape[1:]
     padded = np.pad(x, ((0, 0), (radius, radius), (0, 0)), mode="reflect")
-    x = sum(t * padded[:, k:k + h] for k, t in enumerate(taps))
+    x = sum(t * padded[:, k : k + h] for k, t in enumerate(taps))
     padded = np.pad(x, ((0, 0), (0, 0), (radius, radius)), mode="reflect")
-    return sum(t * padded[:, :, k:k + w] for k, t in enumerate(taps))
+    return sum(t * padded[:, :, k : k + w] for k, t in enumerate(taps))
 
 
 def _blur(x: np.ndarray, step: Step, rng: np.random.Generator) -> np.ndarray:
@@ -195,7 +207,7 @@ def _coarse_dropout(x: np.ndarray, step: Step, rng: np.random.Generator) -> np.n
     small_h = max(int(h * step.size[0]), COARSE_MIN_CELLS)
     small_w = max(int(w * step.size[1]), COARSE_MIN_CELLS)
     keep = rng.random((c, small_h, small_w)) >= step.amount[0]
-    rows = np.arange(h) * small_h // h                 # nearest-neighbour upscaling of the grid
+    rows = np.arange(h) * small_h // h  # nearest-neighbour upscaling of the grid
     cols = np.arange(w) * small_w // w
     return x * keep[:, rows][:, :, cols]
 
@@ -219,5 +231,12 @@ def _grayscale(x: np.ndarray, step: Step, rng: np.random.Generator) -> np.ndarra
 
 
 _APPLY: dict[str, Callable[[np.ndarray, Step, np.random.Generator], np.ndarray]] = {
-    "blur": _blur, "noise": _noise, "coarse_dropout": _coarse_dropout, "dropout": _dropout,
-    "add": _add, "multiply": _multiply, "contrast": _contrast, "grayscale": _grayscale}
+    "blur": _blur,
+    "noise": _noise,
+    "coarse_dropout": _coarse_dropout,
+    "dropout": _dropout,
+    "add": _add,
+    "multiply": _multiply,
+    "contrast": _contrast,
+    "grayscale": _grayscale,
+}

@@ -5,13 +5,15 @@ is renamed to ``<root>/<route_name>`` by :meth:`EpisodeWriter.close`. An excepti
 ``with EpisodeWriter(...)`` block removes the partial folder; a hard crash leaves it hidden.
 Supervision is written as ``.npz`` (no pickle); measurements as TCP's JSON.
 """
+
 from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Mapping, Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -61,8 +63,9 @@ class EpisodeWriter:
         self.closed = False
         self._size: Optional[tuple[int, ...]] = None
 
-    def add(self, front_rgb: np.ndarray, measurements: dict, supervision: dict,
-            focus_rgb: Optional[np.ndarray] = None) -> int:
+    def add(
+        self, front_rgb: np.ndarray, measurements: dict, supervision: dict, focus_rgb: Optional[np.ndarray] = None
+    ) -> int:
         """Write one frame; returns its number. ``measurements`` uses TCP's keys (x, y north/east
         metres, theta, speed, x_target, y_target, target_command, ...); ``supervision`` needs
         ``action`` and may hold action_mu, action_sigma, features, only_ap_brake, value."""
@@ -123,11 +126,10 @@ class EpisodeWriter:
         self.closed = True
         shutil.rmtree(self.partial, ignore_errors=True)
 
-    def __enter__(self) -> "EpisodeWriter":
+    def __enter__(self) -> EpisodeWriter:
         return self
 
-    def __exit__(self, exc_type: Optional[type], exc: Optional[BaseException],
-                 tb: Optional[TracebackType]) -> None:
+    def __exit__(self, exc_type: Optional[type], exc: Optional[BaseException], tb: Optional[TracebackType]) -> None:
         if exc_type is None:
             self.close()
         else:

@@ -19,6 +19,7 @@ into rates and shares of the cores' peak (``deploy/peak.py``).
 ``--sweep`` measures the cost against the batch, the input and the threads instead
 (``deploy/sweep.py``).
 """
+
 from __future__ import annotations
 
 import json as jsonlib
@@ -61,6 +62,7 @@ def _eager(fn: Runner, threads: int) -> Runner:
     def run() -> object:
         torch.set_num_threads(threads)
         return fn()
+
     return run
 
 
@@ -68,8 +70,9 @@ def _peak_key(threads: int) -> str:
     return f"matmul_peak_{threads}t_ms"
 
 
-def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int, nodes: dict[str, dict[str, int]],
-                macs: dict[str, int]) -> dict[str, tuple[int, Runner]]:
+def _candidates(
+    cfg_name: str, tmp: Path, cores: int, warmup: int, nodes: dict[str, dict[str, int]], macs: dict[str, int]
+) -> dict[str, tuple[int, Runner]]:
     cfg = load_config(cfg_name)
     model = build_model(cfg.model, load_pretrained=False).eval()
     x = example_inputs(cfg.model, batch=1)
@@ -91,17 +94,24 @@ def _candidates(cfg_name: str, tmp: Path, cores: int, warmup: int, nodes: dict[s
     return peaks | {
         "efficientfuser_eager_ms": _best({t: _eager(lambda: model(**x), t) for t in threads}, warmup),
         "efficientfuser_onnx_single_ms": _best({t: (lambda s=ours_sessions[t]: s(feeds)) for t in threads}, warmup),
-        "efficientfuser_onnx_as_built_ms": _best({t: (lambda s=built_sessions[t]: s(feeds)) for t in threads},
-                                                 warmup),
+        "efficientfuser_onnx_as_built_ms": _best({t: (lambda s=built_sessions[t]: s(feeds)) for t in threads}, warmup),
         "efficientfuser_onnx_lanes_ms": (2, lambda: lanes(feeds)),
         "reference_eager_ms": _best({t: _eager(lambda: ref(image), t) for t in threads}, warmup),
-        "reference_onnx_ms": _best({t: (lambda s=ref_sessions[t]: s.run(None, {"image": image.numpy()}))
-                                    for t in threads}, warmup),
+        "reference_onnx_ms": _best(
+            {t: (lambda s=ref_sessions[t]: s.run(None, {"image": image.numpy()})) for t in threads}, warmup
+        ),
     }
 
 
-def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst: int = 5,
-                  json: bool = False, sweep: bool = False, plan: Optional[SweepPlan] = None) -> int:
+def bench_command(
+    config: str = "paper",
+    runs: int = 50,
+    warmup: int = 5,
+    burst: int = 5,
+    json: bool = False,
+    sweep: bool = False,
+    plan: Optional[SweepPlan] = None,
+) -> int:
     """Median batch-1 latency (ms) of the model and of TCP's resnet34, eager and onnxruntime.
 
     --sweep: latency, throughput and peak memory against --batches, --recipes and
@@ -121,7 +131,7 @@ def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst:
         rounds = max(1, -(-runs // burst))
         for _ in tqdm(range(rounds), desc="bench", disable=json):
             for name, (_, fn) in candidates.items():
-                fn()                                   # re-warm after the previous candidate
+                fn()  # re-warm after the previous candidate
                 times[name] += call_times_ms(fn, burst)
     torch.set_num_threads(cores)
     result: dict[str, object] = {k: round(statistics.median(v), 3) for k, v in times.items()}
@@ -131,9 +141,14 @@ def bench_command(config: str = "paper", runs: int = 50, warmup: int = 5, burst:
     result["ratio_onnx"] = round(result["efficientfuser_onnx_ms"] / result["reference_onnx_ms"], 4)
     result["ratio_eager"] = round(result["efficientfuser_eager_ms"] / result["reference_eager_ms"], 4)
     result["lean_gain"] = round(result["efficientfuser_onnx_as_built_ms"] / result["efficientfuser_onnx_single_ms"], 3)
-    result["compute"] = compute_shares({t: result[_peak_key(t)] for t in range(1, cores + 1)}, PEAK_SIZE,
-                                       macs["efficientfuser"], result["efficientfuser_onnx_ms"],
-                                       macs["reference"], result["reference_onnx_ms"]).as_dict()
+    result["compute"] = compute_shares(
+        {t: result[_peak_key(t)] for t in range(1, cores + 1)},
+        PEAK_SIZE,
+        macs["efficientfuser"],
+        result["efficientfuser_onnx_ms"],
+        macs["reference"],
+        result["reference_onnx_ms"],
+    ).as_dict()
     result["nodes"] = nodes
     result["threads"] = {k: t for k, (t, _) in candidates.items()}
     result["cores"] = cores

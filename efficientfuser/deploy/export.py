@@ -3,6 +3,7 @@
 The graph's metadata holds the resolved configuration (``efficientfuser_config``, YAML), so an
 exported file describes itself exactly as a checkpoint folder does.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -30,8 +31,9 @@ class _TupleOutputs(torch.nn.Module):
         return tuple(out[k] for k in OUTPUT_NAMES)
 
 
-def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int = 1,
-                dynamo: bool = True, lean: bool = True) -> Path:
+def export_onnx(
+    model: EfficientFuser, cfg: Config, out: str | Path, batch: int = 1, dynamo: bool = True, lean: bool = True
+) -> Path:
     """Write ``out`` for a static batch (batch 1 is the fastest for driving). ``dynamo=False``
     takes torch's TorchScript exporter: ~7 s instead of ~50 s for the 128 px demo network, the
     same outputs (tested), for graphs written often (every checkpoint the demo drives).
@@ -46,8 +48,9 @@ def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int 
     inputs = example_inputs(cfg.model, batch=batch)
     with atomic_path(out) as tmp:
         # the wrapper in eval mode too: the TorchScript exporter restores the mode it finds
-        write_graph(_TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), tmp,
-                    INPUT_NAMES, OUTPUT_NAMES, dynamo)
+        write_graph(
+            _TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), tmp, INPUT_NAMES, OUTPUT_NAMES, dynamo
+        )
         proto = onnx.load(str(tmp))
         entry = proto.metadata_props.add()
         entry.key, entry.value = CONFIG_METADATA_KEY, yaml.safe_dump(cfg.to_dict(), sort_keys=False)
@@ -55,8 +58,12 @@ def export_onnx(model: EfficientFuser, cfg: Config, out: str | Path, batch: int 
     return out
 
 
-def export_command(onnx: Optional[Path] = None, config: Optional[str] = None,
-                   checkpoint: Optional[Path] = None, lanes: Optional[Path] = None) -> int:
+def export_command(
+    onnx: Optional[Path] = None,
+    config: Optional[str] = None,
+    checkpoint: Optional[Path] = None,
+    lanes: Optional[Path] = None,
+) -> int:
     """Export the network to ONNX from a checkpoint, or untrained from --config.
 
     --onnx OUT: one graph. --lanes DIR: the two-lane runtime (the views' backbones on one core

@@ -3,6 +3,7 @@ cut) run with the main view's lane on the calling thread and the focus view's on
 each stage a single-threaded session, the head on both cores. Same call as
 :class:`efficientfuser.deploy.runtime.OnnxModel`; needs onnxruntime, not torch.
 """
+
 from __future__ import annotations
 
 import time
@@ -18,7 +19,7 @@ from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NA
 
 STAGES = 3
 VIEWS = ("main", "focus")
-LANES_META = "lanes.yaml"      # written last by the export: a folder without it is not a lanes folder
+LANES_META = "lanes.yaml"  # written last by the export: a folder without it is not a lanes folder
 
 
 class _Handover:
@@ -56,12 +57,15 @@ class LaneRuntime:
             return cpu_session(self.folder / name, threads=1)
 
         self.lanes = {v: [session(f"{v}_{i}.onnx") for i in range(STAGES)] for v in VIEWS}
-        self.embed_halves = ((session("main_embed_top.onnx"), session("main_embed_bottom.onnx"))
-                             if meta.get("split_main_embed", False) else None)
-        self.head = cpu_session(self.folder / "head.onnx", spin=True)   # both cores
-        self.pool = ThreadPoolExecutor(max_workers=1)   # the focus lane; main runs in the caller
+        self.embed_halves = (
+            (session("main_embed_top.onnx"), session("main_embed_bottom.onnx"))
+            if meta.get("split_main_embed", False)
+            else None
+        )
+        self.head = cpu_session(self.folder / "head.onnx", spin=True)  # both cores
+        self.pool = ThreadPoolExecutor(max_workers=1)  # the focus lane; main runs in the caller
 
-    def _focus_lane(self, feeds: dict[str, np.ndarray], hand: "_Handover") -> None:
+    def _focus_lane(self, feeds: dict[str, np.ndarray], hand: _Handover) -> None:
         """The focus core's part of a call: the bottom half of the main embedding (if split),
         then the focus view's stages, each after the main view's previous one."""
         try:
@@ -73,7 +77,7 @@ class LaneRuntime:
             for i in range(1, STAGES):
                 f = lf[i].run(None, {"own": f, "other": hand.get(("main", i - 1))})[0]
                 hand.put(("focus", i), f)
-        except BaseException as exc:                    # the main lane must not wait for ever
+        except BaseException as exc:  # the main lane must not wait for ever
             hand.error = exc
             raise
 
@@ -95,8 +99,16 @@ class LaneRuntime:
             hand.put(("main", i), m)
         f = hand.get(("focus", STAGES - 1))
         job.result()
-        outs = self.head.run(None, {"m": m, "f": f, "speed": feeds["speed"],
-                                    "target_point": feeds["target_point"], "command": feeds["command"]})
+        outs = self.head.run(
+            None,
+            {
+                "m": m,
+                "f": f,
+                "speed": feeds["speed"],
+                "target_point": feeds["target_point"],
+                "command": feeds["command"],
+            },
+        )
         return dict(zip(OUTPUT_NAMES, outs))
 
 

@@ -19,6 +19,7 @@ S the last output row of the top half reads input rows up to H/2 - 1. The bottom
 rows early and drops its first output row, the only one that read the zero padding at the cut.
 The folder's ``lanes.yaml``, written last, holds the config and says whether the split is used.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -53,8 +54,8 @@ class _EmbedRows(torch.nn.Module):
         self.model, self.first, self.last, self.drop = model, first, last, drop
 
     def forward(self, image):
-        rows = self.model.normalize(image[:, :, self.first:self.last])
-        return self.model.main_backbone.embed(rows)[:, :, self.drop:]
+        rows = self.model.normalize(image[:, :, self.first : self.last])
+        return self.model.main_backbone.embed(rows)[:, :, self.drop :]
 
 
 class _MainStage0(torch.nn.Module):
@@ -94,13 +95,15 @@ class _Head(torch.nn.Module):
     def forward(self, m, f, speed, target_point, command):
         model, last = self.model, STAGES - 1
         m2, f2 = model.cross_attend(last, "main", m, f), model.cross_attend(last, "focus", f, m)
-        out = model.decode(m2.flatten(2).transpose(1, 2), model.focus_proj(f2.flatten(2).transpose(1, 2)),
-                           speed, target_point, command)
+        out = model.decode(
+            m2.flatten(2).transpose(1, 2), model.focus_proj(f2.flatten(2).transpose(1, 2)), speed, target_point, command
+        )
         return tuple(out[k] for k in OUTPUT_NAMES)
 
 
-def _export(module: torch.nn.Module, args: tuple, names: list[str], out: Path, outputs: list[str],
-            dynamo: bool) -> None:
+def _export(
+    module: torch.nn.Module, args: tuple, names: list[str], out: Path, outputs: list[str], dynamo: bool
+) -> None:
     with atomic_path(out) as tmp:
         write_graph(module, args, tmp, names, outputs, dynamo)
 
@@ -109,8 +112,10 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
     """Write the lane graphs into ``folder`` (static batch 1) with ``lanes.yaml`` describing them
     (``dynamo``: as in :func:`efficientfuser.deploy.export.export_onnx`)."""
     if not cfg.model.focus_view:
-        raise ConfigError("--lanes: the two-lane runtime runs the two views side by side, and "
-                         "model.focus_view is false (export one graph with --onnx)")
+        raise ConfigError(
+            "--lanes: the two-lane runtime runs the two views side by side, and "
+            "model.focus_view is false (export one graph with --onnx)"
+        )
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     model = lean_copy(model)
@@ -135,13 +140,30 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
         if not (v == "main" and stride is not None):
             _export(_Stem(model, v), (x[v],), [v], folder / f"{v}_0.onnx", ["out"], dynamo)
         for i in range(1, STAGES):
-            _export(_Stage(model, v, i), (maps[v][i - 1], maps[other][i - 1]), ["own", "other"],
-                    folder / f"{v}_{i}.onnx", ["out"], dynamo)
-    _export(_Head(model), (maps["main"][-1], maps["focus"][-1], x["speed"], x["target_point"], x["command"]),
-            ["m", "f", "speed", "target_point", "command"], folder / "head.onnx", list(OUTPUT_NAMES), dynamo)
+            _export(
+                _Stage(model, v, i),
+                (maps[v][i - 1], maps[other][i - 1]),
+                ["own", "other"],
+                folder / f"{v}_{i}.onnx",
+                ["out"],
+                dynamo,
+            )
+    _export(
+        _Head(model),
+        (maps["main"][-1], maps["focus"][-1], x["speed"], x["target_point"], x["command"]),
+        ["m", "f", "speed", "target_point", "command"],
+        folder / "head.onnx",
+        list(OUTPUT_NAMES),
+        dynamo,
+    )
     # written last, atomically: a folder without it is not a lanes folder (LaneRuntime says so)
-    write_text(folder / LANES_META, yaml.safe_dump({CONFIG_METADATA_KEY: cfg.to_dict(), "stages": STAGES,
-                                                      "split_main_embed": stride is not None}, sort_keys=False))
+    write_text(
+        folder / LANES_META,
+        yaml.safe_dump(
+            {CONFIG_METADATA_KEY: cfg.to_dict(), "stages": STAGES, "split_main_embed": stride is not None},
+            sort_keys=False,
+        ),
+    )
     return folder
 
 

@@ -23,6 +23,7 @@ changes its export form in the same place:
 Only export uses it; training and eager inference run the network as built. Outputs equal the
 original's to float rounding (tests/test_lean_export.py).
 """
+
 from __future__ import annotations
 
 import copy

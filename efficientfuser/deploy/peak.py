@@ -7,6 +7,7 @@ peak, EfficientFuser's chain of small operators far below it. The latency ratio 
 is their MAC ratio times the inverse ratio of their shares, so the shares say what a ratio
 target asks of the network on a given CPU.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,8 +17,8 @@ import numpy as np
 from efficientfuser.deploy.session import cpu_session
 from efficientfuser.deploy.timing import Runner
 
-PEAK_SIZE = 512                 # large enough for the core's peak, small enough for its caches
-PEAK_OPSET = 17                 # any released opset with MatMul; onnxruntime refuses unreleased ones
+PEAK_SIZE = 512  # large enough for the core's peak, small enough for its caches
+PEAK_OPSET = 17  # any released opset with MatMul; onnxruntime refuses unreleased ones
 
 
 def matmul_runner(threads: int, size: int = PEAK_SIZE, seed: int = 0) -> tuple[Runner, np.ndarray, np.ndarray]:
@@ -28,10 +29,13 @@ def matmul_runner(threads: int, size: int = PEAK_SIZE, seed: int = 0) -> tuple[R
     rng = np.random.default_rng(seed)
     x = rng.random((size, size), dtype=np.float32)
     w = rng.random((size, size), dtype=np.float32)
-    graph = helper.make_graph([helper.make_node("MatMul", ["x", "w"], ["y"])], "peak",
-                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [size, size])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [size, size])],
-                              [numpy_helper.from_array(w, "w")])
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "w"], ["y"])],
+        "peak",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [size, size])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [size, size])],
+        [numpy_helper.from_array(w, "w")],
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", PEAK_OPSET)])
     session = cpu_session(model.SerializeToString(), threads, spin=threads > 1)
     return (lambda: session.run(None, {"x": x})[0]), x, w
@@ -44,7 +48,8 @@ def gmac_per_s(macs: int, ms: float) -> float:
 @dataclass(frozen=True)
 class ComputeShares:
     """Rates (GMAC/s) of a call of ours and of the reference, and the peak on all cores."""
-    peak_gmac_s: dict[int, float]          # threads -> the MatMul's rate
+
+    peak_gmac_s: dict[int, float]  # threads -> the MatMul's rate
     efficientfuser_gmacs: float
     reference_gmacs: float
     efficientfuser_gmac_s: float
@@ -67,13 +72,17 @@ class ComputeShares:
         }
 
 
-def compute_shares(peak_ms: dict[int, float], size: int, our_macs: int, our_ms: float,
-                   ref_macs: int, ref_ms: float) -> ComputeShares:
+def compute_shares(
+    peak_ms: dict[int, float], size: int, our_macs: int, our_ms: float, ref_macs: int, ref_ms: float
+) -> ComputeShares:
     """``peak_ms``: threads -> the median ms of :func:`matmul_runner` of ``size``."""
     return ComputeShares(
-        peak_gmac_s={t: gmac_per_s(size ** 3, ms) for t, ms in peak_ms.items()},
-        efficientfuser_gmacs=our_macs / 1e9, reference_gmacs=ref_macs / 1e9,
-        efficientfuser_gmac_s=gmac_per_s(our_macs, our_ms), reference_gmac_s=gmac_per_s(ref_macs, ref_ms))
+        peak_gmac_s={t: gmac_per_s(size**3, ms) for t, ms in peak_ms.items()},
+        efficientfuser_gmacs=our_macs / 1e9,
+        reference_gmacs=ref_macs / 1e9,
+        efficientfuser_gmac_s=gmac_per_s(our_macs, our_ms),
+        reference_gmac_s=gmac_per_s(ref_macs, ref_ms),
+    )
 
 
 __all__ = ["PEAK_SIZE", "matmul_runner", "gmac_per_s", "ComputeShares", "compute_shares"]

@@ -5,6 +5,7 @@ fvcore counts one multiply-add as one "flop", which is how the paper (and TCP's 
 rule, so both are counted here: attention as its two matmuls (QK^T and AV), the GRU cell as its
 two gate matmuls.
 """
+
 from __future__ import annotations
 
 import json
@@ -37,16 +38,16 @@ def _shape(value: Any) -> list[int]:
 
 
 def _sdpa_macs(inputs: list[Any], outputs: list[Any]) -> int:
-    q, k = _shape(inputs[0]), _shape(inputs[1])        # (..., N, d), (..., M, d)
+    q, k = _shape(inputs[0]), _shape(inputs[1])  # (..., N, d), (..., M, d)
     batch = 1
     for dim in q[:-2]:
         batch *= dim
     n, d, m = q[-2], q[-1], k[-2]
-    return batch * n * m * d * 2                         # QK^T and AV
+    return batch * n * m * d * 2  # QK^T and AV
 
 
 def _gru_cell_macs(inputs: list[Any], outputs: list[Any]) -> int:
-    x, h = _shape(inputs[0]), _shape(inputs[1])          # (B, in), (B, hidden)
+    x, h = _shape(inputs[0]), _shape(inputs[1])  # (B, in), (B, hidden)
     return x[0] * 3 * h[1] * (x[1] + h[1])
 
 
@@ -60,8 +61,7 @@ def macs_of_call(model: torch.nn.Module, args: tuple) -> int:
     from fvcore.nn import FlopCountAnalysis
 
     analysis = FlopCountAnalysis(model, args)
-    analysis.set_op_handle("aten::scaled_dot_product_attention", _sdpa_macs,
-                           "aten::gru_cell", _gru_cell_macs)
+    analysis.set_op_handle("aten::scaled_dot_product_attention", _sdpa_macs, "aten::gru_cell", _gru_cell_macs)
     analysis.unsupported_ops_warnings(False)
     analysis.uncalled_modules_warnings(False)
     return int(analysis.total())
@@ -99,15 +99,29 @@ def profile_command(config: Optional[str] = None, all: bool = False, json: bool 
     names = [n for n in PAPER_NUMBERS if n in recipe_names()] if all or not config else [config]
     rows = [profile_config(load_config(name)) for name in names]
     if json:
-        print(_json_dumps([{"config": r.config, "params_m": round(r.params_m, 4), "gmacs": round(r.gmacs, 4),
-                            "paper_params_m": r.paper_params_m, "paper_gmacs": r.paper_gmacs} for r in rows]))
+        print(
+            _json_dumps(
+                [
+                    {
+                        "config": r.config,
+                        "params_m": round(r.params_m, 4),
+                        "gmacs": round(r.gmacs, 4),
+                        "paper_params_m": r.paper_params_m,
+                        "paper_gmacs": r.paper_gmacs,
+                    }
+                    for r in rows
+                ]
+            )
+        )
         return 0
     print(f"{'config':32s} {'params M':>9s} {'paper':>6s} {'dev':>7s}   {'GMACs':>7s} {'paper':>6s} {'dev':>7s}")
     for r in rows:
         pp = "–" if r.paper_params_m is None else f"{r.paper_params_m:.1f}"
         pg = "–" if r.paper_gmacs is None else f"{r.paper_gmacs:.2f}"
-        print(f"{r.config:32s} {r.params_m:9.3f} {pp:>6s} {r.deviation(r.params_m, r.paper_params_m):>7s}"
-              f"   {r.gmacs:7.3f} {pg:>6s} {r.deviation(r.gmacs, r.paper_gmacs):>7s}")
+        print(
+            f"{r.config:32s} {r.params_m:9.3f} {pp:>6s} {r.deviation(r.params_m, r.paper_params_m):>7s}"
+            f"   {r.gmacs:7.3f} {pg:>6s} {r.deviation(r.gmacs, r.paper_gmacs):>7s}"
+        )
     return 0
 
 

@@ -1,17 +1,18 @@
 """The reference of the benchmarks: TCP's perception network, timm's ``resnet34`` on a 3x256x900
 image (21.8 M of TCP's 25.8 M parameters and 17.05 of its 17.06 GMACs)."""
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import torch
 
 from efficientfuser.atomic import atomic_path
 from efficientfuser.deploy.graph_writer import write_graph
 
-REFERENCE_SIZE = (256, 900)        # TCP's front camera (H, W)
+REFERENCE_SIZE = (256, 900)  # TCP's front camera (H, W)
 REFERENCE_NAME = "resnet34 (TCP)"
 
 
@@ -32,8 +33,9 @@ class Reference:
     build: Callable[[], torch.nn.Module] = reference_model
 
 
-def export_reference(ref: torch.nn.Module, out: Path, batch: int = 1, dynamo: bool = True,
-                     size: tuple[int, int] = REFERENCE_SIZE) -> Path:
+def export_reference(
+    ref: torch.nn.Module, out: Path, batch: int = 1, dynamo: bool = True, size: tuple[int, int] = REFERENCE_SIZE
+) -> Path:
     """``ref`` as an ONNX graph of a ``batch`` x 3 x ``size`` input named ``image``."""
     image = torch.rand(batch, 3, *size)
     with atomic_path(out) as tmp:

@@ -1,4 +1,5 @@
 """onnxruntime inference of an exported graph, with the same call as the torch network."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,7 +24,7 @@ def node_counts(path: str | Path) -> dict[str, int]:
     with tempfile.TemporaryDirectory() as tmp:
         so = session_options(1)
         so.optimized_model_filepath = str(Path(tmp) / "optimized.onnx")
-        so.log_severity_level = 3                  # the "hardware-specific graph" warning
+        so.log_severity_level = 3  # the "hardware-specific graph" warning
         cpu_session(path, options=so)
         optimized = len(onnx.load(so.optimized_model_filepath).graph.node)
     return {"file": len(onnx.load(str(path)).graph.node), "onnxruntime": optimized}
@@ -39,8 +40,9 @@ class OnnxModel:
             raise FileNotFoundError(f"{self.path}: no such ONNX file")
         self.session = cpu_session(self.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
-        self.config: Optional[Config] = (config_from_dict(yaml.safe_load(meta[CONFIG_METADATA_KEY]))
-                                         if CONFIG_METADATA_KEY in meta else None)
+        self.config: Optional[Config] = (
+            config_from_dict(yaml.safe_load(meta[CONFIG_METADATA_KEY])) if CONFIG_METADATA_KEY in meta else None
+        )
         self.batch = self.session.get_inputs()[0].shape[0]
         # the graph's inputs: the exporter drops one the network does not read (the focus view
         # of a model without one), and the caller's value for it is left out

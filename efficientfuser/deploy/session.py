@@ -1,4 +1,5 @@
 """onnxruntime sessions on the CPU: the options every graph of the project runs with."""
+
 from __future__ import annotations
 
 import os
@@ -32,8 +33,9 @@ def cpu_session(model: str | Path | bytes, threads: Optional[int] = None, spin: 
     import onnxruntime as ort
 
     source = model if isinstance(model, bytes) else str(model)
-    return ort.InferenceSession(source, options if options is not None else session_options(threads, spin),
-                                providers=CPU_PROVIDERS)
+    return ort.InferenceSession(
+        source, options if options is not None else session_options(threads, spin), providers=CPU_PROVIDERS
+    )
 
 
 __all__ = ["CPU_PROVIDERS", "session_options", "cpu_session"]

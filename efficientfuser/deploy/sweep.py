@@ -13,6 +13,7 @@ allocator has handed the previous cells' freed memory back (``malloc_trim``): th
 session, its arena and the activations, without the eager model's weights, which every eager
 cell of a recipe shares. None where Linux's counters are not there.
 """
+
 from __future__ import annotations
 
 import gc
@@ -20,9 +21,10 @@ import json as jsonlib
 import os
 import statistics
 import tempfile
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import torch
 from tqdm import tqdm
@@ -51,8 +53,8 @@ class SweepPlan:
     thread_counts: list[int] = field(default_factory=lambda: [1, 2])
     # a ResNet-34 call on 256x900 costs 17 GMACs a sample: batch 128 takes ~30 s a call here
     reference_max_batch: int = 8
-    min_runs: int = 3              # timed calls a cell, at least ...
-    min_seconds: float = 1.0       # ... and at least this long
+    min_runs: int = 3  # timed calls a cell, at least ...
+    min_seconds: float = 1.0  # ... and at least this long
     out: Path = Path("outputs/bench_sweep")
 
     def __post_init__(self):
@@ -64,23 +66,23 @@ class SweepPlan:
         if not self.recipes or unknown:
             raise ConfigError(f"--recipes: unknown {unknown or 'none given'}; one of {recipe_names()}")
         if self.reference_max_batch < 0:
-            raise ConfigError("--reference-max-batch: must be >= 0 (0: no reference), "
-                              f"got {self.reference_max_batch}")
+            raise ConfigError(f"--reference-max-batch: must be >= 0 (0: no reference), got {self.reference_max_batch}")
         if self.min_runs < 1 or self.min_seconds < 0:
-            raise ConfigError("--min-runs / --min-seconds: need >= 1 and >= 0, "
-                              f"got {self.min_runs}, {self.min_seconds}")
+            raise ConfigError(
+                f"--min-runs / --min-seconds: need >= 1 and >= 0, got {self.min_runs}, {self.min_seconds}"
+            )
         self.out = Path(self.out)
 
 
 class PeakMemory:
     """The rise of peak RSS within the block, in MB (None without Linux's /proc counters)."""
 
-    def __enter__(self) -> "PeakMemory":
+    def __enter__(self) -> PeakMemory:
         gc.collect()
         _trim_heap()
         self.rise_mb: Optional[float] = None
         try:
-            Path("/proc/self/clear_refs").write_text("5")        # reset VmHWM to the current RSS
+            Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
             self._start = _status_kb("VmRSS")
         except OSError:
             self._start = None
@@ -99,7 +101,7 @@ def _trim_heap() -> None:
 
     try:
         ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):            # not glibc
+    except (OSError, AttributeError):  # not glibc
         pass
 
 
@@ -112,9 +114,9 @@ def _status_kb(key: str) -> int:
 
 @dataclass
 class Cell:
-    model: str              # "efficientfuser" or "resnet34 (TCP)"
+    model: str  # "efficientfuser" or "resnet34 (TCP)"
     recipe: str
-    input: str              # e.g. "256x256 + 256x256"
+    input: str  # e.g. "256x256 + 256x256"
     backend: str
     batch: int
     threads: int
@@ -127,8 +129,8 @@ class Cell:
 @dataclass
 class Planned:
     cell: Cell
-    build: Callable[[], Runner]                        # load what runs (measured)
-    prepare: Optional[Callable[[], object]] = None     # write the graph it needs (not measured)
+    build: Callable[[], Runner]  # load what runs (measured)
+    prepare: Optional[Callable[[], object]] = None  # write the graph it needs (not measured)
 
 
 def _measure(p: Planned, plan: SweepPlan) -> Cell:
@@ -138,7 +140,7 @@ def _measure(p: Planned, plan: SweepPlan) -> Cell:
     torch.set_num_threads(cell.threads)
     with PeakMemory() as peak, torch.inference_mode():
         fn = p.build()
-        fn()                                                  # warm-up
+        fn()  # warm-up
         times = call_times_ms(fn, plan.min_runs, plan.min_seconds)
         cell.latency_ms, cell.runs = statistics.median(times), len(times)
     del fn
@@ -150,34 +152,42 @@ def _measure(p: Planned, plan: SweepPlan) -> Cell:
 
 def _once(path: Path, write: Callable[[Path], object]) -> Callable[[], Path]:
     """``write(path)`` the first time it is called."""
+
     def prepare() -> Path:
         if not path.exists():
             write(path)
         return path
+
     return prepare
 
 
 def _graph_runner(graph: Callable[[], Path], feeds: dict, threads: int) -> Callable[[], Runner]:
     """Opens our graph on ``threads`` threads; the runner calls it on ``feeds``."""
+
     def build() -> Runner:
         model = OnnxModel(graph(), threads)
         return lambda: model(feeds)
+
     return build
 
 
 def _lanes_runner(folder: Callable[[], Path], feeds: dict) -> Callable[[], Runner]:
     """Opens the lanes folder; the runner calls it on ``feeds``."""
+
     def build() -> Runner:
         runtime = LaneRuntime(folder())
         return lambda: runtime(feeds)
+
     return build
 
 
 def _session_runner(graph: Callable[[], Path], feed: dict, threads: int) -> Callable[[], Runner]:
     """Opens a plain graph (the reference's) on ``threads`` threads; the runner runs it on ``feed``."""
+
     def build() -> Runner:
         session = cpu_session(graph(), threads)
         return lambda: session.run(None, feed)
+
     return build
 
 
@@ -191,17 +201,26 @@ def _ours(recipe: str, plan: SweepPlan, tmp: Path, cores: int) -> list[Planned]:
         x = example_inputs(m, batch=batch)
         feeds = {k: x[k].numpy() for k in INPUT_NAMES}
         # the TorchScript exporter (the demo's): a graph a batch size in seconds, not a minute
-        graph = _once(tmp / f"{recipe}_b{batch}.onnx",
-                      lambda path, batch=batch: export_onnx(model, cfg, path, batch=batch, dynamo=False))
+        graph = _once(
+            tmp / f"{recipe}_b{batch}.onnx",
+            lambda path, batch=batch: export_onnx(model, cfg, path, batch=batch, dynamo=False),
+        )
         for threads in plan.thread_counts:
-            planned.append(Planned(Cell("efficientfuser", recipe, size, "eager", batch, threads),
-                                   lambda x=x: (lambda: model(**x))))
-            planned.append(Planned(Cell("efficientfuser", recipe, size, "onnx", batch, threads),
-                                   _graph_runner(graph, feeds, threads), graph))
+            planned.append(
+                Planned(Cell("efficientfuser", recipe, size, "eager", batch, threads), lambda x=x: lambda: model(**x))
+            )
+            planned.append(
+                Planned(
+                    Cell("efficientfuser", recipe, size, "onnx", batch, threads),
+                    _graph_runner(graph, feeds, threads),
+                    graph,
+                )
+            )
         if batch == 1 and m.focus_view and cores >= 2 and 2 in plan.thread_counts:
             folder = _once(tmp / f"{recipe}_lanes", lambda path: export_lanes(model, cfg, path, dynamo=False))
-            planned.append(Planned(Cell("efficientfuser", recipe, size, "lanes", 1, 2),
-                                   _lanes_runner(folder, feeds), folder))
+            planned.append(
+                Planned(Cell("efficientfuser", recipe, size, "lanes", 1, 2), _lanes_runner(folder, feeds), folder)
+            )
     return planned
 
 
@@ -212,13 +231,24 @@ def _reference(plan: SweepPlan, tmp: Path, reference: Reference) -> list[Planned
     for batch in [b for b in plan.batches if b <= plan.reference_max_batch]:
         image = torch.rand(batch, 3, *reference.size)
         feed = {"image": image.numpy()}
-        graph = _once(tmp / f"reference_b{batch}.onnx",
-                      lambda path, batch=batch: export_reference(ref, path, batch, dynamo=False, size=reference.size))
+        graph = _once(
+            tmp / f"reference_b{batch}.onnx",
+            lambda path, batch=batch: export_reference(ref, path, batch, dynamo=False, size=reference.size),
+        )
         for threads in plan.thread_counts:
-            planned.append(Planned(Cell(reference.name, "reference", size, "eager", batch, threads),
-                                   lambda image=image: (lambda: ref(image))))
-            planned.append(Planned(Cell(reference.name, "reference", size, "onnx", batch, threads),
-                                   _session_runner(graph, feed, threads), graph))
+            planned.append(
+                Planned(
+                    Cell(reference.name, "reference", size, "eager", batch, threads),
+                    lambda image=image: lambda: ref(image),
+                )
+            )
+            planned.append(
+                Planned(
+                    Cell(reference.name, "reference", size, "onnx", batch, threads),
+                    _session_runner(graph, feed, threads),
+                    graph,
+                )
+            )
     return planned
 
 
@@ -239,24 +269,32 @@ def run_sweep(plan: SweepPlan, show_progress: bool = True, reference: Optional[R
 
 
 def markdown(rows: list[Cell], meta: dict) -> str:
-    lines = [f"Machine: {meta['machine']}; onnxruntime {meta['onnxruntime']}, torch {meta['torch']}. Median "
-             "latency of one call; throughput = batch / latency; peak = memory the cell adds.", "",
-             "| model | recipe | input | backend | threads | batch | latency ms | samples/s | peak MB |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Machine: {meta['machine']}; onnxruntime {meta['onnxruntime']}, torch {meta['torch']}. Median "
+        "latency of one call; throughput = batch / latency; peak = memory the cell adds.",
+        "",
+        "| model | recipe | input | backend | threads | batch | latency ms | samples/s | peak MB |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         peak = "" if r.peak_mb is None else f"{r.peak_mb:.0f}"
-        lines.append(f"| {r.model} | {r.recipe} | {r.input} | {r.backend} | {r.threads} | {r.batch} | "
-                     f"{r.latency_ms:.2f} | {r.throughput_per_s:.1f} | {peak} |")
+        lines.append(
+            f"| {r.model} | {r.recipe} | {r.input} | {r.backend} | {r.threads} | {r.batch} | "
+            f"{r.latency_ms:.2f} | {r.throughput_per_s:.1f} | {peak} |"
+        )
     lines += ["", "What to pick:", ""]
     for recipe in dict.fromkeys(r.recipe for r in rows if r.model == "efficientfuser"):
         ours = [r for r in rows if r.recipe == recipe]
         car = min((r for r in ours if r.batch == 1), key=lambda r: r.latency_ms, default=None)
         farm = max(ours, key=lambda r: r.throughput_per_s)
         if car is not None:
-            lines.append(f"- `{recipe}` in a car (batch 1): {car.backend} on {car.threads} thread(s), "
-                         f"{car.latency_ms:.2f} ms.")
-        lines.append(f"- `{recipe}` for throughput: {farm.backend}, batch {farm.batch}, {farm.threads} thread(s), "
-                     f"{farm.throughput_per_s:.0f} samples/s.")
+            lines.append(
+                f"- `{recipe}` in a car (batch 1): {car.backend} on {car.threads} thread(s), {car.latency_ms:.2f} ms."
+            )
+        lines.append(
+            f"- `{recipe}` for throughput: {farm.backend}, batch {farm.batch}, {farm.threads} thread(s), "
+            f"{farm.throughput_per_s:.0f} samples/s."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -279,10 +317,16 @@ def plot(rows: list[Cell], out_png: Path) -> Path:
     colours = dict(zip(recipes, ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860")))
     for key in dict.fromkeys((r.recipe, r.backend, r.threads) for r in rows):
         series = sorted((r for r in rows if (r.recipe, r.backend, r.threads) == key), key=lambda r: r.batch)
-        if len(series) > 1:               # colour: recipe; line: backend; marker: threads
-            bx.plot([r.batch for r in series], [r.throughput_per_s for r in series],
-                    "-" if key[1] == "onnx" else ":", marker="o" if key[2] == 1 else "s", markersize=4,
-                    color=colours.get(key[0], "grey"), label=f"{key[0]} {key[1]} {key[2]}t")
+        if len(series) > 1:  # colour: recipe; line: backend; marker: threads
+            bx.plot(
+                [r.batch for r in series],
+                [r.throughput_per_s for r in series],
+                "-" if key[1] == "onnx" else ":",
+                marker="o" if key[2] == 1 else "s",
+                markersize=4,
+                color=colours.get(key[0], "grey"),
+                label=f"{key[0]} {key[1]} {key[2]}t",
+            )
     bx.set_xscale("log", base=2)
     bx.set_yscale("log")
     bx.set_xlabel("batch")
@@ -300,8 +344,12 @@ def sweep_command(plan: SweepPlan, json: bool = False, reference: Optional[Refer
     import onnxruntime
 
     rows = run_sweep(plan, show_progress=not json, reference=reference)
-    meta = {"machine": machine_name(), "onnxruntime": onnxruntime.__version__, "torch": torch.__version__,
-            "plan": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(plan).items()}}
+    meta = {
+        "machine": machine_name(),
+        "onnxruntime": onnxruntime.__version__,
+        "torch": torch.__version__,
+        "plan": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(plan).items()},
+    }
     plan.out.mkdir(parents=True, exist_ok=True)
     write_text(plan.out / "sweep.json", jsonlib.dumps({"meta": meta, "rows": [asdict(r) for r in rows]}, indent=2))
     table = markdown(rows, meta)

@@ -17,10 +17,12 @@ For one frame, one layer and one head (both 0-based, as in the paper's "Layer0 H
 
 Rendering uses matplotlib's Agg canvas directly; the global backend is never touched.
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -51,8 +53,9 @@ def check_layer_head(model: Any, layer: int, head: int) -> None:
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise AttentionError(f"{flag}: must be an integer, got {value!r}")
         if not 0 <= int(value) < n:
-            raise AttentionError(f"{flag} {value} is out of range: the decoder has {n} {what}, "
-                                 f"valid {flag} values are 0..{n - 1}")
+            raise AttentionError(
+                f"{flag} {value} is out of range: the decoder has {n} {what}, valid {flag} values are 0..{n - 1}"
+            )
 
 
 def _batched(model: Any, inputs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
@@ -69,8 +72,10 @@ def _batched(model: Any, inputs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         if value.dim() == expected_dims[key]:
             value = value.unsqueeze(0)
         elif value.dim() != expected_dims[key] + 1 or value.shape[0] != 1:
-            raise AttentionError(f"inputs[{key!r}]: expected one frame, shape (...) of {expected_dims[key]} "
-                                 f"dims or (1, ...), got {tuple(value.shape)}")
+            raise AttentionError(
+                f"inputs[{key!r}]: expected one frame, shape (...) of {expected_dims[key]} "
+                f"dims or (1, ...), got {tuple(value.shape)}"
+            )
         out[key] = value
     return out
 
@@ -118,19 +123,19 @@ def image_attention(model: Any, attention: np.ndarray, rows: str | int = "mean")
         raise AttentionError(f"attention: expected ({n}, {n}) for this model, got {attention.shape}")
     p0, p1 = groups["prediction"]
     if p1 == p0:
-        raise AttentionError("this model has no prediction tokens (model.learnable_tokens is false), "
-                             "so there is no prediction-token attention to show")
-    pred = attention[p0:p1]                                           # (P, N)
+        raise AttentionError(
+            "this model has no prediction tokens (model.learnable_tokens is false), "
+            "so there is no prediction-token attention to show"
+        )
+    pred = attention[p0:p1]  # (P, N)
     if isinstance(rows, str):
         if rows not in ROW_MODES:
-            raise AttentionError(f"--rows: must be one of {list(ROW_MODES)} or a prediction token "
-                                 f"index, got {rows!r}")
+            raise AttentionError(f"--rows: must be one of {list(ROW_MODES)} or a prediction token index, got {rows!r}")
         if rows == "mean":
-            pred = pred.mean(axis=0)                                  # (N,)
+            pred = pred.mean(axis=0)  # (N,)
     else:
         if not 0 <= int(rows) < p1 - p0:
-            raise AttentionError(f"--rows {rows} is out of range: valid prediction token indices "
-                                 f"are 0..{p1 - p0 - 1}")
+            raise AttentionError(f"--rows {rows} is out of range: valid prediction token indices are 0..{p1 - p0 - 1}")
         pred = pred[int(rows)]
     out = {}
     for name, (h, w) in image_grids(model).items():
@@ -144,8 +149,7 @@ def upsample(grid: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     sits at its patch centre)."""
     grid = np.asarray(grid, dtype=np.float32)
     x = torch.from_numpy(grid).reshape(-1, 1, *grid.shape[-2:])
-    y = torch.nn.functional.interpolate(x, size=tuple(int(s) for s in size), mode="bilinear",
-                                        align_corners=False)
+    y = torch.nn.functional.interpolate(x, size=tuple(int(s) for s in size), mode="bilinear", align_corners=False)
     return y.reshape(*grid.shape[:-2], *y.shape[-2:]).numpy()
 
 
@@ -187,8 +191,9 @@ def _draw_matrix(ax: Any, fig: Any, attention: np.ndarray, groups: dict, n: int,
     ax.set_title(f"(a) decoder attention, layer {layer} head {head}", fontsize=10)
 
 
-def _draw_views(fig: Any, grid: Any, inputs: Mapping[str, Any], maps: dict[str, np.ndarray],
-                row_labels: list[str]) -> None:
+def _draw_views(
+    fig: Any, grid: Any, inputs: Mapping[str, Any], maps: dict[str, np.ndarray], row_labels: list[str]
+) -> None:
     """(b) the prediction tokens' attention over the image tokens, upsampled onto both views:
     one row a prediction token (or their mean), one colour scale for every panel, stretched
     over the values shown, so the views compare directly and near-uniform maps of an untrained
@@ -213,9 +218,17 @@ def _draw_views(fig: Any, grid: Any, inputs: Mapping[str, Any], maps: dict[str, 
         fig.colorbar(hm, ax=ax, fraction=0.046, pad=0.04, label="attention weight")
 
 
-def render_attention_figure(model: Any, inputs: Mapping[str, Any], attention: np.ndarray,
-                            out_png: str | Path, layer: int, head: int, rows: str = "mean",
-                            title: Optional[str] = None, dpi: int = 110) -> Path:
+def render_attention_figure(
+    model: Any,
+    inputs: Mapping[str, Any],
+    attention: np.ndarray,
+    out_png: str | Path,
+    layer: int,
+    head: int,
+    rows: str = "mean",
+    title: Optional[str] = None,
+    dpi: int = 110,
+) -> Path:
     """Write the PNG: (a) the attention matrix, (b) prediction-token attention on both views."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -225,10 +238,13 @@ def render_attention_figure(model: Any, inputs: Mapping[str, Any], attention: np
     n_pred = groups["prediction"][1] - groups["prediction"][0]
     maps = image_attention(model, attention, "each" if rows == "each" else "mean") if n_pred else None
     if maps is not None and rows != "each":
-        maps = {k: v[None] for k, v in maps.items()}               # (1, h, w) per view
+        maps = {k: v[None] for k, v in maps.items()}  # (1, h, w) per view
     map_rows = 0 if maps is None else maps["main"].shape[0]
-    row_labels = ([PREDICTION_TOKEN_NAMES[i] if i < len(PREDICTION_TOKEN_NAMES) else f"prediction {i}"
-                   for i in range(map_rows)] if rows == "each" else ["mean of prediction tokens"])
+    row_labels = (
+        [PREDICTION_TOKEN_NAMES[i] if i < len(PREDICTION_TOKEN_NAMES) else f"prediction {i}" for i in range(map_rows)]
+        if rows == "each"
+        else ["mean of prediction tokens"]
+    )
 
     fig_rows = max(1, map_rows)
     fig = Figure(figsize=(12.0, max(5.4, 3.0 * fig_rows + 0.6)), dpi=dpi, layout="constrained")
@@ -239,8 +255,14 @@ def render_attention_figure(model: Any, inputs: Mapping[str, Any], attention: np
     if maps is None:
         ax = fig.add_subplot(grid[:, 1:])
         ax.axis("off")
-        ax.text(0.5, 0.5, "no prediction tokens in this model\n(learnable_tokens: false)",
-                ha="center", va="center", fontsize=10)
+        ax.text(
+            0.5,
+            0.5,
+            "no prediction tokens in this model\n(learnable_tokens: false)",
+            ha="center",
+            va="center",
+            fontsize=10,
+        )
     else:
         _draw_views(fig, grid, inputs, maps, row_labels)
     if title:
@@ -252,8 +274,9 @@ def render_attention_figure(model: Any, inputs: Mapping[str, Any], attention: np
 
 
 # ----------------------------------------------------------------------------------- command
-def _frame_inputs(frame: Path, focus_frame: Optional[Path], speed: float, target_x: float,
-                  target_y: float, command: int, cfg: Any) -> dict[str, np.ndarray]:
+def _frame_inputs(
+    frame: Path, focus_frame: Optional[Path], speed: float, target_x: float, target_y: float, command: int, cfg: Any
+) -> dict[str, np.ndarray]:
     from efficientfuser.data.features import model_inputs
     from efficientfuser.data.images import read_rgb
 
@@ -267,11 +290,22 @@ def _frame_inputs(frame: Path, focus_frame: Optional[Path], speed: float, target
         raise AttentionError(str(exc)) from exc
 
 
-def attention_command(checkpoint: Optional[Path] = None, data: Optional[Path] = None, index: int = 0,
-                      frame: Optional[Path] = None, focus_frame: Optional[Path] = None,
-                      speed: float = 0.0, target_x: float = 10.0, target_y: float = 0.0,
-                      command: int = 4, layer: int = 0, head: int = 0, rows: str = "mean",
-                      out: Path = Path("attention.png"), device: str = "cpu") -> int:
+def attention_command(
+    checkpoint: Optional[Path] = None,
+    data: Optional[Path] = None,
+    index: int = 0,
+    frame: Optional[Path] = None,
+    focus_frame: Optional[Path] = None,
+    speed: float = 0.0,
+    target_x: float = 10.0,
+    target_y: float = 0.0,
+    command: int = 4,
+    layer: int = 0,
+    head: int = 0,
+    rows: str = "mean",
+    out: Path = Path("attention.png"),
+    device: str = "cpu",
+) -> int:
     """Draw the decoder's attention for one frame (the paper's Fig. 5).
 
     The frame is sample --index of the dataset at --data, or --frame, a front camera PNG of
@@ -310,11 +344,14 @@ def attention_command(checkpoint: Optional[Path] = None, data: Optional[Path] = 
         inputs = _frame_inputs(frame, focus_frame, speed, target_x, target_y, command, cfg)
         source = str(frame)
     attention = attention_for(model, inputs, layer, head)
-    written = render_attention_figure(model, inputs, attention, out, layer, head, rows,
-                                      title=f"{source}  ({Path(checkpoint).name})")
+    written = render_attention_figure(
+        model, inputs, attention, out, layer, head, rows, title=f"{source}  ({Path(checkpoint).name})"
+    )
     if model.token_groups["prediction"][1] > 0:
         maps = image_attention(model, attention, "mean")
-        print(f"layer {layer} head {head}: prediction tokens give {maps['main'].sum():.1%} of their "
-              f"attention to the main view, {maps['focus'].sum():.1%} to the focus view")
+        print(
+            f"layer {layer} head {head}: prediction tokens give {maps['main'].sum():.1%} of their "
+            f"attention to the main view, {maps['focus'].sum():.1%} to the focus view"
+        )
     print(f"attention figure written to {written}")
     return 0

@@ -25,14 +25,16 @@ branch); ``branch_choice`` keeps Prefer a probability and so keeps mixing.
 The report also gives the control branch alone, the trajectory branch alone, TCP's fixed mix
 (alpha with the turning status, stepped along each route) and the dynamic mix at k = 1.
 """
+
 from __future__ import annotations
 
 import json as jsonlib
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
@@ -49,8 +51,8 @@ from efficientfuser.control.mixing import (
     prefer_batch,
 )
 
-ACTION_WEIGHTS = np.array([1.0, 5.0, 1.0])     # TCP's validation metric: throttle, 5 x steer, brake
-K_GRID = tuple(float(k) for k in np.round(np.logspace(-2, 3, 21), 4))   # 0.01 .. 1000, 4 a decade
+ACTION_WEIGHTS = np.array([1.0, 5.0, 1.0])  # TCP's validation metric: throttle, 5 x steer, brake
+K_GRID = tuple(float(k) for k in np.round(np.logspace(-2, 3, 21), 4))  # 0.01 .. 1000, 4 a decade
 CALIBRATION_FILE = "calibration.json"
 
 
@@ -59,12 +61,12 @@ class BranchFrames:
     """Per held-out frame (N of them, in route order): both branches' controls, the expert's,
     the predicted losses, and where each route starts."""
 
-    ctrl: np.ndarray              # (N, 3) [throttle, steer, brake]
-    traj: np.ndarray              # (N, 3), tidied (clean_trajectory_batch)
-    expert: np.ndarray            # (N, 3)
-    loss_control: np.ndarray      # (N,)
-    loss_waypoint: np.ndarray     # (N,)
-    route_starts: np.ndarray      # (N,) bool: the first frame of a route
+    ctrl: np.ndarray  # (N, 3) [throttle, steer, brake]
+    traj: np.ndarray  # (N, 3), tidied (clean_trajectory_batch)
+    expert: np.ndarray  # (N, 3)
+    loss_control: np.ndarray  # (N,)
+    loss_waypoint: np.ndarray  # (N,)
+    route_starts: np.ndarray  # (N,) bool: the first frame of a route
 
     @cached_property
     def gap(self) -> np.ndarray:
@@ -76,11 +78,11 @@ class BranchFrames:
 class Calibration:
     k_c: float
     k_w: float
-    objective: str                # what chose them (OBJECTIVES)
+    objective: str  # what chose them (OBJECTIVES)
     frames: int
-    errors: dict[str, float]      # mode -> mean action error
-    prefer_mean: float            # the calibrated Prefer, averaged over the frames
-    branch_choice: float          # how often the calibrated Prefer >= 0.5 names the closer branch
+    errors: dict[str, float]  # mode -> mean action error
+    prefer_mean: float  # the calibrated Prefer, averaged over the frames
+    branch_choice: float  # how often the calibrated Prefer >= 0.5 names the closer branch
 
 
 def action_error(controls: np.ndarray, expert: np.ndarray) -> np.ndarray:
@@ -117,8 +119,14 @@ def branch_frames(model, cfg: Config, dataset, batch_size: int = 64, progress: b
             expert.append(batch["action"].numpy())
             l_c.append(out["pred_loss_control"][:, 0].numpy())
             l_w.append(out["pred_loss_waypoint"][:, 0].numpy())
-    return BranchFrames(np.concatenate(ctrl), clean_trajectory_batch(np.array(traj)), np.concatenate(expert),
-                        np.concatenate(l_c), np.concatenate(l_w), starts)
+    return BranchFrames(
+        np.concatenate(ctrl),
+        clean_trajectory_batch(np.array(traj)),
+        np.concatenate(expert),
+        np.concatenate(l_c),
+        np.concatenate(l_w),
+        starts,
+    )
 
 
 def tcp_mix(frames: BranchFrames, alpha: float, max_throttle: float) -> np.ndarray:
@@ -128,8 +136,7 @@ def tcp_mix(frames: BranchFrames, alpha: float, max_throttle: float) -> np.ndarr
     for i in range(len(out)):
         if frames.route_starts[i]:
             status.reset()
-        mixed, _ = mix_tcp(Controls(*frames.ctrl[i]), Controls(*frames.traj[i]), status.turning, alpha,
-                           max_throttle)
+        mixed, _ = mix_tcp(Controls(*frames.ctrl[i]), Controls(*frames.traj[i]), status.turning, alpha, max_throttle)
         status.update(mixed.steer)
         out[i] = mixed.as_tuple()
     return out
@@ -156,8 +163,9 @@ def choice_loss(frames: BranchFrames, k_c: float, k_w: float) -> float:
     return float(-np.mean(np.where(gap[decided] < 0, np.log(p), np.log(1 - p))))
 
 
-def calibrate(frames: BranchFrames, cfg: Config, objective: str = "branch_choice",
-              grid: Sequence[float] = K_GRID) -> Calibration:
+def calibrate(
+    frames: BranchFrames, cfg: Config, objective: str = "branch_choice", grid: Sequence[float] = K_GRID
+) -> Calibration:
     """The (k_c, k_w) of ``grid`` x ``grid`` best by ``objective``, and every mode's error."""
     if objective not in OBJECTIVES:
         raise ValueError(f"--objective: one of {OBJECTIVES}, got {objective!r}")
@@ -180,8 +188,15 @@ def calibrate(frames: BranchFrames, cfg: Config, objective: str = "branch_choice
         "dynamic_k1": dynamic_error(frames, 1.0, 1.0, top),
         "dynamic_calibrated": dynamic_error(frames, k_c, k_w, top),
     }
-    return Calibration(k_c, k_w, objective, len(frames.expert), errors, float(prefer.mean()),
-                       float(((prefer >= 0.5) == control_closer(frames)).mean()))
+    return Calibration(
+        k_c,
+        k_w,
+        objective,
+        len(frames.expert),
+        errors,
+        float(prefer.mean()),
+        float(((prefer >= 0.5) == control_closer(frames)).mean()),
+    )
 
 
 def write_calibration(checkpoint: Path, result: Calibration) -> Path:
@@ -200,20 +215,35 @@ def write_calibration(checkpoint: Path, result: Calibration) -> Path:
 
 
 def format_calibration(result: Calibration) -> str:
-    names = {"control": "control branch only", "trajectory": "trajectory branch only",
-             "tcp": "TCP's fixed mix", "dynamic_k1": "dynamic, k_c = k_w = 1",
-             "dynamic_calibrated": f"dynamic, k_c = {result.k_c:g}, k_w = {result.k_w:g}"}
-    lines = [f"mixing on {result.frames} held-out frames (error: |d throttle| + 5 |d steer| + |d brake|); "
-             f"k chosen by {result.objective}"]
+    names = {
+        "control": "control branch only",
+        "trajectory": "trajectory branch only",
+        "tcp": "TCP's fixed mix",
+        "dynamic_k1": "dynamic, k_c = k_w = 1",
+        "dynamic_calibrated": f"dynamic, k_c = {result.k_c:g}, k_w = {result.k_w:g}",
+    }
+    lines = [
+        f"mixing on {result.frames} held-out frames (error: |d throttle| + 5 |d steer| + |d brake|); "
+        f"k chosen by {result.objective}"
+    ]
     lines += [f"  {names[k]:<34} {v:.4f}" for k, v in result.errors.items()]
-    lines.append(f"  calibrated Prefer: mean {result.prefer_mean:.2f}; names the closer branch on "
-                 f"{result.branch_choice:.0%} of the frames")
+    lines.append(
+        f"  calibrated Prefer: mean {result.prefer_mean:.2f}; names the closer branch on "
+        f"{result.branch_choice:.0%} of the frames"
+    )
     return "\n".join(lines)
 
 
-def calibrate_mixing_command(*, checkpoint: Path, data: list[str], objective: str = "branch_choice",
-                             write: bool = True, json: bool = False, batch_size: int = 64,
-                             progress: bool = True) -> int:
+def calibrate_mixing_command(
+    *,
+    checkpoint: Path,
+    data: list[str],
+    objective: str = "branch_choice",
+    write: bool = True,
+    json: bool = False,
+    batch_size: int = 64,
+    progress: bool = True,
+) -> int:
     """Choose eq. 4's k_c and k_w for a trained checkpoint on held-out data (TCP-format roots, not
     trained on) and write them into the checkpoint's config.yaml (--no-write: only report).
 

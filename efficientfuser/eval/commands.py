@@ -1,4 +1,5 @@
 """``efficientfuser score``: summarise leaderboard results files."""
+
 from __future__ import annotations
 
 import json as _json
@@ -26,7 +27,8 @@ def format_table(summary: dict) -> str:
             f"{INFRACTION_LABELS[key]:30s} {summary['infraction_counts'][key]:6d} "
             f"{summary['infractions_per_km'][key]:12.3f} "
             f"{summary['infractions_per_km_pooled'][key]:16.3f} "
-            f"{'' if penalty is None else f'{penalty:.3f}':>8s}")
+            f"{'' if penalty is None else f'{penalty:.3f}':>8s}"
+        )
     return "\n".join(lines)
 
 

@@ -1,4 +1,5 @@
 """Plots of scoring summaries (matplotlib, Agg canvas: no display needed, no global backend)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -27,8 +28,9 @@ def plot_infraction_penalties(summary: dict, out_png: str | Path, title: str | N
 
     penalties = summary.get("penalties")
     if not isinstance(penalties, dict):
-        raise ValueError("plot_infraction_penalties: summary has no 'penalties' mapping "
-                         "(pass the output of scoring.summarize)")
+        raise ValueError(
+            "plot_infraction_penalties: summary has no 'penalties' mapping (pass the output of scoring.summarize)"
+        )
     keys = [k for k in PENALISED_KEYS if k in penalties]
     values = [float(penalties[k]) for k in keys]
 
@@ -42,11 +44,24 @@ def plot_infraction_penalties(summary: dict, out_png: str | Path, title: str | N
     top = max(values + [0.0])
     ax.set_ylim(0.0, max(0.05, top * 1.25))
     for bar, value in zip(bars, values):
-        ax.annotate(f"{value:.3f}", (bar.get_x() + bar.get_width() / 2, value),
-                    ha="center", va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points")
+        ax.annotate(
+            f"{value:.3f}",
+            (bar.get_x() + bar.get_width() / 2, value),
+            ha="center",
+            va="bottom",
+            fontsize=7,
+            xytext=(0, 2),
+            textcoords="offset points",
+        )
     routes = summary.get("routes")
-    ax.set_title(title or (f"Penalties incurred for infractions ({routes} routes)"
-                           if routes is not None else "Penalties incurred for infractions"))
+    ax.set_title(
+        title
+        or (
+            f"Penalties incurred for infractions ({routes} routes)"
+            if routes is not None
+            else "Penalties incurred for infractions"
+        )
+    )
     fig.tight_layout()
     out = Path(out_png)
     with atomic_path(out) as tmp:

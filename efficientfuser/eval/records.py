@@ -16,11 +16,13 @@ The embedded simulator builds its records with :func:`make_record`; :func:`valid
 checks a record of either, naming the source, the record and the field at fault. The results
 files that hold them are read, written and merged in :mod:`efficientfuser.eval.results`.
 """
+
 from __future__ import annotations
 
 import math
 import re
-from typing import Any, Callable, Optional, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, Optional
 
 from efficientfuser.errors import UserError
 
@@ -39,8 +41,15 @@ VEHICLE_BLOCKED = "vehicle_blocked"
 
 #: Every infraction key, in the order the leaderboard lists them in ``values``/``labels``.
 INFRACTION_KEYS: tuple[str, ...] = (
-    COLLISIONS_PEDESTRIAN, COLLISIONS_VEHICLE, COLLISIONS_LAYOUT, RED_LIGHT, STOP_INFRACTION,
-    OUTSIDE_ROUTE_LANES, ROUTE_DEV, ROUTE_TIMEOUT, VEHICLE_BLOCKED,
+    COLLISIONS_PEDESTRIAN,
+    COLLISIONS_VEHICLE,
+    COLLISIONS_LAYOUT,
+    RED_LIGHT,
+    STOP_INFRACTION,
+    OUTSIDE_ROUTE_LANES,
+    ROUTE_DEV,
+    ROUTE_TIMEOUT,
+    VEHICLE_BLOCKED,
 )
 
 #: The fixed multiplicative penalty of one infraction of each kind.
@@ -54,7 +63,11 @@ PENALTY_FACTORS: dict[str, float] = {
 
 #: Infractions that lower the penalty (the fixed ones, and outside lanes by its percentage).
 PENALISED_KEYS: tuple[str, ...] = (
-    COLLISIONS_PEDESTRIAN, COLLISIONS_VEHICLE, COLLISIONS_LAYOUT, RED_LIGHT, STOP_INFRACTION,
+    COLLISIONS_PEDESTRIAN,
+    COLLISIONS_VEHICLE,
+    COLLISIONS_LAYOUT,
+    RED_LIGHT,
+    STOP_INFRACTION,
     OUTSIDE_ROUTE_LANES,
 )
 
@@ -80,7 +93,7 @@ INFRACTION_LABELS: dict[str, str] = {
 
 STATUS_COMPLETED = "Completed"
 STATUS_FAILED = "Failed"
-STATUS_STARTED = "Started"          # a record the leaderboard never finished
+STATUS_STARTED = "Started"  # a record the leaderboard never finished
 STATUS_DEVIATED = "Failed - Agent deviated from the route"
 STATUS_BLOCKED = "Failed - Agent got blocked"
 STATUS_TIMED_OUT = "Failed - Agent timed out"
@@ -104,14 +117,17 @@ class ResultsError(UserError, ValueError):
 # ----------------------------------------------------------------------------------------------
 # building records
 
+
 def _finite(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def outside_lanes_message(percent: float, distance: float) -> str:
     """The leaderboard's message for an outside-route-lanes event."""
-    return (f"Agent went outside its route lanes for about {round(distance, 3)} meters "
-            f"({round(percent, 2)}% of the completed route)")
+    return (
+        f"Agent went outside its route lanes for about {round(distance, 3)} meters "
+        f"({round(percent, 2)}% of the completed route)"
+    )
 
 
 def parse_outside_lanes_percent(messages: Sequence[str]) -> Optional[float]:
@@ -159,10 +175,17 @@ def route_status(completed: bool, infractions: dict[str, list[str]]) -> str:
     return STATUS_FAILED
 
 
-def make_record(route_id: str, index: int, infractions: dict[str, list[str]],
-                route_completion: float, route_length: float, duration_game: float,
-                duration_system: float, outside_lanes_percent: float = 0.0,
-                status: Optional[str] = None) -> dict:
+def make_record(
+    route_id: str,
+    index: int,
+    infractions: dict[str, list[str]],
+    route_completion: float,
+    route_length: float,
+    duration_game: float,
+    duration_system: float,
+    outside_lanes_percent: float = 0.0,
+    status: Optional[str] = None,
+) -> dict:
     """One route's record, scored as the leaderboard scores it.
 
     ``infractions`` maps infraction keys to their messages (missing keys are empty lists);
@@ -172,15 +195,20 @@ def make_record(route_id: str, index: int, infractions: dict[str, list[str]],
     overrides the derived one (e.g. :data:`STATUS_SIMULATION_CRASHED`).
     """
     where = f"make_record(route_id={route_id!r})"
-    _check_record_inputs(where, infractions, route_completion=route_completion, route_length=route_length,
-                         duration_game=duration_game, duration_system=duration_system,
-                         outside_lanes_percent=outside_lanes_percent)
+    _check_record_inputs(
+        where,
+        infractions,
+        route_completion=route_completion,
+        route_length=route_length,
+        duration_game=duration_game,
+        duration_system=duration_system,
+        outside_lanes_percent=outside_lanes_percent,
+    )
     lists = {key: [str(m) for m in infractions.get(key, [])] for key in INFRACTION_KEYS}
     outside = lists[OUTSIDE_ROUTE_LANES]
     if outside_lanes_percent > 0 and not outside:
         driven = route_length * min(route_completion, 100.0) / 100.0
-        outside.append(outside_lanes_message(outside_lanes_percent,
-                                             driven * outside_lanes_percent / 100.0))
+        outside.append(outside_lanes_message(outside_lanes_percent, driven * outside_lanes_percent / 100.0))
     elif outside and outside_lanes_percent == 0:
         outside_lanes_percent = _outside_percent_or_fail(outside, where)
 
@@ -211,31 +239,33 @@ def _check_record_inputs(where: str, infractions: dict, **numbers: float) -> Non
     """:func:`make_record`'s inputs: known infraction keys, finite numbers, and the ranges."""
     unknown = sorted(set(infractions) - set(INFRACTION_KEYS))
     if unknown:
-        raise ValueError(f"{where}: unknown infraction key {unknown[0]!r} "
-                         f"(known: {', '.join(INFRACTION_KEYS)})")
+        raise ValueError(f"{where}: unknown infraction key {unknown[0]!r} (known: {', '.join(INFRACTION_KEYS)})")
     for name, value in numbers.items():
         if not _finite(value):
             raise ValueError(f"{where}: {name} must be a finite number, got {value!r}")
     if not 0.0 <= numbers["route_completion"] <= 100.0 + 1e-9:
-        raise ValueError(f"{where}: route_completion must be a percentage in [0, 100], "
-                         f"got {numbers['route_completion']}")
+        raise ValueError(
+            f"{where}: route_completion must be a percentage in [0, 100], got {numbers['route_completion']}"
+        )
     if numbers["route_length"] < 0:
         raise ValueError(f"{where}: route_length must be >= 0 m, got {numbers['route_length']}")
     if not 0.0 <= numbers["outside_lanes_percent"] <= 100.0:
-        raise ValueError(f"{where}: outside_lanes_percent must be in [0, 100], "
-                         f"got {numbers['outside_lanes_percent']}")
+        raise ValueError(f"{where}: outside_lanes_percent must be in [0, 100], got {numbers['outside_lanes_percent']}")
 
 
 def _outside_percent_or_fail(messages: Sequence[str], where: str) -> float:
     percent = parse_outside_lanes_percent(messages)
     if percent is None:
-        raise ValueError(f"{where}: infractions.outside_route_lanes: no '(P% of the completed "
-                         f"route)' in {list(messages)!r}; pass outside_lanes_percent")
+        raise ValueError(
+            f"{where}: infractions.outside_route_lanes: no '(P% of the completed "
+            f"route)' in {list(messages)!r}; pass outside_lanes_percent"
+        )
     return percent
 
 
 # ----------------------------------------------------------------------------------------------
 # checking
+
 
 def validate_record(record: Any, source: str, index: int) -> dict:
     """Check one record; return a normalised copy (missing infraction keys become [], ints
@@ -261,8 +291,11 @@ def validate_record(record: Any, source: str, index: int) -> dict:
         raise fail("status", "'Started': the route never finished (partial file)")
 
     out = dict(record)
-    out.update(infractions=_checked_infractions(record["infractions"], fail),
-               scores=_checked_scores(record["scores"], fail), meta=_checked_meta(record["meta"], fail))
+    out.update(
+        infractions=_checked_infractions(record["infractions"], fail),
+        scores=_checked_scores(record["scores"], fail),
+        meta=_checked_meta(record["meta"], fail),
+    )
     return out
 
 
@@ -275,7 +308,7 @@ def _checked_infractions(infractions: Any, fail: Callable[[str, str], ResultsErr
         raise fail(f"infractions.{unknown[0]}", "unknown infraction key")
     lists: dict[str, list[str]] = {}
     for key in INFRACTION_KEYS:
-        value = infractions.get(key, [])   # older leaderboards lack vehicle_blocked
+        value = infractions.get(key, [])  # older leaderboards lack vehicle_blocked
         if not isinstance(value, list):
             raise fail(f"infractions.{key}", f"must be a list of messages, got {value!r}")
         lists[key] = [str(m) for m in value]
@@ -301,8 +334,11 @@ def _checked_scores(scores: Any, fail: Callable[[str, str], ResultsError]) -> di
         raise fail("scores.score_composed", f"must be in [0, 100], got {clean_scores['score_composed']}")
     composed = max(clean_scores["score_route"] * clean_scores["score_penalty"], 0.0)
     if not math.isclose(clean_scores["score_composed"], composed, rel_tol=COMPOSED_RTOL, abs_tol=COMPOSED_ATOL):
-        raise fail("scores.score_composed", f"{clean_scores['score_composed']} is not score_route x "
-                   f"score_penalty = {clean_scores['score_route']} x {clean_scores['score_penalty']} = {composed:.6g}")
+        raise fail(
+            "scores.score_composed",
+            f"{clean_scores['score_composed']} is not score_route x "
+            f"score_penalty = {clean_scores['score_route']} x {clean_scores['score_penalty']} = {composed:.6g}",
+        )
     return clean_scores
 
 

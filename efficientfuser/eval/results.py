@@ -12,11 +12,13 @@ records sharing a ``route_id`` (the leaderboard's repetitions, or the same route
 different shards) are all counted, so every mean is over all records. Giving the same file
 twice is refused, since it would silently double every route.
 """
+
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Optional
 
 from efficientfuser.atomic import write_text
 from efficientfuser.eval.records import INFRACTION_KEYS, INFRACTION_LABELS, ResultsError, validate_record
@@ -24,6 +26,7 @@ from efficientfuser.eval.scoring import leaderboard_global_record, summarize
 
 # ----------------------------------------------------------------------------------------------
 # writing
+
 
 def entry_status(records: Sequence[dict], total_routes: int) -> tuple[str, bool]:
     """The leaderboard's ``(entry_status, eligible)`` for a finished run.
@@ -40,9 +43,13 @@ def entry_status(records: Sequence[dict], total_routes: int) -> tuple[str, bool]
     return "Finished", True
 
 
-def write_results(path: str | Path, records: Sequence[dict], total_routes: Optional[int] = None,
-                  sensors: Optional[list] = None, entry_status_override: Optional[str] = None
-                  ) -> Path:
+def write_results(
+    path: str | Path,
+    records: Sequence[dict],
+    total_routes: Optional[int] = None,
+    sensors: Optional[list] = None,
+    entry_status_override: Optional[str] = None,
+) -> Path:
     """Write a leaderboard-style results JSON (``_checkpoint`` with global_record, progress and
     records; ``values``/``labels``; ``entry_status``/``eligible``; ``sensors``).
 
@@ -68,7 +75,7 @@ def write_results(path: str | Path, records: Sequence[dict], total_routes: Optio
         "eligible": eligible,
         "sensors": list(sensors or []),
         "labels": ["Avg. driving score", "Avg. route completion", "Avg. infraction penalty"]
-                  + [INFRACTION_LABELS[k] for k in INFRACTION_KEYS],
+        + [INFRACTION_LABELS[k] for k in INFRACTION_KEYS],
         "values": _values(global_record),
     }
     write_text(path, json.dumps(data, indent=4, sort_keys=True))
@@ -84,9 +91,9 @@ def _values(global_record: dict) -> list[str]:
     return [f"{v:.3f}" for v in numbers]
 
 
-
 # ----------------------------------------------------------------------------------------------
 # reading and merging
+
 
 def read_checkpoint(path: str | Path) -> dict:
     """The whole results file, with every record checked (see :func:`read_results`)."""
@@ -98,8 +105,9 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
-        raise ResultsError(f"{path}: not UTF-8 text, so not a results JSON "
-                           f"({exc.reason} at byte {exc.start})") from None
+        raise ResultsError(
+            f"{path}: not UTF-8 text, so not a results JSON ({exc.reason} at byte {exc.start})"
+        ) from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -112,8 +120,9 @@ def read_checkpoint(path: str | Path) -> dict:
         raise ResultsError(f"{path}: _checkpoint.records: missing or not a list")
     checkpoint["records"] = [validate_record(r, str(path), i) for i, r in enumerate(records)]
     progress = checkpoint.get("progress", [])
-    if progress and (not isinstance(progress, list) or len(progress) != 2
-                     or not all(isinstance(v, int) for v in progress)):
+    if progress and (
+        not isinstance(progress, list) or len(progress) != 2 or not all(isinstance(v, int) for v in progress)
+    ):
         raise ResultsError(f"{path}: _checkpoint.progress: must be [done, total], got {progress!r}")
     return data
 

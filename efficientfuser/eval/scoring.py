@@ -14,10 +14,12 @@ also give the pooled rate ``infractions_per_km_pooled`` = total count / total km
 
 Reading, writing and merging results files: :mod:`efficientfuser.eval.results`.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from collections.abc import Sequence
+from typing import Optional
 
 from efficientfuser.eval.records import (
     INFRACTION_KEYS,
@@ -30,7 +32,7 @@ from efficientfuser.eval.records import (
     penalty_multiplier,
 )
 
-MIN_KM = 0.001   # the leaderboard's floor on a route's driven distance
+MIN_KM = 0.001  # the leaderboard's floor on a route's driven distance
 
 
 def _mean(values: Sequence[float], n: Optional[int] = None) -> float:
@@ -55,8 +57,9 @@ def infraction_counts(records: Sequence[dict]) -> dict[str, int]:
 
 def infractions_per_km(records: Sequence[dict]) -> dict[str, float]:
     """The leaderboard's infractions per km: sum over routes of count / driven km."""
-    return {key: float(sum(len(r["infractions"].get(key, [])) / driven_km(r) for r in records))
-            for key in INFRACTION_KEYS}
+    return {
+        key: float(sum(len(r["infractions"].get(key, [])) / driven_km(r) for r in records)) for key in INFRACTION_KEYS
+    }
 
 
 def infractions_per_km_pooled(records: Sequence[dict]) -> dict[str, float]:
@@ -150,8 +153,9 @@ def summarize(records: Sequence[dict]) -> dict:
         "infractions_per_km_pooled": infractions_per_km_pooled(records),
         "penalties": penalties_incurred(records),
         "std_dev": std,
-        "driving_score_stderr": (None if std["score_composed"] is None
-                                 else std["score_composed"] / math.sqrt(len(records))),
+        "driving_score_stderr": (
+            None if std["score_composed"] is None else std["score_composed"] / math.sqrt(len(records))
+        ),
         "statuses": status_counts(records),
     }
 
@@ -166,8 +170,7 @@ def leaderboard_global_record(records: Sequence[dict], total_routes: Optional[in
         raise ValueError("leaderboard_global_record: total_routes must be >= 1")
     scores = {key: _mean([r["scores"][key] for r in records], n) for key in SCORE_KEYS}
     std = score_std_dev(records, n)
-    exceptions = [[r["route_id"], r["index"], r["status"]]
-                  for r in records if r["status"] != STATUS_COMPLETED]
+    exceptions = [[r["route_id"], r["index"], r["status"]] for r in records if r["status"] != STATUS_COMPLETED]
     failed = bool(exceptions)
     return {
         "route_id": -1,

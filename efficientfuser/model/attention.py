@@ -2,6 +2,7 @@
 fusion's attention: the decoder's attention maps (Fig. 5), and both modules' export form
 (no ``scaled_dot_product_attention`` decomposition in the graph).
 """
+
 from __future__ import annotations
 
 from typing import Optional

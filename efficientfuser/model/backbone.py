@@ -18,6 +18,7 @@ convolution (timm's ``ConvNorm.fuse``), each window's attention in the form of
 :class:`~efficientfuser.model.group_attention.ExportGroupAttention`, and the input's standard
 deviation folded into the first convolution.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -46,7 +47,7 @@ class WindowAttention(nn.Module):
 
     def __init__(self, local: LocalWindowAttention):
         super().__init__()
-        self.attn = local.attn                          # CascadedGroupAttention on one window
+        self.attn = local.attn  # CascadedGroupAttention on one window
 
     def prepare_export(self) -> None:
         self.attn = ExportGroupAttention(self.attn)
@@ -59,13 +60,13 @@ class WindowAttention(nn.Module):
         pad_b, pad_r = (-h) % ws, (-w) % ws
         nh, nw = (h + pad_b) // ws, (w + pad_r) // ws
         # partition through channels-last, as timm does (already a fast transpose there)
-        x = F.pad(x.permute(0, 2, 3, 1), (0, 0, 0, pad_r, 0, pad_b))           # (B, pH, pW, C)
-        x = x.reshape(b, nh, ws, nw, ws, c).transpose(2, 3)                    # (B, nh, nw, ws, ws, C)
-        x = x.reshape(b * nh * nw, ws, ws, c).permute(0, 3, 1, 2)              # (B·nh·nw, C, ws, ws)
+        x = F.pad(x.permute(0, 2, 3, 1), (0, 0, 0, pad_r, 0, pad_b))  # (B, pH, pW, C)
+        x = x.reshape(b, nh, ws, nw, ws, c).transpose(2, 3)  # (B, nh, nw, ws, ws, C)
+        x = x.reshape(b * nh * nw, ws, ws, c).permute(0, 3, 1, 2)  # (B·nh·nw, C, ws, ws)
         x = self.attn(x)
         # reverse: first lay each window row side by side, then stack the rows
-        x = x.reshape(b, nh, nw, c, ws, ws).permute(0, 1, 3, 4, 2, 5)         # (B, nh, C, ws, nw, ws)
-        x = x.reshape(b, nh, c, ws, nw * ws).transpose(1, 2)                  # (B, C, nh, ws, pW)
+        x = x.reshape(b, nh, nw, c, ws, ws).permute(0, 1, 3, 4, 2, 5)  # (B, nh, C, ws, nw, ws)
+        x = x.reshape(b, nh, c, ws, nw * ws).transpose(1, 2)  # (B, C, nh, ws, pW)
         return x.reshape(b, c, nh * ws, nw * ws)[:, :, :h, :w].contiguous()  # (B, C, H, W)
 
 
@@ -79,23 +80,35 @@ class PointwiseConv(nn.Conv2d):
     convolution itself."""
 
     @classmethod
-    def from_conv(cls, conv: nn.Conv2d) -> "PointwiseConv":
-        new = cls(conv.in_channels, conv.out_channels, 1, bias=conv.bias is not None,
-                  device=conv.weight.device, dtype=conv.weight.dtype)
-        new.weight, new.bias = conv.weight, conv.bias      # the same Parameters
+    def from_conv(cls, conv: nn.Conv2d) -> PointwiseConv:
+        new = cls(
+            conv.in_channels,
+            conv.out_channels,
+            1,
+            bias=conv.bias is not None,
+            device=conv.weight.device,
+            dtype=conv.weight.dtype,
+        )
+        new.weight, new.bias = conv.weight, conv.bias  # the same Parameters
         # the discarded init drew from the RNG, so a seeded run's later draws depend on it
         return new
 
     @staticmethod
     def applies(conv: nn.Module) -> bool:
-        return (type(conv) is nn.Conv2d and conv.kernel_size == (1, 1) and conv.stride == (1, 1)
-                and conv.padding == (0, 0) and conv.dilation == (1, 1) and conv.groups == 1)
+        return (
+            type(conv) is nn.Conv2d
+            and conv.kernel_size == (1, 1)
+            and conv.stride == (1, 1)
+            and conv.padding == (0, 0)
+            and conv.dilation == (1, 1)
+            and conv.groups == 1
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.training and x.device.type == "cpu" and x.stride(1) == 1):
             return super().forward(x)
-        y = F.linear(x.permute(0, 2, 3, 1), self.weight.flatten(1), self.bias)   # (B, H, W, O)
-        return y.permute(0, 3, 1, 2)                                               # (B, O, H, W), channels-last
+        y = F.linear(x.permute(0, 2, 3, 1), self.weight.flatten(1), self.bias)  # (B, H, W, O)
+        return y.permute(0, 3, 1, 2)  # (B, O, H, W), channels-last
 
 
 def _use_pointwise_products(net: nn.Module) -> None:
@@ -113,7 +126,7 @@ def _fold_conv_norms(net: nn.Module) -> None:
 
 
 def _use_window_attention(net: nn.Module) -> None:
-    for block in list(net.modules()):              # a list: the loop replaces modules
+    for block in list(net.modules()):  # a list: the loop replaces modules
         mixer = getattr(block, "mixer", None)
         if mixer is not None and isinstance(mixer.m, LocalWindowAttention):
             mixer.m = WindowAttention(mixer.m)
@@ -126,13 +139,14 @@ class EfficientVitBackbone(nn.Module):
 
     def __init__(self, name: str, img_size: tuple[int, int], window: int = IMAGENET_WINDOW):
         super().__init__()
-        net = timm.create_model(name, pretrained=False, num_classes=0, img_size=tuple(img_size),
-                                window_size=(window,) * IMAGE_STAGES)
+        net = timm.create_model(
+            name, pretrained=False, num_classes=0, img_size=tuple(img_size), window_size=(window,) * IMAGE_STAGES
+        )
         _use_window_attention(net)
         _use_pointwise_products(net)
         self.name = name
-        self.patch_embed = net.patch_embed                  # (B,3,H,W) -> (B,C0,H/16,W/16)
-        self.stages = net.stages                            # three stages, strides 1, 2, 2
+        self.patch_embed = net.patch_embed  # (B,3,H,W) -> (B,C0,H/16,W/16)
+        self.stages = net.stages  # three stages, strides 1, 2, 2
         self.widths = [info["num_chs"] for info in net.feature_info]
         self.img_size = tuple(img_size)
         h, w = self.img_size[0] // 16, self.img_size[1] // 16
@@ -189,4 +203,5 @@ def _hub_file(name: str) -> Path:
     except Exception as exc:
         raise PretrainedWeightsError(
             f"could not fetch {HUB_IDS[name]} from the model hub ({exc.__class__.__name__}); "
-            f"download it elsewhere and pass the file path instead of 'timm-hub'") from exc
+            f"download it elsewhere and pass the file path instead of 'timm-hub'"
+        ) from exc

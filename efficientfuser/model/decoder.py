@@ -10,6 +10,7 @@ to the last so that every linear layer is one Gemm (a 3-D MatMul + Add costs onn
 reshapes around it), and, when the caller reads only the first ``keep_last`` tokens, the last
 block evaluated for those alone (the others still serve as its keys and values).
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -38,14 +39,15 @@ class SelfAttention(nn.Module):
             self.qkv.bias[:dim] *= scale
         self.export_form = True
 
-    def forward(self, x: torch.Tensor, need_weights: bool = False, batch: Optional[int] = None,
-                keep: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def forward(
+        self, x: torch.Tensor, need_weights: bool = False, batch: Optional[int] = None, keep: Optional[int] = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.export_form:
             return self._export_forward(x, batch, keep), None
         b, n, c = x.shape
         q, k, v = self.qkv(x).view(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)  # (B,h,N,d)
         if need_weights:
-            att = attention_weights(q, k, (c // self.heads) ** -0.5)                           # (B,h,N,N)
+            att = attention_weights(q, k, (c // self.heads) ** -0.5)  # (B,h,N,N)
             out = att @ v
         else:
             att = None
@@ -55,9 +57,9 @@ class SelfAttention(nn.Module):
     def _export_forward(self, x: torch.Tensor, batch: int, keep: Optional[int]) -> torch.Tensor:
         """``x`` (B * N, C) -> (B * keep, C), or (B * N, C) when ``keep`` is None."""
         n, c = x.shape[0] // batch, x.shape[1]
-        head_dim = self.proj.out_features // self.heads        # an int, not a graph node
+        head_dim = self.proj.out_features // self.heads  # an int, not a graph node
         qkv = self.qkv(x).reshape(batch, n, 3 * self.heads, head_dim).transpose(1, 2)
-        q, k, v = qkv.split(self.heads, dim=1)                                   # (B, h, N, d)
+        q, k, v = qkv.split(self.heads, dim=1)  # (B, h, N, d)
         if keep is not None:
             q = q[:, :, :keep]
         return self.proj(merge_heads(attention_weights(q, k) @ v).reshape(-1, c))
@@ -72,13 +74,14 @@ class DecoderBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
-    def forward(self, x: torch.Tensor, need_weights: bool = False, batch: Optional[int] = None,
-                keep: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def forward(
+        self, x: torch.Tensor, need_weights: bool = False, batch: Optional[int] = None, keep: Optional[int] = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``x`` (B, N, C); in the export form (B * N, C) of ``batch`` sequences, of which the
         first ``keep`` tokens each come out (all when None)."""
         y, att = self.attn(self.norm1(x), need_weights, batch, keep)
         if keep is not None:
-            c = self.norm1.normalized_shape[0]                 # an int, not a graph node
+            c = self.norm1.normalized_shape[0]  # an int, not a graph node
             x = x.reshape(batch, -1, c)[:, :keep].reshape(-1, c)
         x = x + y
         x = x + self.mlp(self.norm2(x))
@@ -114,7 +117,7 @@ class Decoder(nn.Module):
         if need_weights:
             raise ValueError("the decoder's export form returns no attention maps")
         b, _, c = x.shape
-        x = x.reshape(-1, c)                                                      # (B * N, C)
+        x = x.reshape(-1, c)  # (B * N, C)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             x, _ = block(x, batch=b, keep=self.keep_last if i == last else None)

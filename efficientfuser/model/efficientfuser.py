@@ -19,6 +19,7 @@ still takes a ``focus`` input, unused, so every variant has the same interface.
 part by its own ``prepare_export`` (the same outputs to float rounding, fewer graph nodes:
 ``deploy/lean.py``); training and eager inference run the network as built.
 """
+
 from __future__ import annotations
 
 import torch
@@ -37,8 +38,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # parts not taken from an ImageNet backbone (fusion, decoder, heads) start from Gaussian noise
 # (the paper's training setup), drawn from a normal truncated at 2 standard deviations
 TRUNCATE_AT = 2.0
-TRUNCATED_STD = 0.8796            # the standard deviation of N(0, 1) truncated at +-2
-FIXED_STD = 0.02                  # model.init "normal_0.02"
+TRUNCATED_STD = 0.8796  # the standard deviation of N(0, 1) truncated at +-2
+FIXED_STD = 0.02  # model.init "normal_0.02"
 
 
 def _trunc_normal_(t: torch.Tensor, std: float) -> None:
@@ -87,7 +88,7 @@ class EfficientFuser(nn.Module):
         self.cfg = cfg
         self.main_backbone = EfficientVitBackbone(cfg.main_backbone, cfg.main_size, cfg.attention_window)
         wm = self.main_backbone.widths
-        dim = wm[-1]                                   # d_model = the last-stage width (192)
+        dim = wm[-1]  # d_model = the last-stage width (192)
         self.dim = dim
         self.focus_backbone = self.fusions = None
         self.focus_proj = nn.Identity()
@@ -97,9 +98,11 @@ class EfficientFuser(nn.Module):
             wf = self.focus_backbone.widths
             if cfg.cross_attention:
                 self.fusions = nn.ModuleList(
-                    BidirectionalFusion(wm[i], wf[i], cfg.cross_attention_heads,
-                                        pool=cfg.cross_attention_pool0 if i == 0 else 1)
-                    for i in range(len(wm)))
+                    BidirectionalFusion(
+                        wm[i], wf[i], cfg.cross_attention_heads, pool=cfg.cross_attention_pool0 if i == 0 else 1
+                    )
+                    for i in range(len(wm))
+                )
             if wf[-1] != dim:
                 self.focus_proj = nn.Linear(wf[-1], dim)
             self.n_focus = self.focus_backbone.grids[-1][0] * self.focus_backbone.grids[-1][1]
@@ -113,8 +116,9 @@ class EfficientFuser(nn.Module):
         self.pos_embed = nn.Parameter(torch.randn(1, n_tokens, dim) * 0.02)
         self.decoder = Decoder(dim, cfg.decoder_depth, dim // cfg.decoder_head_dim, cfg.mlp_ratio)
         self.waypoints = WaypointGRU(dim, cfg.gru_hidden, cfg.num_waypoints)
-        self.control = ControlHead(dim, cfg.head_hidden, cfg.gru_hidden, cfg.feature_dim, cfg.future_head,
-                                   self.n_focus + self.n_main)
+        self.control = ControlHead(
+            dim, cfg.head_hidden, cfg.gru_hidden, cfg.feature_dim, cfg.future_head, self.n_focus + self.n_main
+        )
         self.speed_head = mlp(dim, cfg.head_hidden, 1)
         self.feature_head = nn.Linear(cfg.head_hidden, cfg.feature_dim)
         # TCP's auxiliary heads: each branch's value (Roach's) and the waypoint branch's latent
@@ -130,8 +134,12 @@ class EfficientFuser(nn.Module):
     def token_groups(self) -> dict[str, tuple[int, int]]:
         """[start, end) of each token group in the decoder sequence (for attention maps)."""
         groups, start = {}, 0
-        for name, n in (("prediction", self.n_pred), ("measurement", self.n_meas),
-                        ("focus", self.n_focus), ("main", self.n_main)):
+        for name, n in (
+            ("prediction", self.n_pred),
+            ("measurement", self.n_meas),
+            ("focus", self.n_focus),
+            ("main", self.n_main),
+        ):
             groups[name] = (start, start + n)
             start += n
         return groups
@@ -210,9 +218,15 @@ class EfficientFuser(nn.Module):
         m, f = self.cross_attend(last, "main", m, f), self.cross_attend(last, "focus", f, m)
         return m.flatten(2).transpose(1, 2), self.focus_proj(f.flatten(2).transpose(1, 2))
 
-    def forward(self, main: torch.Tensor, focus: torch.Tensor, speed: torch.Tensor,
-                target_point: torch.Tensor, command: torch.Tensor,
-                need_attention: bool = False) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        main: torch.Tensor,
+        focus: torch.Tensor,
+        speed: torch.Tensor,
+        target_point: torch.Tensor,
+        command: torch.Tensor,
+        need_attention: bool = False,
+    ) -> dict[str, torch.Tensor]:
         c = self.cfg
         b = main.shape[0]
         self._check("main", main, (b, 3, *c.main_size))
@@ -220,46 +234,57 @@ class EfficientFuser(nn.Module):
         self._check("speed", speed, (b, 1))
         self._check("target_point", target_point, (b, 2))
         self._check("command", command, (b, 6))
-        main_tok, focus_tok = self.encode_images(main, focus)           # (B,16,192), (B,16,192)
+        main_tok, focus_tok = self.encode_images(main, focus)  # (B,16,192), (B,16,192)
         return self.decode(main_tok, focus_tok, speed, target_point, command, need_attention)
 
-    def decode(self, main_tok: torch.Tensor, focus_tok: torch.Tensor, speed: torch.Tensor,
-               target_point: torch.Tensor, command: torch.Tensor,
-               need_attention: bool = False) -> dict[str, torch.Tensor]:
+    def decode(
+        self,
+        main_tok: torch.Tensor,
+        focus_tok: torch.Tensor,
+        speed: torch.Tensor,
+        target_point: torch.Tensor,
+        command: torch.Tensor,
+        need_attention: bool = False,
+    ) -> dict[str, torch.Tensor]:
         """Decoder and heads over the image tokens and the measurements."""
         c = self.cfg
         b = main_tok.shape[0]
         # speed from the image path alone, before the measurement tokens join (TCP): read after
         # the decoder it could copy the speed input
         pred_speed = self.speed_head(torch.cat([focus_tok, main_tok], dim=1).mean(dim=1))  # (B,1)
-        meas_tok = self.measurements(speed, target_point, command)     # (B,3,192)
+        meas_tok = self.measurements(speed, target_point, command)  # (B,3,192)
         parts = [meas_tok, focus_tok, main_tok]
         if c.learnable_tokens:
-            parts.insert(0, self.pred_tokens.expand(b, -1, -1))         # (B,2,192)
-        x = torch.cat(parts, dim=1) + self.pos_embed                   # (B,N,192)
+            parts.insert(0, self.pred_tokens.expand(b, -1, -1))  # (B,2,192)
+        x = torch.cat(parts, dim=1) + self.pos_embed  # (B,N,192)
         x, maps = self.decoder(x, need_attention)
         if c.learnable_tokens:
             wp_token, ctrl_token = x[:, 0], x[:, 1]
         else:  # ablation: the heads read the mean of the sensor tokens
             wp_token = ctrl_token = x.mean(dim=1)
-        image_tokens = x[:, self.n_pred + self.n_meas:]
-        waypoints, states = self.waypoints(wp_token, target_point)      # (B,4,2), (B,4,256)
+        image_tokens = x[:, self.n_pred + self.n_meas :]
+        waypoints, states = self.waypoints(wp_token, target_point)  # (B,4,2), (B,4,256)
         ctrl = self.control(ctrl_token, states[:, : c.future_steps], image_tokens)
         l_c, l_w, prefer = self.loss_estimator(ctrl["x_c"], states[:, -1])
         out = {
             "waypoints": waypoints,
-            "alpha": ctrl["alpha"], "beta": ctrl["beta"],
-            "future_alpha": ctrl["future_alpha"], "future_beta": ctrl["future_beta"],
+            "alpha": ctrl["alpha"],
+            "beta": ctrl["beta"],
+            "future_alpha": ctrl["future_alpha"],
+            "future_beta": ctrl["future_beta"],
             "pred_speed": pred_speed,
             "feature": self.feature_head(ctrl["x_c"]),
             "future_feature": ctrl["future_feature"],
-            "pred_loss_control": l_c, "pred_loss_waypoint": l_w, "prefer": prefer,
+            "pred_loss_control": l_c,
+            "pred_loss_waypoint": l_w,
+            "prefer": prefer,
             # training only (not in OUTPUT_NAMES: an exported graph leaves them out)
             "traj_feature": self.traj_feature_head(wp_token),
-            "value_traj": self.value_heads["traj"](wp_token), "value_ctrl": self.value_heads["ctrl"](ctrl["x_c"]),
+            "value_traj": self.value_heads["traj"](wp_token),
+            "value_ctrl": self.value_heads["ctrl"](ctrl["x_c"]),
         }
         if need_attention:
-            out["attention"] = torch.stack(maps, dim=1)                 # (B, layers, heads, N, N)
+            out["attention"] = torch.stack(maps, dim=1)  # (B, layers, heads, N, N)
         return out
 
 

@@ -9,6 +9,7 @@ same outputs to float rounding, fewer graph nodes): the query scale folded into 
 gate into ``proj``, the attention as plain matrix products, and the tokens flattened to
 (B * HW, C) so that every linear layer is one Gemm.
 """
+
 from __future__ import annotations
 
 import torch
@@ -50,24 +51,24 @@ class CrossAttention(nn.Module):
         if self.export_form:
             return self._export_forward(x, ctx)
         b, c, h, w = x.shape
-        q_tok = x.flatten(2).transpose(1, 2)                        # (B, HW, Cq)
-        kv_tok = ctx.flatten(2).transpose(1, 2)                     # (B, hw, Ckv)
-        q = self.q(self.norm_q(q_tok))                              # (B, HW, Cq)
-        k, v = self.kv(self.norm_kv(kv_tok)).chunk(2, dim=-1)       # (B, hw, Cq) each
+        q_tok = x.flatten(2).transpose(1, 2)  # (B, HW, Cq)
+        kv_tok = ctx.flatten(2).transpose(1, 2)  # (B, hw, Ckv)
+        q = self.q(self.norm_q(q_tok))  # (B, HW, Cq)
+        k, v = self.kv(self.norm_kv(kv_tok)).chunk(2, dim=-1)  # (B, hw, Cq) each
         q, k, v = (t.unflatten(-1, (self.heads, c // self.heads)).transpose(1, 2) for t in (q, k, v))
-        out = F.scaled_dot_product_attention(q, k, v)               # (B, heads, HW, Cq/heads)
-        out = self.proj(out.transpose(1, 2).flatten(2))             # (B, HW, Cq)
+        out = F.scaled_dot_product_attention(q, k, v)  # (B, heads, HW, Cq/heads)
+        out = self.proj(out.transpose(1, 2).flatten(2))  # (B, HW, Cq)
         out = (out * self.gate).transpose(1, 2).reshape(b, c, h, w)
         return x + out
 
     def _export_forward(self, x: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         b, c, h, w = x.shape
-        d = self.q.out_features // self.heads                  # an int, not a graph node
-        q_tok = x.flatten(2).transpose(1, 2).reshape(b * h * w, c)                # (B*HW, Cq)
-        kv_tok = ctx.flatten(2).transpose(1, 2).reshape(-1, ctx.shape[1])         # (B*hw, Ckv)
+        d = self.q.out_features // self.heads  # an int, not a graph node
+        q_tok = x.flatten(2).transpose(1, 2).reshape(b * h * w, c)  # (B*HW, Cq)
+        kv_tok = ctx.flatten(2).transpose(1, 2).reshape(-1, ctx.shape[1])  # (B*hw, Ckv)
         q = self.q(self.norm_q(q_tok)).reshape(b, h * w, self.heads, d).transpose(1, 2)  # scaled
         kv = self.kv(self.norm_kv(kv_tok)).reshape(b, -1, 2 * self.heads, d).transpose(1, 2)
-        k, v = kv.split(self.heads, dim=1)                                        # (B, h, hw, d)
+        k, v = kv.split(self.heads, dim=1)  # (B, h, hw, d)
         out = self.proj(merge_heads(attention_weights(q, k) @ v).reshape(-1, c))  # (B*HW, Cq), gated
         return x + out.reshape(b, h * w, c).transpose(1, 2).reshape(b, c, h, w)
 

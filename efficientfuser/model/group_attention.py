@@ -3,6 +3,7 @@ form: the same outputs to float rounding, fewer graph nodes. :class:`WindowAtten
 <efficientfuser.model.backbone.WindowAttention>` swaps it in for timm's module when the
 backbone is prepared for export; training and eager inference run timm's module itself.
 """
+
 from __future__ import annotations
 
 import torch
@@ -25,9 +26,9 @@ class ExportGroupAttention(nn.Module):
         for i, qkv in enumerate(attn.qkvs):
             conv = qkv.fuse()
             self.register_buffer(f"qkv_w{i}", conv.weight.detach().flatten(1).clone(), persistent=False)  # (O, C)
-            self.register_buffer(f"qkv_b{i}", conv.bias.detach()[:, None].clone(), persistent=False)      # (O, 1)
+            self.register_buffer(f"qkv_b{i}", conv.bias.detach()[:, None].clone(), persistent=False)  # (O, 1)
         dws = []
-        for dw in attn.dws:                      # q * scale folded into the depthwise conv
+        for dw in attn.dws:  # q * scale folded into the depthwise conv
             conv = dw.fuse()
             with torch.no_grad():
                 conv.weight.mul_(attn.scale)
@@ -36,14 +37,14 @@ class ExportGroupAttention(nn.Module):
         self.dws = nn.ModuleList(dws)
         self.proj = nn.Sequential(nn.ReLU(), attn.proj[1].fuse())
         with torch.no_grad():
-            table = attn.attention_biases[:, attn.attention_bias_idxs]           # (heads, N, N)
+            table = attn.attention_biases[:, attn.attention_bias_idxs]  # (heads, N, N)
         for i in range(self.heads):
             self.register_buffer(f"bias{i}", table[i].clone(), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, h, w = x.shape
         n, kd, vd = h * w, self.key_dim, self.val_dim
-        feats_in = x.reshape(b, c, n).split(c // self.heads, dim=1)             # (B, C/heads, N) each
+        feats_in = x.reshape(b, c, n).split(c // self.heads, dim=1)  # (B, C/heads, N) each
         outs = []
         feat = feats_in[0]
         for i in range(self.heads):
@@ -51,8 +52,8 @@ class ExportGroupAttention(nn.Module):
                 feat = feat + feats_in[i]
             qkv = getattr(self, f"qkv_w{i}") @ feat + getattr(self, f"qkv_b{i}")  # (B, 2kd + vd, N)
             q, k, v = qkv.split([kd, kd, vd], dim=1)
-            q = self.dws[i](q.reshape(b, kd, h, w)).reshape(b, kd, n)           # scaled queries
+            q = self.dws[i](q.reshape(b, kd, h, w)).reshape(b, kd, n)  # scaled queries
             att = (q.transpose(1, 2) @ k + getattr(self, f"bias{i}")).softmax(-1)  # (B, N, N)
-            feat = v @ att.transpose(1, 2)                                        # (B, vd, N)
+            feat = v @ att.transpose(1, 2)  # (B, vd, N)
             outs.append(feat)
         return self.proj(torch.cat(outs, 1).reshape(b, -1, h, w))

@@ -1,5 +1,6 @@
 """Heads: measurement encoders, GRU waypoints, Beta control with its future steps (a per-step
 MLP, or TCP's control GRU with waypoint-guided attention), and the loss estimator (eq. 4)."""
+
 from __future__ import annotations
 
 import torch
@@ -51,8 +52,8 @@ class WaypointGRU(nn.Module):
         self.delta = nn.Linear(hidden, 2)
 
     def forward(self, token: torch.Tensor, target_point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.init(token)                                          # (B, hidden)
-        pos = torch.zeros_like(target_point)                          # (B, 2), the ego
+        h = self.init(token)  # (B, hidden)
+        pos = torch.zeros_like(target_point)  # (B, 2), the ego
         points, states = [], []
         for _ in range(self.steps):
             h = self.cell(torch.cat([pos, target_point], dim=1), h)
@@ -70,8 +71,15 @@ class FutureControlMLP(nn.Module):
         super().__init__()
         self.step = nn.Sequential(nn.Linear(hidden + gru_hidden, hidden), nn.ReLU(inplace=True))
 
-    def forward(self, x_c: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, gru_states: torch.Tensor,
-                tokens: torch.Tensor, dist: "BetaHead") -> torch.Tensor:
+    def forward(
+        self,
+        x_c: torch.Tensor,
+        alpha: torch.Tensor,
+        beta: torch.Tensor,
+        gru_states: torch.Tensor,
+        tokens: torch.Tensor,
+        dist: BetaHead,
+    ) -> torch.Tensor:
         t = gru_states.shape[1]
         return self.step(torch.cat([x_c[:, None].expand(-1, t, -1), gru_states], dim=-1))  # (B,T,hidden)
 
@@ -87,24 +95,33 @@ class FutureControlGRU(nn.Module):
     def __init__(self, hidden: int, gru_hidden: int, token_dim: int, n_tokens: int):
         super().__init__()
         self.cell = nn.GRUCell(hidden + 4, hidden)
-        self.attend = nn.Sequential(nn.Linear(hidden + gru_hidden, hidden), nn.ReLU(inplace=True),
-                                    nn.Linear(hidden, n_tokens))
+        self.attend = nn.Sequential(
+            nn.Linear(hidden + gru_hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, n_tokens)
+        )
         self.merge = mlp(hidden + token_dim, hidden, hidden)
-        self.update = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
-                                    nn.Linear(hidden, hidden), nn.ReLU(inplace=True))
+        self.update = nn.Sequential(
+            nn.Linear(hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden), nn.ReLU(inplace=True)
+        )
 
-    def forward(self, x_c: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor, gru_states: torch.Tensor,
-                tokens: torch.Tensor, dist: "BetaHead") -> torch.Tensor:
-        x, h = x_c, torch.zeros_like(x_c)                              # (B, hidden) each
+    def forward(
+        self,
+        x_c: torch.Tensor,
+        alpha: torch.Tensor,
+        beta: torch.Tensor,
+        gru_states: torch.Tensor,
+        tokens: torch.Tensor,
+        dist: BetaHead,
+    ) -> torch.Tensor:
+        x, h = x_c, torch.zeros_like(x_c)  # (B, hidden) each
         steps = [x_c.new_zeros(x_c.shape[0], 0, x_c.shape[1])] if gru_states.shape[1] == 0 else []
         for t in range(gru_states.shape[1]):
             h = self.cell(torch.cat([x, alpha, beta], dim=1), h)
             weights = self.attend(torch.cat([h, gru_states[:, t]], dim=1)).softmax(dim=1)  # (B, N)
-            pooled = torch.einsum("bn,bnd->bd", weights, tokens)      # (B, token_dim)
+            pooled = torch.einsum("bn,bnd->bd", weights, tokens)  # (B, token_dim)
             x = x + self.update(self.merge(torch.cat([h, pooled], dim=1)))
             alpha, beta = dist(x)
             steps.append(x[:, None])
-        return torch.cat(steps, dim=1)                                 # (B, T, hidden)
+        return torch.cat(steps, dim=1)  # (B, T, hidden)
 
 
 class ControlHead(nn.Module):
@@ -112,8 +129,9 @@ class ControlHead(nn.Module):
     ``future`` (:class:`FutureControlMLP` or :class:`FutureControlGRU`), through the same Beta
     head; a linear map of each step's features to the expert's latent."""
 
-    def __init__(self, dim: int, hidden: int, gru_hidden: int, feature_dim: int, future_head: str = "mlp",
-                 n_tokens: int = 0):
+    def __init__(
+        self, dim: int, hidden: int, gru_hidden: int, feature_dim: int, future_head: str = "mlp", n_tokens: int = 0
+    ):
         super().__init__()
         self.features = nn.Sequential(mlp(dim, hidden, hidden), nn.ReLU(inplace=True))
         self.dist = BetaHead(hidden)
@@ -125,14 +143,21 @@ class ControlHead(nn.Module):
             raise ValueError(f"model.future_head: one of {FUTURE_HEADS}, got {future_head!r}")
         self.future_feature = nn.Linear(hidden, feature_dim)
 
-    def forward(self, token: torch.Tensor, gru_states: torch.Tensor, image_tokens: torch.Tensor
-                ) -> dict[str, torch.Tensor]:
-        x_c = self.features(token)                                     # (B, hidden)
-        alpha, beta = self.dist(x_c)                                   # (B, 2) each
+    def forward(
+        self, token: torch.Tensor, gru_states: torch.Tensor, image_tokens: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        x_c = self.features(token)  # (B, hidden)
+        alpha, beta = self.dist(x_c)  # (B, 2) each
         fut = self.future(x_c, alpha, beta, gru_states, image_tokens, self.dist)  # (B, T, hidden)
-        f_alpha, f_beta = self.dist(fut)                               # (B, T, 2) each
-        return {"x_c": x_c, "alpha": alpha, "beta": beta, "future_alpha": f_alpha,
-                "future_beta": f_beta, "future_feature": self.future_feature(fut)}
+        f_alpha, f_beta = self.dist(fut)  # (B, T, 2) each
+        return {
+            "x_c": x_c,
+            "alpha": alpha,
+            "beta": beta,
+            "future_alpha": f_alpha,
+            "future_beta": f_beta,
+            "future_feature": self.future_feature(fut),
+        }
 
 
 class LossEstimator(nn.Module):
@@ -141,13 +166,13 @@ class LossEstimator(nn.Module):
 
     def __init__(self, control_dim: int, gru_hidden: int, k_c: float, k_w: float):
         super().__init__()
-        self.control = nn.Linear(control_dim, 1)   # Linear_1(X_c) -> L_c
-        self.waypoint = nn.Linear(gru_hidden, 1)   # Linear_2(X_w) -> L_w
+        self.control = nn.Linear(control_dim, 1)  # Linear_1(X_c) -> L_c
+        self.waypoint = nn.Linear(gru_hidden, 1)  # Linear_2(X_w) -> L_w
         self.k_c, self.k_w = k_c, k_w
 
     def forward(self, x_c: torch.Tensor, x_w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        l_c = self.control(x_c.detach())                               # (B, 1)
-        l_w = self.waypoint(x_w.detach())                              # (B, 1)
+        l_c = self.control(x_c.detach())  # (B, 1)
+        l_w = self.waypoint(x_w.detach())  # (B, 1)
         # 1 - e^(k_c L_c) / (e^(k_c L_c) + e^(k_w L_w)) = sigmoid(k_w L_w - k_c L_c)
         prefer = torch.sigmoid(self.k_w * l_w - self.k_c * l_c)
         return l_c, l_w, prefer

@@ -19,6 +19,7 @@ farthest first (painter's order), each drawn as its faces towards the camera (sh
 light): the other cars, the traffic lights' poles and heads. A head's face towards its approach
 is lit in the light's colour and ignores the fog.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -39,7 +40,7 @@ CAR_CRASHED = np.array([210.0, 50.0, 40.0])
 POLE = np.array([70.0, 70.0, 74.0])
 HOUSING = np.array([30.0, 30.0, 32.0])
 LAMP = {"red": (255, 40, 30), "yellow": (255, 200, 20), "green": (40, 235, 90)}
-SUN = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])   # world x, y, up
+SUN = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])  # world x, y, up
 AMBIENT, DIFFUSE = 0.55, 0.45
 VISOR_DEG = 50.0
 
@@ -97,24 +98,24 @@ class CameraView:
         self.spec, self.params = spec, params
         h, w, f, z = spec.height, spec.width, spec.focal_px, spec.z
         self.h, self.w, self.f = h, w, f
-        rows = np.arange(h) + 0.5 - h / 2                                    # (H,) below horizon > 0
-        cols = np.arange(w) + 0.5 - w / 2                                    # (W,)
-        t = np.clip((np.arange(h) + 0.5) / (h / 2), 0.0, 1.0)[:, None]        # 0 top .. 1 horizon
+        rows = np.arange(h) + 0.5 - h / 2  # (H,) below horizon > 0
+        cols = np.arange(w) + 0.5 - w / 2  # (W,)
+        t = np.clip((np.arange(h) + 0.5) / (h / 2), 0.0, 1.0)[:, None]  # 0 top .. 1 horizon
         self.background = np.broadcast_to((SKY_TOP * (1 - t) + SKY_HORIZON * t)[:, None, :], (h, w, 3)).copy()
         self.background[rows > 0] = HAZE
         rr, cc = np.meshgrid(rows, cols, indexing="ij")
         with np.errstate(divide="ignore"):
-            depth = np.where(rr > 0, z * f / rr, np.inf)                       # (H, W) metres ahead
+            depth = np.where(rr > 0, z * f / rr, np.inf)  # (H, W) metres ahead
         ground = depth <= params.max_range_m
-        self.pix = np.nonzero(ground.ravel())[0]                             # ground pixels, flat
+        self.pix = np.nonzero(ground.ravel())[0]  # ground pixels, flat
         d = depth.ravel()[self.pix]
-        self.fwd = spec.x + d                                                 # vehicle frame, m
+        self.fwd = spec.x + d  # vehicle frame, m
         self.right = spec.y + cc.ravel()[self.pix] * d / f
-        self.fog = (1.0 - np.exp(-d / params.fog_m))[:, None]                 # (N, 1)
-        footprint = np.maximum(d / f, d * d / (z * f))                       # m a pixel spans
+        self.fog = (1.0 - np.exp(-d / params.fog_m))[:, None]  # (N, 1)
+        footprint = np.maximum(d / f, d * d / (z * f))  # m a pixel spans
         level = np.ceil(np.log2(np.maximum(footprint * params.ground_ppm, 1.0)))
         level = np.clip(level, 0, params.ground_levels - 1).astype(int)
-        self.by_level = [np.nonzero(level == k)[0] for k in range(params.ground_levels)]   # into pix
+        self.by_level = [np.nonzero(level == k)[0] for k in range(params.ground_levels)]  # into pix
 
     # -- projection
     def to_camera(self, pts: np.ndarray, ego_xy, heading: float) -> np.ndarray:
@@ -127,8 +128,9 @@ class CameraView:
 
     def project(self, cam: np.ndarray) -> np.ndarray:
         """Camera-frame points (N, 3) with ahead > 0 -> (N, 2) pixel (col, row)."""
-        return np.stack([self.w / 2 + self.f * cam[:, 1] / cam[:, 0],
-                         self.h / 2 - self.f * cam[:, 2] / cam[:, 0]], axis=1)
+        return np.stack(
+            [self.w / 2 + self.f * cam[:, 1] / cam[:, 0], self.h / 2 - self.f * cam[:, 2] / cam[:, 0]], axis=1
+        )
 
     # -- drawing
     def render(self, pyramid: GroundPyramid, ego_xy, heading: float, boxes: list[Box]) -> np.ndarray:
@@ -169,22 +171,25 @@ class CameraView:
     def eye(self, ego_xy, heading: float) -> np.ndarray:
         """The camera's position in the world (x, y, up)."""
         c, s = np.cos(heading), np.sin(heading)
-        return np.array([ego_xy[0] + c * self.spec.x - s * self.spec.y,
-                         ego_xy[1] + s * self.spec.x + c * self.spec.y, self.spec.z])
+        return np.array(
+            [ego_xy[0] + c * self.spec.x - s * self.spec.y, ego_xy[1] + s * self.spec.x + c * self.spec.y, self.spec.z]
+        )
 
-    def _draw_box(self, draw: ImageDraw.ImageDraw, box: Box, dist: float, ego_xy, heading: float,
-                  eye: np.ndarray) -> None:
-        world = box.corners()                                   # (8, 3)
-        cam = self.to_camera(world, ego_xy, heading)            # (8, 3)
+    def _draw_box(
+        self, draw: ImageDraw.ImageDraw, box: Box, dist: float, ego_xy, heading: float, eye: np.ndarray
+    ) -> None:
+        world = box.corners()  # (8, 3)
+        cam = self.to_camera(world, ego_xy, heading)  # (8, 3)
         near = self.params.near_m
         ahead = cam[:, 0] >= near
         if not ahead.any():
             return
         px = self.project(np.where(ahead[:, None], cam, [1.0, 0.0, 0.0]))
-        if ahead.all() and (px[:, 0].max() < 0 or px[:, 0].min() > self.w
-                            or px[:, 1].max() < 0 or px[:, 1].min() > self.h):
-            return                                              # outside the picture
-        normals, centres = box_faces(box)                       # (6, 3) each
+        if ahead.all() and (
+            px[:, 0].max() < 0 or px[:, 0].min() > self.w or px[:, 1].max() < 0 or px[:, 1].min() > self.h
+        ):
+            return  # outside the picture
+        normals, centres = box_faces(box)  # (6, 3) each
         facing = ((eye - centres) * normals).sum(1) > 0
         fog = 1.0 - np.exp(-dist / self.params.fog_m)
         shade = AMBIENT + DIFFUSE * np.maximum(normals @ SUN, 0.0)
@@ -240,8 +245,15 @@ def clip_near(poly: np.ndarray, near: float) -> np.ndarray:
 # -- what is drawn -------------------------------------------------------------------------------
 def vehicle_box(vehicle, params: CameraParams) -> Box:
     color = CAR_CRASHED if vehicle.crashed else CAR
-    return Box(np.asarray(vehicle.position, dtype=float), float(vehicle.heading), float(vehicle.LENGTH),
-               float(vehicle.WIDTH), 0.0, params.car_height_m, color)
+    return Box(
+        np.asarray(vehicle.position, dtype=float),
+        float(vehicle.heading),
+        float(vehicle.LENGTH),
+        float(vehicle.WIDTH),
+        0.0,
+        params.car_height_m,
+        color,
+    )
 
 
 POLE_WIDTH_M, HEAD_DEPTH_M = 0.25, 0.4
@@ -254,6 +266,14 @@ def light_boxes(stop, state: str, lights) -> list[Box]:
     pole = Box(stop.pole, stop.heading, POLE_WIDTH_M, POLE_WIDTH_M, 0.0, lights.head_height_m - half, POLE)
     # the head's length axis along the approach's travel: its back face (index 4, corners 2-3)
     # faces the oncoming cars
-    head = Box(stop.pole, stop.heading, HEAD_DEPTH_M, lights.head_size_m, lights.head_height_m - half,
-               lights.head_height_m + half, HOUSING, lit=(4, LAMP[state]))
+    head = Box(
+        stop.pole,
+        stop.heading,
+        HEAD_DEPTH_M,
+        lights.head_size_m,
+        lights.head_height_m - half,
+        lights.head_height_m + half,
+        HOUSING,
+        lit=(4, LAMP[state]),
+    )
     return [pole, head]

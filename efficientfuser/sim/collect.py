@@ -17,19 +17,21 @@ at every step that writes the frames with the expert's action as the label, thro
   each takeover is written as its own episode (``<route>_take<NN>``), so the waypoint targets
   (the next frames' positions) are the expert's trajectory, never the model's.
 """
+
 from __future__ import annotations
 
 import shutil
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Optional
 
 import numpy as np
 
+from efficientfuser.config import AgentConfig, SimConfig
 from efficientfuser.data.writer import EpisodeWriter
 from efficientfuser.eval.records import COLLISIONS_VEHICLE
-from efficientfuser.config import AgentConfig, SimConfig
 from efficientfuser.rig import Rig
 from efficientfuser.sim.drivers import Expert
 from efficientfuser.sim.routes import wrap
@@ -39,9 +41,14 @@ from efficientfuser.sim.world import Observation, SimWorld, run_episode
 def measurements_of(obs: Observation) -> dict:
     """TCP's measurement keys: x/y = north/east metres, theta = compass, target and commands."""
     return {
-        "x": obs.position[0], "y": obs.position[1], "theta": obs.compass, "speed": obs.speed,
-        "x_target": obs.target_point[0], "y_target": obs.target_point[1],
-        "target_command": int(obs.command), "command": int(obs.command),
+        "x": obs.position[0],
+        "y": obs.position[1],
+        "theta": obs.compass,
+        "speed": obs.speed,
+        "x_target": obs.target_point[0],
+        "y_target": obs.target_point[1],
+        "target_command": int(obs.command),
+        "command": int(obs.command),
         "timestamp": obs.timestamp,
     }
 
@@ -51,17 +58,21 @@ def supervision(action, waiting: bool) -> dict:
     the expert brakes because it yields to traffic, TCP's flag). No Beta targets (the expert
     has no distribution): training builds them from the action where it is asked to
     (``train.loss.action_concentration``)."""
-    return {"action": np.array(action, dtype=np.float32),
-            "only_ap_brake": np.array(float(waiting), dtype=np.float32)}
+    return {"action": np.array(action, dtype=np.float32), "only_ap_brake": np.array(float(waiting), dtype=np.float32)}
 
 
 def _add(writer: EpisodeWriter, obs: Observation, action, waiting: bool, include_focus: bool) -> None:
-    writer.add(obs.front_rgb, measurements_of(obs), supervision(action, waiting),
-               focus_rgb=obs.focus_rgb if include_focus else None)
+    writer.add(
+        obs.front_rgb,
+        measurements_of(obs),
+        supervision(action, waiting),
+        focus_rgb=obs.focus_rgb if include_focus else None,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # the expert's drives
+
 
 @dataclass
 class CollectStats:
@@ -77,8 +88,7 @@ class NoisyExpert:
     and steer, in units of the control range, held for 1-3 steps) on the control the car gets;
     ``label`` and ``waiting`` are the clean action's."""
 
-    def __init__(self, expert: Expert, rng: np.random.Generator, noisy: bool,
-                 noise_std: tuple[float, float]) -> None:
+    def __init__(self, expert: Expert, rng: np.random.Generator, noisy: bool, noise_std: tuple[float, float]) -> None:
         self.expert, self.rng, self.noisy, self.noise_std = expert, rng, noisy, noise_std
         self.label, self.waiting = (0.0, 0.0, 0.0), False
 
@@ -118,11 +128,20 @@ class ExpertRecorder:
         self.steps += 1
 
 
-def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_fraction: float = 0.5,
-            noise_std: tuple[float, float] = (0.25, 0.15), save_every: int = 1,
-            include_focus: bool = True,
-            seed: int = 0, log=None, run_on: int = 0, agent_cfg: AgentConfig | None = None,
-            rig: Rig | None = None) -> CollectStats:
+def collect(
+    routes: Iterable,
+    out_dir,
+    sim_cfg: SimConfig | None = None,
+    noise_fraction: float = 0.5,
+    noise_std: tuple[float, float] = (0.25, 0.15),
+    save_every: int = 1,
+    include_focus: bool = True,
+    seed: int = 0,
+    log=None,
+    run_on: int = 0,
+    agent_cfg: AgentConfig | None = None,
+    rig: Rig | None = None,
+) -> CollectStats:
     """Drive ``routes`` (``Route`` objects, e.g. ``suites.training_routes(n)`` or a suite)
     with the expert and write one TCP-layout episode per route under ``out_dir``, a route
     already there skipped.
@@ -167,8 +186,10 @@ def collect(routes: Iterable, out_dir, sim_cfg: SimConfig | None = None, noise_f
                 stats.frames += writer.count
                 stats.waiting_frames += recorder.waits
             if log is not None:
-                log(f"{name}: {'crashed, dropped' if crashed else f'{writer.count} frames'} "
-                    f"RC={world.monitor.route_completion:.0f}")
+                log(
+                    f"{name}: {'crashed, dropped' if crashed else f'{writer.count} frames'} "
+                    f"RC={world.monitor.route_completion:.0f}"
+                )
     finally:
         world.close()
     return stats
@@ -184,21 +205,22 @@ STALL, LATERAL, HEADING, NO_YIELD = "stall", "lateral", "heading", "no_yield"
 class TakeoverRule:
     """When the expert takes the wheel from the model (speeds m/s, distances m)."""
 
-    max_lateral_m: float = 1.0        # off the planned lanes' centre line by more than this
-    max_heading_rad: float = 0.35     # heading off the lane's by more than this (20 deg)
-    stall_steps: int = 5              # standing while the expert would go, this many steps
+    max_lateral_m: float = 1.0  # off the planned lanes' centre line by more than this
+    max_heading_rad: float = 0.35  # heading off the lane's by more than this (20 deg)
+    stall_steps: int = 5  # standing while the expert would go, this many steps
     stall_speed: float = 0.5
-    go_throttle: float = 0.3          # the expert's throttle that counts as "go"
-    yield_brake: float = 0.5          # the expert brakes at least this while the model accelerates
-    hold_steps: int = 15              # steps the expert drives per takeover (3 s at 5 Hz)
+    go_throttle: float = 0.3  # the expert's throttle that counts as "go"
+    yield_brake: float = 0.5  # the expert brakes at least this while the model accelerates
+    hold_steps: int = 15  # steps the expert drives per takeover (3 s at 5 Hz)
 
     def __post_init__(self) -> None:
         if self.hold_steps < 1 or self.stall_steps < 1:
             raise ValueError("TakeoverRule: hold_steps and stall_steps must be >= 1")
 
 
-def takeover_reason(rule: TakeoverRule, obs: Observation, model_control, expert_control,
-                    expert: Expert, stalled_steps: int) -> Optional[str]:
+def takeover_reason(
+    rule: TakeoverRule, obs: Observation, model_control, expert_control, expert: Expert, stalled_steps: int
+) -> Optional[str]:
     """Why the expert should take over at this step (None: let the model drive). Reads the
     privileged state, which only the expert and this rule ever see."""
     pv = obs.privileged
@@ -219,12 +241,12 @@ def takeover_reason(rule: TakeoverRule, obs: Observation, model_control, expert_
 class InterventionStats:
     routes: int = 0
     takeovers: int = 0
-    kept: int = 0                     # takeover episodes written
+    kept: int = 0  # takeover episodes written
     frames: int = 0
-    model_crashes: int = 0            # routes the model crashed on (between takeovers)
+    model_crashes: int = 0  # routes the model crashed on (between takeovers)
     reasons: Counter = field(default_factory=Counter)
 
-    def add(self, other: "InterventionStats") -> None:
+    def add(self, other: InterventionStats) -> None:
         for name in ("routes", "takeovers", "kept", "frames", "model_crashes"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         self.reasons.update(other.reasons)
@@ -237,7 +259,7 @@ class Takeover:
     None), ``driving`` (the expert drove it), ``ended`` (a takeover's last step), ``label``
     and ``waiting`` (the expert's)."""
 
-    uses_views = True                 # the model reads the cameras
+    uses_views = True  # the model reads the cameras
 
     def __init__(self, agent, expert: Expert, rule: TakeoverRule) -> None:
         self.agent, self.expert, self.rule = agent, expert, rule
@@ -254,8 +276,11 @@ class Takeover:
         rule = self.rule
         clean = self.expert.step(obs)
         model = self.agent.step(obs)
-        self.stalled = self.stalled + 1 if (obs.speed < rule.stall_speed and clean[0] >= rule.go_throttle
-                                            and model[0] < 0.05) else 0
+        self.stalled = (
+            self.stalled + 1
+            if (obs.speed < rule.stall_speed and clean[0] >= rule.go_throttle and model[0] < 0.05)
+            else 0
+        )
         self.started = None
         if self.hold == 0:
             self.started = takeover_reason(rule, obs, model, clean, self.expert, self.stalled)
@@ -275,8 +300,15 @@ class TakeoverRecorder:
     """Writes each takeover of ``driver`` as its own episode; one shorter than ``min_frames``
     (a sample needs its waypoints' later frames) or one that ends in a collision is dropped."""
 
-    def __init__(self, out_dir: Path, route_id: str, driver: Takeover, stats: InterventionStats,
-                 min_frames: int, include_focus: bool) -> None:
+    def __init__(
+        self,
+        out_dir: Path,
+        route_id: str,
+        driver: Takeover,
+        stats: InterventionStats,
+        min_frames: int,
+        include_focus: bool,
+    ) -> None:
         self.out_dir, self.route_id, self.driver, self.stats = out_dir, route_id, driver, stats
         self.min_frames, self.include_focus = min_frames, include_focus
         self.writer: Optional[EpisodeWriter] = None
@@ -307,10 +339,17 @@ class TakeoverRecorder:
             self.writer.abort()
 
 
-def collect_interventions(routes: Iterable, out_dir, agent, sim_cfg: SimConfig | None = None,
-                          rule: TakeoverRule | None = None, min_frames: int = 5,
-                          include_focus: bool = True, agent_cfg: AgentConfig | None = None,
-                          rig: Rig | None = None) -> InterventionStats:
+def collect_interventions(
+    routes: Iterable,
+    out_dir,
+    agent,
+    sim_cfg: SimConfig | None = None,
+    rule: TakeoverRule | None = None,
+    min_frames: int = 5,
+    include_focus: bool = True,
+    agent_cfg: AgentConfig | None = None,
+    rig: Rig | None = None,
+) -> InterventionStats:
     """Drive ``routes`` with ``agent`` (a SimAgent) under the expert's watch; write every
     takeover with at least ``min_frames`` frames (a sample needs the recorded frames of its
     waypoints after it: ``data.sources.needed_future``) under ``out_dir``. A takeover that ends in a
@@ -328,7 +367,7 @@ def collect_interventions(routes: Iterable, out_dir, agent, sim_cfg: SimConfig |
             done = out_dir / f".{route.route_id}.done"
             if done.exists():
                 continue
-            for stale in out_dir.glob(f"{route.route_id}_take*"):   # from an interrupted run
+            for stale in out_dir.glob(f"{route.route_id}_take*"):  # from an interrupted run
                 shutil.rmtree(stale)
             stats.routes += 1
             driver = Takeover(agent, expert, rule)
@@ -339,7 +378,7 @@ def collect_interventions(routes: Iterable, out_dir, agent, sim_cfg: SimConfig |
                 recorder.abort()
                 raise
             crashed = bool(world.monitor.infractions[COLLISIONS_VEHICLE])
-            if recorder.writer is not None:            # the route ended while the expert drove
+            if recorder.writer is not None:  # the route ended while the expert drove
                 recorder.finish(crashed)
             elif crashed:
                 stats.model_crashes += 1
@@ -352,6 +391,8 @@ def collect_interventions(routes: Iterable, out_dir, agent, sim_cfg: SimConfig |
 def describe(stats: InterventionStats) -> str:
     reasons = ", ".join(f"{k} {v}" for k, v in sorted(stats.reasons.items())) or "none"
     rate = stats.takeovers / max(stats.routes, 1)
-    return (f"{stats.routes} routes driven by the model, {stats.takeovers} takeovers "
-            f"({rate:.1f} per route: {reasons}), {stats.kept} episodes / {stats.frames} frames "
-            f"kept, {stats.model_crashes} model crashes")
+    return (
+        f"{stats.routes} routes driven by the model, {stats.takeovers} takeovers "
+        f"({rate:.1f} per route: {reasons}), {stats.kept} episodes / {stats.frames} frames "
+        f"kept, {stats.model_crashes} model crashes"
+    )

@@ -3,6 +3,7 @@ drives (:mod:`efficientfuser.sim.collect`) spread over worker processes.
 
 Each episode is seeded by its route alone, so the data is the same for any number of workers.
 """
+
 from __future__ import annotations
 
 import zlib
@@ -25,8 +26,9 @@ from efficientfuser.sim.suites import Route, data_routes
 def episode_seed(seed: int, route: Route) -> int:
     """The noise seed of ``route``'s episode: a function of (``seed``, the route) only, so the
     collected data does not depend on how the routes are split over workers."""
-    return int(np.random.SeedSequence([int(seed), int(route.seed), zlib.crc32(route.route_id.encode())])
-               .generate_state(1)[0])
+    return int(
+        np.random.SeedSequence([int(seed), int(route.seed), zlib.crc32(route.route_id.encode())]).generate_state(1)[0]
+    )
 
 
 @dataclass
@@ -34,12 +36,12 @@ class CollectJob:
     """What a collection worker needs to drive its routes (picklable: workers are spawned)."""
 
     out: str
-    cfg: Config                          # the simulator, the route planner and the cameras
+    cfg: Config  # the simulator, the route planner and the cameras
     noise_fraction: float
     seed: int
-    checkpoint: Optional[str] = None     # set: the model drives, the expert takes over
-    backend: Optional[str] = None        # the model's ("torch" / "onnx"; default: its config's)
-    run_on: int = 0                      # expert episodes: steps recorded past the route's end
+    checkpoint: Optional[str] = None  # set: the model drives, the expert takes over
+    backend: Optional[str] = None  # the model's ("torch" / "onnx"; default: its config's)
+    run_on: int = 0  # expert episodes: steps recorded past the route's end
 
 
 _collect_job: dict = {}
@@ -57,9 +59,16 @@ def _init_collector(job: CollectJob) -> None:
 def _collect_route(route: Route) -> dict:
     """One route's expert episode (on a worker): its CollectStats as a dict."""
     job: CollectJob = _collect_job["job"]
-    stats = collect([route], Path(job.out), job.cfg.sim, noise_fraction=job.noise_fraction,
-                    seed=episode_seed(job.seed, route), run_on=job.run_on, agent_cfg=job.cfg.agent,
-                    rig=camera_rig(job.cfg))
+    stats = collect(
+        [route],
+        Path(job.out),
+        job.cfg.sim,
+        noise_fraction=job.noise_fraction,
+        seed=episode_seed(job.seed, route),
+        run_on=job.run_on,
+        agent_cfg=job.cfg.agent,
+        rig=camera_rig(job.cfg),
+    )
     return asdict(stats)
 
 
@@ -67,12 +76,27 @@ def _intervene_route(route: Route) -> InterventionStats:
     """One route driven by the model with the expert's takeovers (on a worker)."""
     job: CollectJob = _collect_job["job"]
     agent = _collect_job["agent"]
-    return collect_interventions([route], Path(job.out), agent, job.cfg.sim, agent_cfg=job.cfg.agent,
-                                 min_frames=needed_future(agent.policy.cfg) + 1, rig=camera_rig(job.cfg))
+    return collect_interventions(
+        [route],
+        Path(job.out),
+        agent,
+        job.cfg.sim,
+        agent_cfg=job.cfg.agent,
+        min_frames=needed_future(agent.policy.cfg) + 1,
+        rig=camera_rig(job.cfg),
+    )
 
 
-def collect_routes(routes: list[Route], out: Path, cfg: Config, noise_fraction: float = 0.5,
-                   seed: int = 0, workers: int = 2, progress: bool = True, run_on: int = 0) -> CollectStats:
+def collect_routes(
+    routes: list[Route],
+    out: Path,
+    cfg: Config,
+    noise_fraction: float = 0.5,
+    seed: int = 0,
+    workers: int = 2,
+    progress: bool = True,
+    run_on: int = 0,
+) -> CollectStats:
     """Expert episodes of ``routes`` (in ``cfg``'s simulator, with its route planner) written
     under ``out`` by ``workers`` processes; the summed
     :class:`~efficientfuser.sim.collect.CollectStats`. Each episode's noise is seeded by
@@ -82,16 +106,23 @@ def collect_routes(routes: list[Route], out: Path, cfg: Config, noise_fraction: 
     job = CollectJob(str(out), cfg, float(noise_fraction), int(seed), run_on=int(run_on))
     total = CollectStats()
     Path(out).mkdir(parents=True, exist_ok=True)
-    for d in map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress,
-                        ordered=False):
+    for d in map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress, ordered=False):
         for k, v in d.items():
             setattr(total, k, getattr(total, k) + v)
     return total
 
 
-def collect_expert_drives(use: str, cfg: Config, out: Path, episodes: int, waiting_episodes: int,
-                noise_fraction: float = 0.5, seed: int = 0, workers: int = 2,
-                progress: bool = True) -> CollectStats:
+def collect_expert_drives(
+    use: str,
+    cfg: Config,
+    out: Path,
+    episodes: int,
+    waiting_episodes: int,
+    noise_fraction: float = 0.5,
+    seed: int = 0,
+    workers: int = 2,
+    progress: bool = True,
+) -> CollectStats:
     """The expert's drives of ``use``'s training routes
     (:func:`~efficientfuser.sim.suites.data_routes`) into ``out``, each recorded on past the
     route's end for the frames its last samples' waypoints need (the route's last 1.6 s were
@@ -100,8 +131,14 @@ def collect_expert_drives(use: str, cfg: Config, out: Path, episodes: int, waiti
     return collect_routes(routes, out, cfg, noise_fraction, seed, workers, progress, run_on=needed_future(cfg))
 
 
-def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, workers: int = 2,
-                        progress: bool = True, backend: Optional[str] = None) -> InterventionStats:
+def intervention_routes(
+    routes: list[Route],
+    out: Path,
+    checkpoint: Path,
+    workers: int = 2,
+    progress: bool = True,
+    backend: Optional[str] = None,
+) -> InterventionStats:
     """The model of ``checkpoint`` drives ``routes`` and the expert's takeovers are written under
     ``out`` (:func:`efficientfuser.sim.collect.collect_interventions`); the summed InterventionStats. Every
     route is seeded on its own, so the data does not depend on ``workers``."""
@@ -110,14 +147,22 @@ def intervention_routes(routes: list[Route], out: Path, checkpoint: Path, worker
     check_model(checkpoint, backend)
     total = InterventionStats()
     Path(out).mkdir(parents=True, exist_ok=True)
-    for stats in map_routes(_intervene_route, routes, _init_collector, job, workers, "interventions",
-                            progress, ordered=False):
+    for stats in map_routes(
+        _intervene_route, routes, _init_collector, job, workers, "interventions", progress, ordered=False
+    ):
         total.add(stats)
     return total
 
 
-def intervention_block(checkpoint: Path, out: Path, episodes: int, waiting_episodes: int, block: int = 0,
-                       workers: int = 2, backend: Optional[str] = None) -> InterventionStats:
+def intervention_block(
+    checkpoint: Path,
+    out: Path,
+    episodes: int,
+    waiting_episodes: int,
+    block: int = 0,
+    workers: int = 2,
+    backend: Optional[str] = None,
+) -> InterventionStats:
     """The takeovers of the model of ``checkpoint`` on block ``block`` of the interventions'
     training routes (:func:`~efficientfuser.sim.suites.data_routes`), into ``out``."""
     routes = data_routes("interventions", episodes, waiting_episodes, block)

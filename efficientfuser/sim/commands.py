@@ -1,6 +1,7 @@
 """``efficientfuser collect``, ``interventions`` and ``evaluate`` on the embedded simulator: the
 command-line layer over :mod:`efficientfuser.sim.collect_routes` and
 :mod:`efficientfuser.sim.evaluation`."""
+
 from __future__ import annotations
 
 import json as jsonlib
@@ -16,10 +17,19 @@ from efficientfuser.sim.evaluation import evaluate
 from efficientfuser.sim.report import write_report
 
 
-def evaluate_command(suite: str = "sim-short", out: Path = Path("outputs/eval/results.json"),
-                     checkpoint: Optional[Path] = None, driver: str = "model", workers: int = 1,
-                     repetitions: int = 1, backend: Optional[str] = None, report: bool = True,
-                     json: bool = False, limit: int = 0, config: str = "sim_demo") -> int:
+def evaluate_command(
+    suite: str = "sim-short",
+    out: Path = Path("outputs/eval/results.json"),
+    checkpoint: Optional[Path] = None,
+    driver: str = "model",
+    workers: int = 1,
+    repetitions: int = 1,
+    backend: Optional[str] = None,
+    report: bool = True,
+    json: bool = False,
+    limit: int = 0,
+    config: str = "sim_demo",
+) -> int:
     """Drive a route suite (sim-short, sim-long) closed loop and score it like the leaderboard.
 
     --driver model (needs --checkpoint), expert, baseline (constant throttle, zero steer: it
@@ -37,17 +47,29 @@ def evaluate_command(suite: str = "sim-short", out: Path = Path("outputs/eval/re
         gif = DriverSpec(driver, world, str(checkpoint) if checkpoint else None)
         write_report(out.parent, {driver: summary}, suite, gif_driver=gif)
     if json:
-        print(jsonlib.dumps({k: summary[k] for k in ("driving_score", "route_completion",
-                                                     "infraction_penalty", "routes")}, indent=2))
+        print(
+            jsonlib.dumps(
+                {k: summary[k] for k in ("driving_score", "route_completion", "infraction_penalty", "routes")}, indent=2
+            )
+        )
     else:
-        print(f"{driver} on {suite}: DS {summary['driving_score']:.1f}  RC {summary['route_completion']:.1f}  "
-              f"penalty {summary['infraction_penalty']:.3f}  ({summary['routes']} routes, {summary['wall_s']} s)")
+        print(
+            f"{driver} on {suite}: DS {summary['driving_score']:.1f}  RC {summary['route_completion']:.1f}  "
+            f"penalty {summary['infraction_penalty']:.3f}  ({summary['routes']} routes, {summary['wall_s']} s)"
+        )
     return 0
 
 
-def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waiting_episodes: int = 32,
-                    config: str = "sim_demo", noise_fraction: float = 0.5, seed: int = 0,
-                    workers: int = 2, set: Optional[list[str]] = None) -> int:
+def collect_command(
+    out: Path = Path("outputs/data"),
+    episodes: int = 64,
+    waiting_episodes: int = 32,
+    config: str = "sim_demo",
+    noise_fraction: float = 0.5,
+    seed: int = 0,
+    workers: int = 2,
+    set: Optional[list[str]] = None,
+) -> int:
     """Collect expert drives in TCP layout (training seeds, disjoint from the suites), in the
     simulator of --config (with --set overrides, e.g. --set sim.trail_s=0).
 
@@ -57,15 +79,24 @@ def collect_command(out: Path = Path("outputs/data"), episodes: int = 64, waitin
     t0 = time.time()
     cfg = load_config(config, set or [])
     stats = collect_expert_drives("expert", cfg, out, episodes, waiting_episodes, noise_fraction, seed, workers)
-    print(f"{stats.kept}/{stats.episodes} episodes kept ({stats.crashed} crashed, dropped), "
-          f"{stats.frames} frames, {stats.waiting_frames} of them yielding; in {out} "
-          f"({time.time() - t0:.1f} s)")
+    print(
+        f"{stats.kept}/{stats.episodes} episodes kept ({stats.crashed} crashed, dropped), "
+        f"{stats.frames} frames, {stats.waiting_frames} of them yielding; in {out} "
+        f"({time.time() - t0:.1f} s)"
+    )
     return 0
 
 
-def interventions_command(*, checkpoint: Path, out: Path = Path("outputs/data/interventions"),
-                          episodes: int = 24, waiting_episodes: int = 8, workers: int = 2,
-                          backend: Optional[str] = None, route_block: int = 0) -> int:
+def interventions_command(
+    *,
+    checkpoint: Path,
+    out: Path = Path("outputs/data/interventions"),
+    episodes: int = 24,
+    waiting_episodes: int = 8,
+    workers: int = 2,
+    backend: Optional[str] = None,
+    route_block: int = 0,
+) -> int:
     """Collect the expert's takeovers of a model's drives (HG-DAgger) in TCP layout.
 
     The model of --checkpoint drives other training routes than the expert drives, and each

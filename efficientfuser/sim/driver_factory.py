@@ -1,5 +1,6 @@
 """The simulator's drivers by name: what a worker process is told to drive, and the driver it
 makes of that; for the model, its checkpoint's configuration and a check that it loads."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,10 +22,10 @@ class DriverSpec:
     ``cfg`` gives the simulator, the route planner and the cameras, and the tracker's control
     settings; for the model it is its checkpoint's (:func:`checkpoint_config`)."""
 
-    name: str                          # one of DRIVERS
+    name: str  # one of DRIVERS
     cfg: Config
-    checkpoint: Optional[str] = None   # the model's
-    backend: Optional[str] = None      # the model's ("torch" / "onnx"; default: its config's)
+    checkpoint: Optional[str] = None  # the model's
+    backend: Optional[str] = None  # the model's ("torch" / "onnx"; default: its config's)
 
 
 def check_driver(name: str) -> None:

@@ -20,6 +20,7 @@ tracker alone. Each driver has ``reset()``, ``set_route(plan)`` and ``step(obser
 (throttle, steer, brake)``; ``uses_views = False`` tells
 :func:`~efficientfuser.sim.world.run_episode` that it reads no image.
 """
+
 from __future__ import annotations
 
 import math
@@ -27,26 +28,25 @@ from typing import Optional
 
 import numpy as np
 
+from efficientfuser.config import SimConfig
 from efficientfuser.control.pid import WaypointTracker
 from efficientfuser.data.features import global_to_ego
-from efficientfuser.config import SimConfig
 from efficientfuser.sim.lights import RED, YELLOW, tail_offset
 from efficientfuser.sim.routes import world_to_ne, wrap
 from efficientfuser.sim.world import Observation
 
 
-
 class Expert:
     """Privileged rule-based driver; ``step(obs) -> (throttle, steer, brake)``."""
 
-    uses_views = False              # reads the privileged state, never the images
+    uses_views = False  # reads the privileged state, never the images
 
     def __init__(self, cfg: SimConfig | None = None) -> None:
         self.cfg = cfg or SimConfig()
         self.p = self.cfg.expert
         self.hint: Optional[int] = None
-        self.waiting = False        # True when the last step yielded to a predicted conflict
-        self.conflict = None        # the vehicle it yielded to (diagnostics)
+        self.waiting = False  # True when the last step yielded to a predicted conflict
+        self.conflict = None  # the vehicle it yielded to (diagnostics)
         self._shift = max(0, int(round(self.p.time_buffer / self.p.pred_dt)))
 
     def reset(self) -> None:
@@ -88,13 +88,13 @@ class Expert:
         best = self.p.cruise_speed
         if i1 - i0 < 3:
             return best
-        hd = wrap(np.diff(path.heading[i0:i1 + 1]))
-        ds = np.maximum(np.diff(path.s[i0:i1 + 1]), 1e-6)
+        hd = wrap(np.diff(path.heading[i0 : i1 + 1]))
+        ds = np.maximum(np.diff(path.s[i0 : i1 + 1]), 1e-6)
         kappa = np.abs(hd) / ds
         kappa = np.convolve(kappa, np.ones(3) / 3, mode="same")
         dist = np.maximum(path.s[i0:i1] - s_ego, 0.0)
         vmax = np.sqrt(self.p.lat_accel / np.maximum(kappa, 1e-4))
-        allowed = np.sqrt(vmax ** 2 + 2 * self.p.comfort_brake * dist)
+        allowed = np.sqrt(vmax**2 + 2 * self.p.comfort_brake * dist)
         return float(min(best, allowed.min()))
 
     def _predict_other(self, v, road_map, times: np.ndarray, accel: float = 0.0):
@@ -104,7 +104,7 @@ class Expert:
         route = list(getattr(v, "route", None) or [lane_index])
         keys = [r[:2] for r in route]
         start = keys.index(lane_index[:2]) if lane_index[:2] in keys else None
-        chain = [lane_index] + ([(*k, 0) for k in keys[start + 1:]] if start is not None else [])
+        chain = [lane_index] + ([(*k, 0) for k in keys[start + 1 :]] if start is not None else [])
         lane = road_map.lane(chain[0])
         s0 = lane.local_coordinates(v.position)[0]
         v0 = float(v.speed)
@@ -112,7 +112,7 @@ class Expert:
             vmax = max(v0, float(getattr(lane, "speed_limit", 9.0) or 9.0))
             t_cap = (vmax - v0) / accel
             tt = np.minimum(times, t_cap)
-            ds = v0 * tt + 0.5 * accel * tt ** 2 + vmax * (times - tt)
+            ds = v0 * tt + 0.5 * accel * tt**2 + vmax * (times - tt)
         else:
             ds = v0 * times
         pos = np.empty((len(times), 2))
@@ -156,8 +156,9 @@ class Expert:
         dh = ho - he
         ext_long = L / 2 * np.abs(np.cos(dh)) + W / 2 * np.abs(np.sin(dh))
         ext_lat = L / 2 * np.abs(np.sin(dh)) + W / 2 * np.abs(np.cos(dh))
-        return (np.abs(d_long) < L / 2 + ext_long + self.p.margin_long) & \
-               (np.abs(d_lat) < W / 2 + ext_lat + self.p.margin_lat)
+        return (np.abs(d_long) < L / 2 + ext_long + self.p.margin_long) & (
+            np.abs(d_lat) < W / 2 + ext_lat + self.p.margin_lat
+        )
 
     def _junction_entry_before(self, path, road_map, s_c: float, s_ego: float) -> Optional[float]:
         """s of the entry of the junction holding s_c, if the ego has not entered it yet."""
@@ -215,20 +216,21 @@ class Expert:
                 continue
             # where is it relative to the route?
             po_proj = path.project(other.position, i0, window=(-12, 70))
-            on_route = abs(po_proj.lateral) < p.on_route_lateral and \
-                abs(float(wrap(other.heading - path.heading[po_proj.index]))) < np.radians(p.on_route_heading_deg)
+            on_route = abs(po_proj.lateral) < p.on_route_lateral and abs(
+                float(wrap(other.heading - path.heading[po_proj.index]))
+            ) < np.radians(p.on_route_heading_deg)
             if on_route and po_proj.s <= s_ego:
-                continue                                   # a follower: its job to keep away
+                continue  # a follower: its job to keep away
             if on_route and po_proj.s > s_ego:
                 gap = po_proj.s - s_ego - L
                 if lead_gap is None or gap < lead_gap:
                     lead_gap, lead_speed = gap, float(other.speed)
                 continue
             if getattr(other, "light_stop", False):
-                continue                                   # it stops at its light, short of the junction
+                continue  # it stops at its light, short of the junction
             po, ho = self._predict_other(other, pv.road_map, times)
             mask = self._overlap_buffered(pe, he, po, ho, L, W)
-            if other.speed < p.other_slow:     # it may also speed up
+            if other.speed < p.other_slow:  # it may also speed up
                 pa, ha = self._predict_other(other, pv.road_map, times, accel=p.other_accel)
                 mask |= self._overlap_buffered(pe, he, pa, ha, L, W)
             hit = np.nonzero(mask)[0]
@@ -273,9 +275,9 @@ class Expert:
         if pv.signals is None:
             return accel
         for s_line, stop in path.stop_lines:
-            gap = s_line - s_ego - length / 2          # nose to line
+            gap = s_line - s_ego - length / 2  # nose to line
             if gap < -p.light_stop_m:
-                continue                               # crossed: clear the line
+                continue  # crossed: clear the line
             if gap > p.light_lookahead_m:
                 break
             state = pv.signals.state(stop, t)
@@ -306,8 +308,9 @@ class Expert:
             self.waiting, self.conflict = True, other
             return self._stop_within(accel, room, v)
         # too late to stop short: stop only if standing here is safe from it
-        still = self._overlap(np.repeat(ego.position[None], len(times), 0),
-                              np.full(len(times), ego.heading), po, ho, L, W)
+        still = self._overlap(
+            np.repeat(ego.position[None], len(times), 0), np.full(len(times), ego.heading), po, ho, L, W
+        )
         if not still.any():
             self.waiting, self.conflict = True, other
             return min(accel, -self.cfg.max_brake)

@@ -4,6 +4,7 @@
 Every route is seeded on its own, so the results do not depend on the number of workers. The
 results file is in the CARLA leaderboard's format and is scored by the same code.
 """
+
 from __future__ import annotations
 
 import time
@@ -40,8 +41,7 @@ def evaluate_routes(spec: DriverSpec, routes: list[Route], workers: int = 1, pro
     return list(map_routes(_run_route, routes, _init_worker, spec, workers, f"evaluate {spec.name}", progress))
 
 
-def driving_spec(driver: str, checkpoint: Optional[Path], backend: Optional[str],
-                 cfg: Optional[Config]) -> DriverSpec:
+def driving_spec(driver: str, checkpoint: Optional[Path], backend: Optional[str], cfg: Optional[Config]) -> DriverSpec:
     """What ``driver`` drives with: the model in its checkpoint's world (the checkpoint loaded
     once here, :func:`~efficientfuser.sim.driver_factory.check_model`), the others in ``cfg``'s
     (default: the defaults); the simulator settings of the model and the tracker checked."""
@@ -57,9 +57,18 @@ def driving_spec(driver: str, checkpoint: Optional[Path], backend: Optional[str]
     return DriverSpec(driver, cfg, str(checkpoint) if checkpoint else None, backend)
 
 
-def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = None, workers: int = 1,
-             repetitions: int = 1, backend: Optional[str] = None, cfg: Optional[Config] = None,
-             progress: bool = True, limit: int = 0) -> dict:
+def evaluate(
+    driver: str,
+    suite: str,
+    out: Path,
+    checkpoint: Optional[Path] = None,
+    workers: int = 1,
+    repetitions: int = 1,
+    backend: Optional[str] = None,
+    cfg: Optional[Config] = None,
+    progress: bool = True,
+    limit: int = 0,
+) -> dict:
     """Drive ``suite`` (its first ``limit`` routes when > 0) ``repetitions`` times with ``driver``
     (:func:`driving_spec`: the model in its checkpoint's world, the others in ``cfg``'s); writes
     ``out`` (leaderboard results) and returns the summary of
@@ -67,7 +76,7 @@ def evaluate(driver: str, suite: str, out: Path, checkpoint: Optional[Path] = No
     spec = driving_spec(driver, checkpoint, backend, cfg)
     if limit < 0:
         raise ConfigError(f"--limit: must be >= 0 (0 = the whole suite), got {limit}")
-    routes = repeated(get_suite(suite)[:limit or None], repetitions)
+    routes = repeated(get_suite(suite)[: limit or None], repetitions)
     t0 = time.time()
     records = evaluate_routes(spec, routes, workers, progress)
     write_results(out, records, total_routes=len(routes))

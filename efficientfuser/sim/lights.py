@@ -6,6 +6,7 @@ Each junction cycles two phase groups, the approaches of arms 0 and 2 and those 
 times and the offset into the cycle are drawn per junction from ``sim.lights`` and the route's
 seed, so a route's lights are fixed; ``Signals.state(stop, t)`` is a pure function of the time.
 """
+
 from __future__ import annotations
 
 import zlib
@@ -69,7 +70,8 @@ class Signals:
         self.road_map, self.params = road_map, params
         self.timing = {
             j: draw_timing(params, np.random.default_rng([int(seed), zlib.crc32(j.encode())]))
-            for j in road_map.signalised}
+            for j in road_map.signalised
+        }
 
     @property
     def stop_lines(self) -> list[StopLine]:

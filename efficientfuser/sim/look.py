@@ -1,4 +1,5 @@
 """``efficientfuser sim render``: what the network sees on one drive, frame by frame."""
+
 from __future__ import annotations
 
 import json
@@ -14,9 +15,16 @@ from efficientfuser.sim.route_gif import recorded_drive, side_by_side
 from efficientfuser.sim.suites import get_suite
 
 
-def render_command(suite: str = "sim-short", route: int = 0, out: Path = Path("outputs/render"),
-                   config: str = "sim_demo", driver: str = "expert", checkpoint: Optional[Path] = None,
-                   every: int = 1, set: Optional[list[str]] = None) -> int:
+def render_command(
+    suite: str = "sim-short",
+    route: int = 0,
+    out: Path = Path("outputs/render"),
+    config: str = "sim_demo",
+    driver: str = "expert",
+    checkpoint: Optional[Path] = None,
+    every: int = 1,
+    set: Optional[list[str]] = None,
+) -> int:
     """Drive route --route of --suite and write its camera frames: front/NNNN.png and (with a
     focus camera) focus/NNNN.png every --every steps, drive.gif (front | focus), and
     camera.json (each camera's size, field of view, intrinsics K and mount) under --out.
@@ -46,8 +54,13 @@ def render_command(suite: str = "sim-short", route: int = 0, out: Path = Path("o
                 Image.fromarray(pair[k]).save(out / name / f"{i * every:04d}.png")
     imageio.mimsave(out / "drive.gif", [side_by_side(*pair) for pair in frames], duration=0.2 * every, loop=0)
     rig = camera_rig(cfg)
-    cameras = {"views": cfg.sim.views, "cameras": [c.describe() for c in rig.cameras] if cfg.sim.views == "camera" else []}
+    cameras = {
+        "views": cfg.sim.views,
+        "cameras": [c.describe() for c in rig.cameras] if cfg.sim.views == "camera" else [],
+    }
     write_text(out / "camera.json", json.dumps(cameras, indent=2) + "\n")
-    print(f"{routes[route].route_id} ({routes[route].scenario}) driven by {driver}: {len(frames)} frames, "
-          f"route completion {result.route_completion:.0f} %, in {out}")
+    print(
+        f"{routes[route].route_id} ({routes[route].scenario}) driven by {driver}: {len(frames)} frames, "
+        f"route completion {result.route_completion:.0f} %, in {out}"
+    )
     return 0

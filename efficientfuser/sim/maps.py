@@ -13,11 +13,12 @@ traffic enters there) -> ``J:i{k}`` and ``J:x{k}`` -> ``J:t{k}`` (spur end, traf
 Lanes inside a junction are tagged in ``RoadMap.junction_of`` so that commands
 (LEFT/RIGHT/STRAIGHT) can be derived from the route's heading change across the junction.
 """
+
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from typing import Optional
 
 import numpy as np
@@ -26,7 +27,7 @@ from highway_env.road.road import RoadNetwork
 
 LaneIndex = tuple[str, str, int]
 LANE_WIDTH = 4.0
-ROAD_SPEED = 9.0          # m/s, speed limit of every lane (traffic's target speed)
+ROAD_SPEED = 9.0  # m/s, speed limit of every lane (traffic's target speed)
 N, C, S = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
 
 
@@ -73,8 +74,7 @@ class FastRoadNetwork(RoadNetwork):
             self._build_index()
         indexes, lanes, boxes, _ = self._index
         x, y = float(position[0]), float(position[1])
-        inside = np.nonzero((boxes[:, 0] <= x) & (x <= boxes[:, 2])
-                            & (boxes[:, 1] <= y) & (y <= boxes[:, 3]))[0]
+        inside = np.nonzero((boxes[:, 0] <= x) & (x <= boxes[:, 2]) & (boxes[:, 1] <= y) & (y <= boxes[:, 3]))[0]
         best, best_d = None, np.inf
         for i in inside:
             d = lanes[i].distance_with_heading(position, heading)
@@ -130,15 +130,15 @@ class RoadMap:
     junction_of: dict[tuple[str, str], str] = field(default_factory=dict)
     junction_boxes: list[tuple[str, np.ndarray]] = field(default_factory=list)  # grey polygons
     junction_discs: list[tuple[np.ndarray, float, float]] = field(default_factory=list)  # (c, r_in, r_out)
-    entry_nodes: list[str] = field(default_factory=list)   # where traffic appears
-    exit_nodes: list[str] = field(default_factory=list)    # where traffic leaves
+    entry_nodes: list[str] = field(default_factory=list)  # where traffic appears
+    exit_nodes: list[str] = field(default_factory=list)  # where traffic leaves
     junction_centers: dict[str, np.ndarray] = field(default_factory=dict)
     # the nodes where a lane enters each junction (a merge's: where its roads meet the main one)
     entries_of: dict[str, set[str]] = field(default_factory=dict)
     # an ego whose route starts at a node here gets its challenger on that lane (the merge's
     # main road for an ego on the ramp), not on another arm of a junction
     challenger_lane: dict[str, LaneIndex] = field(default_factory=dict)
-    signalised: list[str] = field(default_factory=list)     # junctions with traffic lights
+    signalised: list[str] = field(default_factory=list)  # junctions with traffic lights
     stop_lines: list[StopLine] = field(default_factory=list)
     stop_by_lane: dict[tuple[str, str], StopLine] = field(default_factory=dict)
 
@@ -151,8 +151,12 @@ class RoadMap:
         node or lead into a junction (spurs, the roads between junctions), in the network's
         order."""
         entries = set().union(*self.entries_of.values()) if self.entries_of else set()
-        return [(a, b, 0) for a, to in self.network.graph.items() for b in to
-                if (a, b) not in self.junction_of and (a in self.entry_nodes or b in entries)]
+        return [
+            (a, b, 0)
+            for a, to in self.network.graph.items()
+            for b in to
+            if (a, b) not in self.junction_of and (a in self.entry_nodes or b in entries)
+        ]
 
     def is_u_turn(self, start: str, goal: str) -> bool:
         """``goal`` is the spur end of the arm that the node ``start`` belongs to: a route from
@@ -219,6 +223,7 @@ def _outward(k: int) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # junctions: each returns {arm: (entry point, exit point)} in world coordinates
 
+
 def add_intersection(m: RoadMap, name: str, center, priorities=(1, 3, 1, 3)) -> dict:
     """4-way intersection: right-turn arc r=9 m, left-turn arc r=13 m, box 22 m wide.
     Arms with the higher ``priorities`` have right of way (traffic yields by it)."""
@@ -233,13 +238,29 @@ def add_intersection(m: RoadMap, name: str, center, priorities=(1, 3, 1, 3)) -> 
         p = priorities[k]
         right, left, straight = (k - 1) % 4, (k + 1) % 4, (k + 2) % 4
         lanes = {
-            right: CircularLane(c + rot @ np.array([h, h]), h - w / 2, a + np.pi, a + 1.5 * np.pi,
-                                clockwise=True, line_types=[N, N], priority=p, speed_limit=ROAD_SPEED),
-            left: CircularLane(c + rot @ np.array([-h, h]), h + w / 2, a, a - np.pi / 2,
-                               clockwise=False, line_types=[N, N], priority=p - 1,
-                               speed_limit=ROAD_SPEED),
-            straight: StraightLane(entry, c + rot @ np.array([w / 2, -h]), line_types=[N, N],
-                                   priority=p, speed_limit=ROAD_SPEED),
+            right: CircularLane(
+                c + rot @ np.array([h, h]),
+                h - w / 2,
+                a + np.pi,
+                a + 1.5 * np.pi,
+                clockwise=True,
+                line_types=[N, N],
+                priority=p,
+                speed_limit=ROAD_SPEED,
+            ),
+            left: CircularLane(
+                c + rot @ np.array([-h, h]),
+                h + w / 2,
+                a,
+                a - np.pi / 2,
+                clockwise=False,
+                line_types=[N, N],
+                priority=p - 1,
+                speed_limit=ROAD_SPEED,
+            ),
+            straight: StraightLane(
+                entry, c + rot @ np.array([w / 2, -h]), line_types=[N, N], priority=p, speed_limit=ROAD_SPEED
+            ),
         }
         for dest, lane in lanes.items():
             net.add_lane(f"{name}:i{k}", f"{name}:x{dest}", lane)
@@ -260,9 +281,9 @@ def add_roundabout(m: RoadMap, name: str, center, radius: float = 16.0, rho: flo
     c = np.asarray(center, dtype=float)
     net = m.network
     off = w / 2 + rho
-    yc = float(np.sqrt((radius + rho) ** 2 - off ** 2))
-    th_e = float(np.arctan2(yc, off))            # ring angle of arm 0's entry tangent point
-    th_x = np.pi - th_e                           # ... and of its exit tangent point
+    yc = float(np.sqrt((radius + rho) ** 2 - off**2))
+    th_e = float(np.arctan2(yc, off))  # ring angle of arm 0's entry tangent point
+    th_x = np.pi - th_e  # ... and of its exit tangent point
     ports = {}
     for k in range(4):
         a = k * np.pi / 2
@@ -270,25 +291,58 @@ def add_roundabout(m: RoadMap, name: str, center, radius: float = 16.0, rho: flo
         # entry arc: turns right (clockwise on screen) from the arm onto the ring
         ec = c + rot @ np.array([off, yc])
         end_phase = np.arctan2(-yc, -off) + 2 * np.pi
-        net.add_lane(f"{name}:i{k}", f"{name}:E{k}",
-                     CircularLane(ec, rho, a + np.pi, a + end_phase, clockwise=True,
-                                  line_types=[N, N], priority=1, speed_limit=ROAD_SPEED))
+        net.add_lane(
+            f"{name}:i{k}",
+            f"{name}:E{k}",
+            CircularLane(
+                ec, rho, a + np.pi, a + end_phase, clockwise=True, line_types=[N, N], priority=1, speed_limit=ROAD_SPEED
+            ),
+        )
         # exit arc: from the ring, turning right, onto the outgoing arm
         xc = c + rot @ np.array([-off, yc])
-        net.add_lane(f"{name}:X{k}", f"{name}:x{k}",
-                     CircularLane(xc, rho, a + np.arctan2(-yc, off), a, clockwise=True,
-                                  line_types=[N, N], priority=3, speed_limit=ROAD_SPEED))
+        net.add_lane(
+            f"{name}:X{k}",
+            f"{name}:x{k}",
+            CircularLane(
+                xc,
+                rho,
+                a + np.arctan2(-yc, off),
+                a,
+                clockwise=True,
+                line_types=[N, N],
+                priority=3,
+                speed_limit=ROAD_SPEED,
+            ),
+        )
         # ring: across the arm (X_k -> E_k), then on to the next arm counter-clockwise
-        net.add_lane(f"{name}:X{k}", f"{name}:E{k}",
-                     CircularLane(c, radius, a + th_x, a + th_e, clockwise=False,
-                                  line_types=[C, N], priority=3, speed_limit=ROAD_SPEED))
+        net.add_lane(
+            f"{name}:X{k}",
+            f"{name}:E{k}",
+            CircularLane(
+                c, radius, a + th_x, a + th_e, clockwise=False, line_types=[C, N], priority=3, speed_limit=ROAD_SPEED
+            ),
+        )
         nxt = (k - 1) % 4
-        net.add_lane(f"{name}:E{k}", f"{name}:X{nxt}",
-                     CircularLane(c, radius, a + th_e, a + th_x - np.pi / 2,
-                                  clockwise=False, line_types=[C, N], priority=3,
-                                  speed_limit=ROAD_SPEED))
-        for key in ((f"{name}:i{k}", f"{name}:E{k}"), (f"{name}:X{k}", f"{name}:x{k}"),
-                    (f"{name}:X{k}", f"{name}:E{k}"), (f"{name}:E{k}", f"{name}:X{nxt}")):
+        net.add_lane(
+            f"{name}:E{k}",
+            f"{name}:X{nxt}",
+            CircularLane(
+                c,
+                radius,
+                a + th_e,
+                a + th_x - np.pi / 2,
+                clockwise=False,
+                line_types=[C, N],
+                priority=3,
+                speed_limit=ROAD_SPEED,
+            ),
+        )
+        for key in (
+            (f"{name}:i{k}", f"{name}:E{k}"),
+            (f"{name}:X{k}", f"{name}:x{k}"),
+            (f"{name}:X{k}", f"{name}:E{k}"),
+            (f"{name}:E{k}", f"{name}:X{nxt}"),
+        ):
             m.junction_of[key] = name
         m.entries_of.setdefault(name, set()).add(f"{name}:i{k}")
         ports[k] = (c + rot @ np.array([w / 2, yc]), c + rot @ np.array([-w / 2, yc]))
@@ -298,8 +352,7 @@ def add_roundabout(m: RoadMap, name: str, center, radius: float = 16.0, rho: flo
 
 
 def _road(m: RoadMap, a: str, b: str, start, end, priority: int = 2) -> None:
-    m.network.add_lane(a, b, StraightLane(start, end, line_types=[S, C], priority=priority,
-                                          speed_limit=ROAD_SPEED))
+    m.network.add_lane(a, b, StraightLane(start, end, line_types=[S, C], priority=priority, speed_limit=ROAD_SPEED))
 
 
 def add_spur(m: RoadMap, name: str, k: int, ports: dict, length: float) -> None:
@@ -320,6 +373,7 @@ def connect(m: RoadMap, a: str, ka: int, ports_a: dict, b: str, kb: int, ports_b
 # ----------------------------------------------------------------------------------------------
 # maps
 
+
 def _junction(m: RoadMap, kind: str, name: str, center) -> dict:
     if kind in ("intersection", "signal"):
         if kind == "signal":
@@ -330,8 +384,7 @@ def _junction(m: RoadMap, kind: str, name: str, center) -> dict:
     raise ValueError(f"unknown junction kind {kind!r}")
 
 
-def build_grid(name: str, kinds: list[list[str]], spacing: float = 110.0,
-               spur: float = 70.0) -> RoadMap:
+def build_grid(name: str, kinds: list[list[str]], spacing: float = 110.0, spur: float = 70.0) -> RoadMap:
     """Junctions on a grid (``kinds[row][col]``), neighbours joined, free arms ending in spurs.
     Junction names are ``J{row}{col}``; rows go down the screen (south), columns east."""
     m = RoadMap(name=name, network=FastRoadNetwork())
@@ -344,7 +397,7 @@ def build_grid(name: str, kinds: list[list[str]], spacing: float = 110.0,
         for k in range(4):
             nb = {0: (r + 1, col), 1: (r, col - 1), 2: (r - 1, col), 3: (r, col + 1)}[k]
             if nb in ports:
-                if k in (0, 3):   # connect each pair once, from its west/north member
+                if k in (0, 3):  # connect each pair once, from its west/north member
                     connect(m, jn, k, p, f"J{nb[0]}{nb[1]}", (k + 2) % 4, ports[nb])
             else:
                 add_spur(m, jn, k, p, spur)
@@ -357,7 +410,7 @@ def build_grid(name: str, kinds: list[list[str]], spacing: float = 110.0,
 # leaves the junction straight ahead, past the junction's far edge, so that a car stopped at
 # the line sees its light ahead
 POLE_SIDE_M, POLE_BEYOND_M, JUNCTION_HALF_M = 1.5, 1.5, 11.0
-STOP_LINE_SPAN = 0.8      # share of the lane's width a stop line spans (CARLA's stop waypoints)
+STOP_LINE_SPAN = 0.8  # share of the lane's width a stop line spans (CARLA's stop waypoints)
 
 
 def add_stop_lines(m: RoadMap) -> None:
@@ -370,8 +423,16 @@ def add_stop_lines(m: RoadMap) -> None:
             lane_key = next((a, b) for a, to in m.network.graph.items() for b in to if b == entry)
             lane = m.lane((*lane_key, 0))
             pole = c + _rot(k * np.pi / 2) @ np.array([LANE_WIDTH + POLE_SIDE_M, -JUNCTION_HALF_M - POLE_BEYOND_M])
-            stop = StopLine(junction, k, k % 2, (*lane_key, 0), np.asarray(lane.position(lane.length, 0.0)),
-                            float(lane.heading_at(lane.length)), float(lane.width_at(lane.length)), pole)
+            stop = StopLine(
+                junction,
+                k,
+                k % 2,
+                (*lane_key, 0),
+                np.asarray(lane.position(lane.length, 0.0)),
+                float(lane.heading_at(lane.length)),
+                float(lane.width_at(lane.length)),
+                pole,
+            )
             m.stop_lines.append(stop)
             m.stop_by_lane[lane_key] = stop
 
@@ -383,17 +444,24 @@ def build_merge(name: str = "merge") -> RoadMap:
     net = m.network
     y = 0.0
     _road(m, "M:a", "M:b", (-130.0, y), (0.0, y), priority=3)
-    net.add_lane("M:b", "M:c", StraightLane((0.0, y), (120.0, y), line_types=[C, C], priority=3,
-                                            speed_limit=ROAD_SPEED))
+    net.add_lane(
+        "M:b", "M:c", StraightLane((0.0, y), (120.0, y), line_types=[C, C], priority=3, speed_limit=ROAD_SPEED)
+    )
     beta, rho, ramp_len = 0.2, 60.0, 90.0
     center = np.array([0.0, y + rho])
     start_phase = -beta - np.pi / 2
     arc_start = center + rho * np.array([np.cos(start_phase), np.sin(start_phase)])
     ramp_start = arc_start - ramp_len * np.array([np.cos(-beta), np.sin(-beta)])
-    net.add_lane("M:r", "M:q", StraightLane(ramp_start, arc_start, line_types=[C, C], priority=0,
-                                            speed_limit=ROAD_SPEED))
-    net.add_lane("M:q", "M:b", CircularLane(center, rho, start_phase, -np.pi / 2, clockwise=True,
-                                            line_types=[N, C], priority=0, speed_limit=ROAD_SPEED))
+    net.add_lane(
+        "M:r", "M:q", StraightLane(ramp_start, arc_start, line_types=[C, C], priority=0, speed_limit=ROAD_SPEED)
+    )
+    net.add_lane(
+        "M:q",
+        "M:b",
+        CircularLane(
+            center, rho, start_phase, -np.pi / 2, clockwise=True, line_types=[N, C], priority=0, speed_limit=ROAD_SPEED
+        ),
+    )
     m.junction_centers["M"] = np.array([0.0, y])
     m.entry_nodes += ["M:a", "M:r"]
     m.exit_nodes += ["M:c"]
@@ -409,14 +477,14 @@ MAP_LAYOUTS: dict[str, object] = {
     "signal": lambda: build_grid("signal", [["signal"]], spur=90.0),
     "merge": build_merge,
     # sim-long: several junctions in a row, and a 2x3 grid mixing both junction kinds
-    "chain": lambda: build_grid("chain", [["signal", "roundabout", "intersection",
-                                           "roundabout", "signal"]]),
-    "grid": lambda: build_grid("grid", [["intersection", "roundabout", "signal"],
-                                        ["roundabout", "signal", "roundabout"]]),
+    "chain": lambda: build_grid("chain", [["signal", "roundabout", "intersection", "roundabout", "signal"]]),
+    "grid": lambda: build_grid(
+        "grid", [["intersection", "roundabout", "signal"], ["roundabout", "signal", "roundabout"]]
+    ),
 }
 
 
-@lru_cache(maxsize=None)
+@cache
 def _cached(name: str) -> RoadMap:
     return MAP_LAYOUTS[name]()
 

@@ -11,6 +11,7 @@ until another is crossed), route_dev (farther than ``sim.route_dev_m`` from the 
 route_timeout (ends) and vehicle_blocked (slow for ``sim.blocked_s`` with no vehicle ahead:
 ends). Route completion is the distance along the planned lanes.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -18,9 +19,16 @@ from typing import Optional
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-from efficientfuser.eval.records import (COLLISIONS_LAYOUT, COLLISIONS_VEHICLE, INFRACTION_KEYS, RED_LIGHT,
-                                         ROUTE_DEV, ROUTE_TIMEOUT, VEHICLE_BLOCKED)
 from efficientfuser.config import SimConfig
+from efficientfuser.eval.records import (
+    COLLISIONS_LAYOUT,
+    COLLISIONS_VEHICLE,
+    INFRACTION_KEYS,
+    RED_LIGHT,
+    ROUTE_DEV,
+    ROUTE_TIMEOUT,
+    VEHICLE_BLOCKED,
+)
 from efficientfuser.sim.lights import RED, Signals, tail_offset
 from efficientfuser.sim.routes import RoutePath, world_to_ne
 
@@ -28,12 +36,12 @@ from efficientfuser.sim.routes import RoutePath, world_to_ne
 class InfractionMonitor:
     """Leaderboard-like bookkeeping of one route (see the module docstring)."""
 
-    OFFROAD_MARGIN = 1.0     # m beyond a lane's edge before the centre counts as off the road
+    OFFROAD_MARGIN = 1.0  # m beyond a lane's edge before the centre counts as off the road
 
     def __init__(self, path: RoutePath, cfg: SimConfig, signals: Optional[Signals] = None) -> None:
         self.path, self.cfg, self.signals = path, cfg, signals
         self.last_tail: Optional[np.ndarray] = None
-        self.last_light = None         # the stop line of the last red light run
+        self.last_light = None  # the stop line of the last red light run
         self.infractions: dict[str, list[str]] = {k: [] for k in INFRACTION_KEYS}
         self.hint = 0
         self.best_s = 0.0
@@ -61,8 +69,10 @@ class InfractionMonitor:
         self.driven_m += step
         proj = self.path.project(pos, self.hint)
         self.hint = proj.index
-        far = abs(proj.lateral) > self.cfg.route_dev_m or \
-            float(np.linalg.norm(pos - self.path.xy[proj.index])) > self.cfg.route_dev_m + 3.0
+        far = (
+            abs(proj.lateral) > self.cfg.route_dev_m
+            or float(np.linalg.norm(pos - self.path.xy[proj.index])) > self.cfg.route_dev_m + 3.0
+        )
         if not far:
             self.best_s = max(self.best_s, proj.s)
         half = self.path.width[proj.index] / 2
@@ -74,16 +84,17 @@ class InfractionMonitor:
         off = abs(ll) > lane.width_at(ls) / 2 + self.OFFROAD_MARGIN or ls < -3 or ls > lane.length + 3
         if off and not self.offroad:
             self.infractions[COLLISIONS_LAYOUT].append(
-                f"Agent collided against object with type=static.offroad and id=0 at {self._where(pos)}")
+                f"Agent collided against object with type=static.offroad and id=0 at {self._where(pos)}"
+            )
         self.offroad = off
         self._check_red_light(ego, pos, t)
         if ego.crashed and not self.crashed:
             self.crashed = True
             other = next((v for v in road.vehicles if v is not ego and v.crashed), None)
-            oid = road.vehicles.index(other) if other is not None else 0   # deterministic
+            oid = road.vehicles.index(other) if other is not None else 0  # deterministic
             self.infractions[COLLISIONS_VEHICLE].append(
-                f"Agent collided against object with type=vehicle.highway_env and id={oid} "
-                f"at {self._where(pos)}")
+                f"Agent collided against object with type=vehicle.highway_env and id={oid} at {self._where(pos)}"
+            )
             if self.cfg.stop_on_collision:
                 self.done = True
         if self.best_s >= self.path.length - self.cfg.arrive_tolerance_m:
@@ -123,11 +134,13 @@ class InfractionMonitor:
                 continue
             if stop is self.last_light:
                 continue
-            self.last_light = None           # another light passed: a red one counts again
-            if float(fwd @ d) > 0 and float(np.linalg.norm(tail - stop.point)) <= p.red_light_radius_m \
-                    and self.signals.state(stop, t) == RED:
-                self.infractions[RED_LIGHT].append(
-                    f"Agent ran a red light {stop.name} at {self._where(stop.point)}")
+            self.last_light = None  # another light passed: a red one counts again
+            if (
+                float(fwd @ d) > 0
+                and float(np.linalg.norm(tail - stop.point)) <= p.red_light_radius_m
+                and self.signals.state(stop, t) == RED
+            ):
+                self.infractions[RED_LIGHT].append(f"Agent ran a red light {stop.name} at {self._where(stop.point)}")
                 self.last_light = stop
 
     def _something_ahead(self, ego: Vehicle, road) -> bool:

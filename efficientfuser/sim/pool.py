@@ -1,17 +1,26 @@
 """Routes driven on worker processes: each worker is set up once (its own simulator and
 driver) and then drives the routes it is handed."""
+
 from __future__ import annotations
 
 import multiprocessing as mp
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 from tqdm import tqdm
 
 from efficientfuser.sim.suites import Route
 
 
-def map_routes(fn: Callable, routes: list[Route], init: Callable, job, workers: int, desc: str,
-               progress: bool, ordered: bool = True) -> Iterator:
+def map_routes(
+    fn: Callable,
+    routes: list[Route],
+    init: Callable,
+    job,
+    workers: int,
+    desc: str,
+    progress: bool,
+    ordered: bool = True,
+) -> Iterator:
     """``fn(route)`` for each route, on ``workers`` spawned processes (each set up by
     ``init(job)``) or here; yields the results, in route order when ``ordered``."""
     bar = tqdm(total=len(routes), desc=desc, disable=not progress)

@@ -1,4 +1,5 @@
 """A Markdown report of closed-loop runs: score table, infraction chart, a GIF of one route."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,19 +13,24 @@ from efficientfuser.sim.route_gif import route_gif
 
 def score_table(summaries: dict[str, dict]) -> str:
     """Markdown table of the summaries; DS with its standard error over the routes driven."""
-    lines = ["| policy | DS ± s.e. | RC | penalty | routes | vehicle collisions / km | red lights / km |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| policy | DS ± s.e. | RC | penalty | routes | vehicle collisions / km | red lights / km |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, s in summaries.items():
         per_km = s.get("infractions_per_km_pooled", {})
         se = s.get("driving_score_stderr")
         ds = f"{s['driving_score']:.1f}" + (f" ± {se:.1f}" if se is not None else "")
-        lines.append(f"| {name} | {ds} | {s['route_completion']:.1f} | {s['infraction_penalty']:.3f} | "
-                     f"{s['routes']} | {per_km.get('collisions_vehicle', 0.0):.2f} | {per_km.get('red_light', 0.0):.2f} |")
+        lines.append(
+            f"| {name} | {ds} | {s['route_completion']:.1f} | {s['infraction_penalty']:.3f} | "
+            f"{s['routes']} | {per_km.get('collisions_vehicle', 0.0):.2f} | {per_km.get('red_light', 0.0):.2f} |"
+        )
     return "\n".join(lines)
 
 
-def write_report(folder: Path, summaries: dict[str, dict], suite: str,
-                 gif_driver: Optional[DriverSpec] = None, notes: str = "") -> Path:
+def write_report(
+    folder: Path, summaries: dict[str, dict], suite: str, gif_driver: Optional[DriverSpec] = None, notes: str = ""
+) -> Path:
     """``folder/report.md``: the score table, each policy's infraction chart and, with
     ``gif_driver``, a GIF of the suite's first route driven by it."""
     folder = Path(folder)

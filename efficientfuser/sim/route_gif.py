@@ -1,4 +1,5 @@
 """One route driven with its camera frames kept, and those frames as a GIF (front | focus)."""
+
 from __future__ import annotations
 
 from pathlib import Path

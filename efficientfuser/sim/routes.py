@@ -11,10 +11,10 @@ road between them, so its plan has a point at each arm of the ring; here that is
 ``junction_lanes`` option: a point at every lane boundary inside a junction (the ring's arcs
 from arm to arm; an intersection turn is one lane and gains none).
 """
+
 from __future__ import annotations
 
 import functools
-
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,10 +41,10 @@ def heading_to_compass(heading: float) -> float:
 
 @dataclass
 class Projection:
-    s: float            # distance along the route (m)
-    lateral: float      # signed offset from the centre line (m, + = right of travel)
-    index: int          # dense point index
-    lane_pos: int       # index into RoutePath.lanes
+    s: float  # distance along the route (m)
+    lateral: float  # signed offset from the centre line (m, + = right of travel)
+    index: int  # dense point index
+    lane_pos: int  # index into RoutePath.lanes
 
 
 class RoutePath:
@@ -53,8 +53,7 @@ class RoutePath:
 
     STEP = 1.0
 
-    def __init__(self, road_map: RoadMap, lanes: list[LaneIndex], start_s: float = 0.0,
-                 end_s: float = -0.0) -> None:
+    def __init__(self, road_map: RoadMap, lanes: list[LaneIndex], start_s: float = 0.0, end_s: float = -0.0) -> None:
         self.map = road_map
         self.lanes = list(lanes)
         pts, heads, lane_ids, cmds, widths = [], [], [], [], []
@@ -100,7 +99,7 @@ class RoutePath:
             if abs(change) < np.radians(30):
                 cmd = STRAIGHT
             elif abs(change) > np.radians(150):
-                cmd = LEFT            # a U-turn is a left turn in right-hand traffic
+                cmd = LEFT  # a U-turn is a left turn in right-hand traffic
             else:
                 cmd = RIGHT if change > 0 else LEFT
             for k in range(i, j + 1):
@@ -150,8 +149,7 @@ class RoutePath:
     def command_at(self, s: float) -> int:
         return int(self.command[self.index_at(s)])
 
-    def global_plan(self, spacing: float = 50.0, junction_lanes: bool = False
-                    ) -> list[tuple[tuple[float, float], int]]:
+    def global_plan(self, spacing: float = 50.0, junction_lanes: bool = False) -> list[tuple[tuple[float, float], int]]:
         """[((north, east), RoadOption), ...] downsampled like the leaderboard's global plan;
         ``junction_lanes``: also the first point of each further lane inside a junction."""
         keep, prev, dist = [], None, 0.0
@@ -160,8 +158,13 @@ class RoutePath:
             opt = int(self.command[i])
             if i > 0:
                 dist += float(self.s[i] - self.s[i - 1])
-            ring = (junction_lanes and i > 0 and self.lane_id[i] != self.lane_id[i - 1]
-                    and opt != LANEFOLLOW and int(self.command[i - 1]) != LANEFOLLOW)
+            ring = (
+                junction_lanes
+                and i > 0
+                and self.lane_id[i] != self.lane_id[i - 1]
+                and opt != LANEFOLLOW
+                and int(self.command[i - 1]) != LANEFOLLOW
+            )
             if i == 0 or opt != prev or dist > spacing or i == last or ring:
                 keep.append(i)
                 dist = 0.0

@@ -7,6 +7,7 @@ roundabout exits 1-3, ramp merge) mirrors Town05 Short; ``sim-long`` (10 routes,
 3-5 junctions of a chain or a 2x3 grid, two of each map's intersections signalised) mirrors
 Town05 Long.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -36,15 +37,15 @@ DENSITIES = {
 
 @dataclass(frozen=True)
 class Route:
-    route_id: str                 # e.g. "sim-short_07"
+    route_id: str  # e.g. "sim-short_07"
     index: int
-    scenario: str                 # intersection-left, roundabout-exit2, merge-ramp, long, ...
+    scenario: str  # intersection-left, roundabout-exit2, merge-ramp, long, ...
     map_name: str
-    nodes: tuple[str, ...]        # key nodes; the planned lanes are shortest paths between them
+    nodes: tuple[str, ...]  # key nodes; the planned lanes are shortest paths between them
     seed: int
     density: str = "medium"
-    start_s: float = 45.0         # ego start, metres along the first lane
-    end_s: float = 40.0           # route end, metres along the last lane
+    start_s: float = 45.0  # ego start, metres along the first lane
+    end_s: float = 40.0  # route end, metres along the last lane
     traffic_override: Traffic | None = field(default=None, compare=False)
 
     @property
@@ -57,7 +58,7 @@ class Route:
     def path(self) -> RoutePath:
         return RoutePath(get_map(self.map_name), self.lanes(), self.start_s, self.end_s)
 
-    def with_(self, **changes) -> "Route":
+    def with_(self, **changes) -> Route:
         data = {f: getattr(self, f) for f in self.__dataclass_fields__}
         data.update(changes)
         return Route(**data)
@@ -79,12 +80,12 @@ TRAFFIC_SEED0: dict[str, int] = {
     "heldout-waiting": 80_000,
 }
 DATA_USES = ("expert", "interventions", "heldout")
-REPETITION_SEED_STEP = 7919    # repetition k of a suite drives its routes on seed + k x this
+REPETITION_SEED_STEP = 7919  # repetition k of a suite drives its routes on seed + k x this
 
 
-_TURN_EXIT = {"right": -1, "straight": 2, "left": 1}   # exit arm = (entry arm + offset) % 4
+_TURN_EXIT = {"right": -1, "straight": 2, "left": 1}  # exit arm = (entry arm + offset) % 4
 _DENS = ("low", "medium", "high")
-_SIGNALISED = (1, 3, 5)    # of each turn's 7 intersection routes, these have traffic lights
+_SIGNALISED = (1, 3, 5)  # of each turn's 7 intersection routes, these have traffic lights
 
 
 def _short_routes() -> list[Route]:
@@ -92,21 +93,34 @@ def _short_routes() -> list[Route]:
 
     def add(scenario, map_name, nodes, density, **kw):
         i = len(routes)
-        routes.append(Route(f"sim-short_{i:02d}", i, scenario, map_name, tuple(nodes),
-                            seed=TRAFFIC_SEED0["sim-short"] + i, density=density, **kw))
+        routes.append(
+            Route(
+                f"sim-short_{i:02d}",
+                i,
+                scenario,
+                map_name,
+                tuple(nodes),
+                seed=TRAFFIC_SEED0["sim-short"] + i,
+                density=density,
+                **kw,
+            )
+        )
 
     for turn in ("left", "straight", "right"):
         for j in range(7):
             arm = (j + {"left": 0, "straight": 1, "right": 2}[turn]) % 4
             dest = (arm + _TURN_EXIT[turn]) % 4
             signal = j in _SIGNALISED
-            add(f"{'signal' if signal else 'intersection'}-{turn}", "signal" if signal else "intersection",
-                (f"J00:s{arm}", f"J00:t{dest}"), _DENS[(j + len(routes)) % 3])
+            add(
+                f"{'signal' if signal else 'intersection'}-{turn}",
+                "signal" if signal else "intersection",
+                (f"J00:s{arm}", f"J00:t{dest}"),
+                _DENS[(j + len(routes)) % 3],
+            )
     for j in range(6):
         arm, exit_no = j % 4, 1 + j % 3
-        dest = (arm - exit_no) % 4            # exits counted counter-clockwise from the entry
-        add(f"roundabout-exit{exit_no}", "roundabout", (f"J00:s{arm}", f"J00:t{dest}"),
-            _DENS[(j + 1) % 3])
+        dest = (arm - exit_no) % 4  # exits counted counter-clockwise from the entry
+        add(f"roundabout-exit{exit_no}", "roundabout", (f"J00:s{arm}", f"J00:t{dest}"), _DENS[(j + 1) % 3])
     for j in range(3):
         add("merge-ramp", "merge", ("M:r", "M:c"), _DENS[j % 3], start_s=15.0, end_s=80.0)
     for j in range(2):
@@ -127,9 +141,20 @@ def _long_routes() -> list[Route]:
         ("grid", ("J00:s2", "J00:x0", "J10:x3", "J11:x2", "J01:x3", "J02:t3"), "high"),
         ("grid", ("J12:s3", "J12:x1", "J11:x2", "J01:x1", "J00:t2"), "medium"),
     ]
-    return [Route(f"sim-long_{i:02d}", i, "long", m, nodes, seed=TRAFFIC_SEED0["sim-long"] + i, density=d,
-                  start_s=25.0, end_s=40.0)
-            for i, (m, nodes, d) in enumerate(specs)]
+    return [
+        Route(
+            f"sim-long_{i:02d}",
+            i,
+            "long",
+            m,
+            nodes,
+            seed=TRAFFIC_SEED0["sim-long"] + i,
+            density=d,
+            start_s=25.0,
+            end_s=40.0,
+        )
+        for i, (m, nodes, d) in enumerate(specs)
+    ]
 
 
 SUITES = {"sim-short": _short_routes, "sim-long": _long_routes}
@@ -142,8 +167,7 @@ def get_suite(name: str) -> list[Route]:
     return SUITES[name]()
 
 
-def training_routes(n: int, seed0: int = TRAFFIC_SEED0["expert"], waiting: bool = False,
-                    start: int = 0) -> list[Route]:
+def training_routes(n: int, seed0: int = TRAFFIC_SEED0["expert"], waiting: bool = False, start: int = 0) -> list[Route]:
     """Routes ``start`` .. ``start + n - 1`` for data collection, route i on seed ``seed0`` + i
     (a block of :data:`TRAFFIC_SEED0`, disjoint from the suites'). The same scenario and traffic
     mix as sim-short: the first 32 take its routes with their densities, each further lap moves
@@ -156,8 +180,9 @@ def training_routes(n: int, seed0: int = TRAFFIC_SEED0["expert"], waiting: bool 
         r = base[i % len(base)]
         lap = i // len(base)
         density = "high" if waiting else _DENS[(_DENS.index(r.density) + lap) % 3]
-        out.append(r.with_(route_id=f"train{'-wait' if waiting else ''}_{i:04d}", index=i,
-                           seed=seed0 + i, density=density))
+        out.append(
+            r.with_(route_id=f"train{'-wait' if waiting else ''}_{i:04d}", index=i, seed=seed0 + i, density=density)
+        )
     return out
 
 
@@ -166,9 +191,9 @@ def data_routes(use: str, episodes: int, waiting_episodes: int, block: int = 0) 
     ``waiting_episodes`` waiting ones, each on its own seeds of :data:`TRAFFIC_SEED0`. Block
     ``block`` takes the routes ``block`` x ``episodes`` onwards (and ``block`` x
     ``waiting_episodes`` onwards of the waiting ones): other traffic, other scenarios."""
-    return (training_routes(episodes, seed0=TRAFFIC_SEED0[use], start=block * episodes)
-            + training_routes(waiting_episodes, seed0=TRAFFIC_SEED0[f"{use}-waiting"], waiting=True,
-                              start=block * waiting_episodes))
+    return training_routes(episodes, seed0=TRAFFIC_SEED0[use], start=block * episodes) + training_routes(
+        waiting_episodes, seed0=TRAFFIC_SEED0[f"{use}-waiting"], waiting=True, start=block * waiting_episodes
+    )
 
 
 def repeated(routes: list[Route], repetitions: int) -> list[Route]:
@@ -176,7 +201,13 @@ def repeated(routes: list[Route], repetitions: int) -> list[Route]:
     out = []
     for rep in range(repetitions):
         for r in routes:
-            out.append(r if rep == 0 else r.with_(route_id=f"{r.route_id}_rep{rep}",
-                                                   seed=r.seed + REPETITION_SEED_STEP * rep,
-                                                   index=r.index + rep * len(routes)))
+            out.append(
+                r
+                if rep == 0
+                else r.with_(
+                    route_id=f"{r.route_id}_rep{rep}",
+                    seed=r.seed + REPETITION_SEED_STEP * rep,
+                    index=r.index + rep * len(routes),
+                )
+            )
     return out

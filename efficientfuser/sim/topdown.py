@@ -5,6 +5,7 @@ lanes grey, white lane markings); each frame samples that raster along the ego's
 numpy (nearest neighbour) and fills the vehicles' rectangles on top. Rows run from ahead (top)
 to behind (bottom), columns from the ego's left to its right, so the ego drives "up".
 """
+
 from __future__ import annotations
 
 import os
@@ -13,7 +14,7 @@ from functools import lru_cache
 import numpy as np
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
-if os.environ.get("SDL_VIDEODRIVER") == "dummy":   # "dummy" renders black frames
+if os.environ.get("SDL_VIDEODRIVER") == "dummy":  # "dummy" renders black frames
     os.environ["SDL_VIDEODRIVER"] = "offscreen"
 import pygame  # noqa: E402
 from highway_env.road.lane import LineType  # noqa: E402
@@ -25,11 +26,11 @@ ROAD = (110, 110, 110)
 MARKING = (235, 235, 235)
 EGO = (40, 90, 230)
 OTHER = (235, 190, 40)
-TRAIL = (150, 125, 45)    # where the other vehicles were (SimConfig.trail_s)
+TRAIL = (150, 125, 45)  # where the other vehicles were (SimConfig.trail_s)
 CRASHED = (220, 40, 40)
-KERB = (190, 185, 175)     # the cameras' ground only (RoadRaster details)
+KERB = (190, 185, 175)  # the cameras' ground only (RoadRaster details)
 KERB_M = 0.4
-STOP_LINE_M = 0.5          # width of a stop line's white band
+STOP_LINE_M = 0.5  # width of a stop line's white band
 
 
 class RoadRaster:
@@ -46,7 +47,7 @@ class RoadRaster:
         surf = pygame.Surface((w, h))
         surf.fill(OFFROAD)
         lanes = road_map.network.lanes_list()
-        if details:          # under the road, so that where lanes meet the road covers them
+        if details:  # under the road, so that where lanes meet the road covers them
             self._draw_kerbs(surf, lanes)
         for lane in lanes:
             ss = np.linspace(0.0, lane.length, max(2, int(lane.length / 0.5) + 2))
@@ -54,7 +55,7 @@ class RoadRaster:
             left = [self._px(lane.position(s, -half)) for s in ss]
             right = [self._px(lane.position(s, half)) for s in ss]
             pygame.draw.polygon(surf, ROAD, left + right[::-1])
-        for c, r_in, r_out in road_map.junction_discs:   # keep roundabout islands off-road
+        for c, r_in, _ in road_map.junction_discs:  # keep roundabout islands off-road
             pygame.draw.circle(surf, OFFROAD, self._px(c), r_in * ppm)
             if details:
                 pygame.draw.circle(surf, KERB, self._px(c), r_in * ppm, max(1, int(round(KERB_M * ppm))))
@@ -64,8 +65,7 @@ class RoadRaster:
             for side, kind in zip((-half, half), lane.line_types):
                 if kind == LineType.CONTINUOUS:
                     ss = np.linspace(0.0, lane.length, max(2, int(lane.length) + 2))
-                    pygame.draw.lines(surf, MARKING, False,
-                                      [self._px(lane.position(s, side)) for s in ss], lw)
+                    pygame.draw.lines(surf, MARKING, False, [self._px(lane.position(s, side)) for s in ss], lw)
                 elif kind == LineType.STRIPED:
                     for s in np.arange(0.0, lane.length - 1.0, 6.0):
                         a = self._px(lane.position(s, side))
@@ -76,8 +76,13 @@ class RoadRaster:
                 half = stop.half_span
                 side = np.array([-stop.direction[1], stop.direction[0]])
                 back = stop.point - stop.direction * STOP_LINE_M / 2
-                pygame.draw.line(surf, MARKING, self._px(back - side * half), self._px(back + side * half),
-                                 max(1, int(round(STOP_LINE_M * ppm))))
+                pygame.draw.line(
+                    surf,
+                    MARKING,
+                    self._px(back - side * half),
+                    self._px(back + side * half),
+                    max(1, int(round(STOP_LINE_M * ppm))),
+                )
         self.image = np.ascontiguousarray(pygame.surfarray.array3d(surf).swapaxes(0, 1))
         self.height, self.width = self.image.shape[:2]
 
@@ -108,8 +113,8 @@ class View:
         self.h, self.w = int(size[0]), int(size[1])
         self.ppm = self.h / float(range_m)
         self.ahead = float(ahead_m)
-        rows = (np.arange(self.h) + 0.5)
-        cols = (np.arange(self.w) + 0.5)
+        rows = np.arange(self.h) + 0.5
+        cols = np.arange(self.w) + 0.5
         self.fwd = (self.ahead + (self.h / 2 - rows) / self.ppm)[:, None] * np.ones((1, self.w))
         self.right = np.ones((self.h, 1)) * ((cols - self.w / 2) / self.ppm)[None, :]
 
@@ -163,4 +168,4 @@ def _fill_convex(img: np.ndarray, poly: np.ndarray, color) -> None:
         inside_pos &= cross >= 0
         inside_neg &= cross <= 0
     mask = inside_pos | inside_neg
-    img[r0:r1 + 1, c0:c1 + 1][mask] = color
+    img[r0 : r1 + 1, c0 : c1 + 1][mask] = color

@@ -8,6 +8,7 @@ of the signalised junctions (``sim.lights``) and leaves at the exits.
 stops) with its costly parts computed once per check; ``EgoVehicle`` is the driven car,
 ``TrafficVehicle`` the others. ``sim.world.SimWorld`` drives it and keeps the score.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -81,13 +82,13 @@ class TrafficRoad(RegulatedRoad):
                 if np.linalg.norm(a.position - b.position) > reach:
                     continue
                 if getattr(a, "light_stop", False) or getattr(b, "light_stop", False):
-                    continue                    # it stops at its red light: no conflict
+                    continue  # it stops at its red light: no conflict
                 for v in (a, b):
                     if id(v) not in preds:
                         preds[id(v)] = v.predict_trajectory_constant_speed(times)
                 if self._conflict(a, b, preds[id(a)], preds[id(b)]):
                     loser = self.respect_priorities(a, b)
-                    if self._inside(loser):     # yield before a junction, never inside it
+                    if self._inside(loser):  # yield before a junction, never inside it
                         other = b if loser is a else a
                         loser = other if not self._inside(other) else None
                     if isinstance(loser, ControlledVehicle) and not isinstance(loser, MDPVehicle):
@@ -119,10 +120,10 @@ class TrafficRoad(RegulatedRoad):
         vehicles = self.vehicles
         if len(vehicles) < 2:
             return []
-        pos = np.array([v.position for v in vehicles], dtype=float)              # (n, 2)
-        half = np.array([v.diagonal / 2 for v in vehicles])                       # (n,)
+        pos = np.array([v.position for v in vehicles], dtype=float)  # (n, 2)
+        half = np.array([v.diagonal / 2 for v in vehicles])  # (n,)
         reach = half[:, None] + half[None, :] + np.array([v.speed * dt for v in vehicles])[:, None]
-        dist = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)         # (n, n)
+        dist = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)  # (n, n)
         close = np.triu(dist <= reach + 1e-6, k=1)
         return [(int(i), int(j)) for i, j in zip(*np.nonzero(close))]
 
@@ -161,8 +162,9 @@ class TrafficRoad(RegulatedRoad):
         for p1, h1, p2, h2 in zip(pred1[0], pred1[1], pred2[0], pred2[1]):
             if np.linalg.norm(p2 - p1) > v1.LENGTH:
                 continue
-            if utils.rotated_rectangles_intersect((p1, 1.5 * v1.LENGTH, 0.9 * v1.WIDTH, h1),
-                                                  (p2, 1.5 * v2.LENGTH, 0.9 * v2.WIDTH, h2)):
+            if utils.rotated_rectangles_intersect(
+                (p1, 1.5 * v1.LENGTH, 0.9 * v1.WIDTH, h1), (p2, 1.5 * v2.LENGTH, 0.9 * v2.WIDTH, h2)
+            ):
                 return True
         return False
 
@@ -178,10 +180,29 @@ class TrafficVehicle(IDMVehicle):
     COMFORT_ACC_MAX = 3.0
     COMFORT_ACC_MIN = -4.0
 
-    def __init__(self, road, position, heading=0, speed=0, target_lane_index=None,
-                 target_speed=None, route=None, enable_lane_change=False, timer=None):
-        super().__init__(road, position, heading, speed, target_lane_index, target_speed, route,
-                         enable_lane_change=False, timer=timer)
+    def __init__(
+        self,
+        road,
+        position,
+        heading=0,
+        speed=0,
+        target_lane_index=None,
+        target_speed=None,
+        route=None,
+        enable_lane_change=False,
+        timer=None,
+    ):
+        super().__init__(
+            road,
+            position,
+            heading,
+            speed,
+            target_lane_index,
+            target_speed,
+            route,
+            enable_lane_change=False,
+            timer=timer,
+        )
         self.light_stop = False
 
     def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
@@ -204,7 +225,7 @@ class TrafficVehicle(IDMVehicle):
         gap = self.lane.length - self.lane.local_coordinates(self.position)[0] - self.LENGTH / 2
         v = max(float(self.speed), 0.0)
         if gap < 0 or v * v / (2 * signals.params.traffic_stop_decel) > gap:
-            return None          # too late to stop: through on yellow (or a red just begun)
+            return None  # too late to stop: through on yellow (or a red just begun)
         return float(gap)
 
     def _idm_to_standstill(self, gap: float) -> float:
@@ -212,8 +233,11 @@ class TrafficVehicle(IDMVehicle):
         ``sim.lights.traffic_jam_m`` clear."""
         v = max(float(self.speed), 0.0)
         v0 = max(float(self.target_speed or 0.0), 0.1)
-        s_star = (self.road.signals.params.traffic_jam_m + v * self.TIME_WANTED
-                  + v * v / (2 * np.sqrt(self.COMFORT_ACC_MAX * -self.COMFORT_ACC_MIN)))
+        s_star = (
+            self.road.signals.params.traffic_jam_m
+            + v * self.TIME_WANTED
+            + v * v / (2 * np.sqrt(self.COMFORT_ACC_MAX * -self.COMFORT_ACC_MIN))
+        )
         return float(self.COMFORT_ACC_MAX * (1 - (v / v0) ** self.DELTA - (s_star / max(gap, 0.05)) ** 2))
 
 
@@ -235,13 +259,15 @@ class RouteEnv(AbstractEnv):
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update({
-            "action": {"type": "ContinuousAction"},
-            "simulation_frequency": 15,
-            "policy_frequency": 5,
-            "route": None,
-            "sim": None,
-        })
+        config.update(
+            {
+                "action": {"type": "ContinuousAction"},
+                "simulation_frequency": 15,
+                "policy_frequency": 5,
+                "route": None,
+                "sim": None,
+            }
+        )
         return config
 
     def define_spaces(self) -> None:
@@ -266,15 +292,15 @@ class RouteEnv(AbstractEnv):
         self.route = route
         self.road_map: RoadMap = get_map(route.map_name)
         self.path = route.path()
-        self.road = TrafficRoad(network=self.road_map.network, np_random=self.np_random,
-                                  record_history=False)
+        self.road = TrafficRoad(network=self.road_map.network, np_random=self.np_random, record_history=False)
         self.road.junction_of = self.road_map.junction_of
         self.signals = Signals(self.road_map, self.sim_cfg.lights, int(route.seed))
         self.road.signals, self.road.time = self.signals, 0.0
         lanes = self.path.lanes
         first = self.road_map.lane(lanes[0])
-        ego = EgoVehicle(self.road, first.position(route.start_s, 0.0),
-                         heading=first.heading_at(route.start_s), speed=0.0)
+        ego = EgoVehicle(
+            self.road, first.position(route.start_s, 0.0), heading=first.heading_at(route.start_s), speed=0.0
+        )
         t = self.sim_cfg.traffic
         ego.MIN_SPEED, ego.MAX_SPEED = 0.0, float(self.sim_cfg.max_speed)
         ego.speed = float(min(self.np_random.uniform(*t.ego_start_speed), ego.MAX_SPEED))
@@ -313,8 +339,13 @@ class RouteEnv(AbstractEnv):
         pos = lane.position(s, 0.0)
         if not self._free(pos, self.sim_cfg.traffic.free_radius_m):
             return None
-        v = TrafficVehicle(self.road, pos, heading=lane.heading_at(s), speed=speed,
-                           target_speed=self.road_map.lane(lane_index).speed_limit)
+        v = TrafficVehicle(
+            self.road,
+            pos,
+            heading=lane.heading_at(s),
+            speed=speed,
+            target_speed=self.road_map.lane(lane_index).speed_limit,
+        )
         v.route = self._route_for(lane_index)
         v.target_lane_index = lane_index
         v.randomize_behavior()
@@ -341,7 +372,9 @@ class RouteEnv(AbstractEnv):
         little way along a road between junctions."""
         t = self.sim_cfg.traffic
         lane = self.road_map.lane(li)
-        return 0.0 if li[0] in self.road_map.entry_nodes else float(min(lane.length * t.spawn_along, t.spawn_along_max_m))
+        return (
+            0.0 if li[0] in self.road_map.entry_nodes else float(min(lane.length * t.spawn_along, t.spawn_along_max_m))
+        )
 
     def _spawn_at(self, li: tuple, s: float, initial: bool) -> None:
         """The one spawn rule: a car at ``s`` on ``li`` when that is far enough from the ego (the
@@ -353,7 +386,7 @@ class RouteEnv(AbstractEnv):
         min_d = t.initial_min_distance_m if initial else t.spawn_min_distance_m
         if d < min_d or d > self.sim_cfg.spawn_radius_m:
             return
-        if initial and li == self.path.lanes[0] and s < self.route.start_s:   # nobody right behind the ego
+        if initial and li == self.path.lanes[0] and s < self.route.start_s:  # nobody right behind the ego
             return
         self._add_vehicle(li, s, float(self.np_random.uniform(*t.speed)))
 
@@ -389,7 +422,7 @@ class RouteEnv(AbstractEnv):
         self._add_vehicle(li, float(np.clip(s, 0.0, lane.length - 3.0)), speed)
 
     def step(self, action):
-        self.road.time = float(self.time)     # the lights' clock during this step
+        self.road.time = float(self.time)  # the lights' clock during this step
         out = super().step(action)
         self.road.time = float(self.time)
         self._manage_traffic()
@@ -397,8 +430,8 @@ class RouteEnv(AbstractEnv):
 
     def _manage_traffic(self) -> None:
         """Take away the cars that are far, at a route's end, stuck in a gridlock (standing, but
-        not at a red light) or crashed into each other; then new cars at each spawn lane's spawn point, ``Route.traffic.rate``
-        a second per lane on average, up to ``sim.max_vehicles``."""
+        not at a red light) or crashed into each other; then new cars at each spawn lane's spawn
+        point, ``Route.traffic.rate`` a second per lane on average, up to ``sim.max_vehicles``."""
         t = self.sim_cfg.traffic
         ego = self.vehicle
         keep = []
@@ -408,10 +441,12 @@ class RouteEnv(AbstractEnv):
                 continue
             lane = v.lane
             far = np.linalg.norm(v.position - ego.position) > self.sim_cfg.spawn_radius_m + t.leave_beyond_m
-            at_end = (v.lane_index[1] in self.road_map.exit_nodes
-                      and lane.local_coordinates(v.position)[0] > lane.length - t.leave_at_end_m)
+            at_end = (
+                v.lane_index[1] in self.road_map.exit_nodes
+                and lane.local_coordinates(v.position)[0] > lane.length - t.leave_at_end_m
+            )
             dt = 1.0 / self.config["policy_frequency"]
-            slow = v.speed < t.stopped_speed and not getattr(v, "light_stop", False)   # not waiting for green
+            slow = v.speed < t.stopped_speed and not getattr(v, "light_stop", False)  # not waiting for green
             v.stopped_for = getattr(v, "stopped_for", 0.0) + dt if slow else 0.0
             v.crashed_for = getattr(v, "crashed_for", 0.0) + dt if v.crashed else 0.0
             stuck = v.stopped_for > t.stuck_s or v.crashed_for > t.crashed_s

@@ -23,18 +23,20 @@ The world: ``SimWorld`` (one reusable simulator: ``reset(route)``, ``step(contro
 the route's score from ``sim.monitor.InfractionMonitor``), ``Observation`` (what a driver is
 given each step), and :func:`run_episode`, the one episode loop.
 """
+
 from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import Any, Optional
 
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-from efficientfuser.control.planner import RoutePlanner
 from efficientfuser.config import AgentConfig, Config, SimConfig
+from efficientfuser.control.planner import RoutePlanner
 from efficientfuser.eval.records import OUTSIDE_ROUTE_LANES, make_record
 from efficientfuser.rig import Rig, camera_rig
 from efficientfuser.sim import camera, topdown
@@ -60,15 +62,15 @@ class Privileged:
 
 @dataclass
 class Observation:
-    front_rgb: Optional[np.ndarray]       # (H, W, 3) uint8, front camera or main view (None: not drawn)
-    focus_rgb: Optional[np.ndarray]       # (h, w, 3) uint8, narrow camera or zoomed view (None:
-                                          # none, the policy cuts the focus view from the front)
-    speed: float                          # m/s
-    position: tuple[float, float]         # (north, east) m, GPS-like
-    compass: float                        # rad, clockwise from north
-    timestamp: float                      # s since the route started
-    command: int                          # RoadOption of the current target (1..4)
-    target_point: tuple[float, float]     # (north, east) m of the current plan target
+    front_rgb: Optional[np.ndarray]  # (H, W, 3) uint8, front camera or main view (None: not drawn)
+    focus_rgb: Optional[np.ndarray]  # (h, w, 3) uint8, narrow camera or zoomed view (None:
+    # none, the policy cuts the focus view from the front)
+    speed: float  # m/s
+    position: tuple[float, float]  # (north, east) m, GPS-like
+    compass: float  # rad, clockwise from north
+    timestamp: float  # s since the route started
+    command: int  # RoadOption of the current target (1..4)
+    target_point: tuple[float, float]  # (north, east) m of the current plan target
     privileged: Optional[Privileged] = field(default=None, repr=False)
 
 
@@ -90,20 +92,28 @@ class SimWorld:
     cameras drawn when ``sim.views`` is "camera" (``efficientfuser.rig.camera_rig`` of the
     recipe; default: that of the defaults with this ``sim`` and ``agent``)."""
 
-    def __init__(self, cfg: SimConfig | None = None, agent: AgentConfig | None = None,
-                 rig: Optional[Rig] = None) -> None:
+    def __init__(
+        self, cfg: SimConfig | None = None, agent: AgentConfig | None = None, rig: Optional[Rig] = None
+    ) -> None:
         self.cfg = cfg or SimConfig()
         self.agent = agent or AgentConfig()
         a_lim = max(self.cfg.max_accel, self.cfg.max_brake)
-        self.env = RouteEnv(config={
-            "sim": self.cfg,
-            "simulation_frequency": self.cfg.simulation_frequency,
-            "policy_frequency": self.cfg.policy_frequency,
-            "action": {"type": "ContinuousAction", "acceleration_range": (-a_lim, a_lim),
-                       "steering_range": (-self.cfg.max_steer_rad, self.cfg.max_steer_rad),
-                       "speed_range": (0.0, self.cfg.max_speed), "longitudinal": True,
-                       "lateral": True, "clip": True},
-        })
+        self.env = RouteEnv(
+            config={
+                "sim": self.cfg,
+                "simulation_frequency": self.cfg.simulation_frequency,
+                "policy_frequency": self.cfg.policy_frequency,
+                "action": {
+                    "type": "ContinuousAction",
+                    "acceleration_range": (-a_lim, a_lim),
+                    "steering_range": (-self.cfg.max_steer_rad, self.cfg.max_steer_rad),
+                    "speed_range": (0.0, self.cfg.max_speed),
+                    "longitudinal": True,
+                    "lateral": True,
+                    "clip": True,
+                },
+            }
+        )
         self.rig = rig
         if self.cfg.views == "camera":
             if rig is None:
@@ -118,7 +128,7 @@ class SimWorld:
         self.steps = 0
         # id(vehicle) -> (vehicle, its corners at the last sim.trail_steps policy steps, oldest first)
         self._trail: dict[int, tuple[Vehicle, deque]] = {}
-        self.draw_views = True      # False: observations carry no images (front_rgb None)
+        self.draw_views = True  # False: observations carry no images (front_rgb None)
 
     # -- episode
     def reset(self, route: Route) -> Observation:
@@ -171,8 +181,11 @@ class SimWorld:
 
     def _drawn_vehicles(self) -> list[Vehicle]:
         ego = self.ego
-        return [v for v in self.env.road.vehicles if (v is not ego or self.cfg.draw_ego)
-                and np.linalg.norm(v.position - ego.position) <= 90]
+        return [
+            v
+            for v in self.env.road.vehicles
+            if (v is not ego or self.cfg.draw_ego) and np.linalg.norm(v.position - ego.position) <= 90
+        ]
 
     def views(self) -> tuple[np.ndarray, Optional[np.ndarray]]:
         """(main, focus) images of this step: the rig's front and focus cameras (focus None
@@ -201,10 +214,12 @@ class SimWorld:
             if v.crashed:
                 color = topdown.CRASHED
             boxes.append((topdown.vehicle_corners(v.position, v.heading, v.LENGTH, v.WIDTH), color))
-        main = self.main_view.render(topdown.get_raster(self.route.map_name, self.main_view.ppm),
-                                     ego.position, ego.heading, boxes)
-        focus = self.focus_view.render(topdown.get_raster(self.route.map_name, self.focus_view.ppm),
-                                       ego.position, ego.heading, boxes)
+        main = self.main_view.render(
+            topdown.get_raster(self.route.map_name, self.main_view.ppm), ego.position, ego.heading, boxes
+        )
+        focus = self.focus_view.render(
+            topdown.get_raster(self.route.map_name, self.focus_view.ppm), ego.position, ego.heading, boxes
+        )
         return main, focus
 
     def observe(self) -> Observation:
@@ -213,21 +228,33 @@ class SimWorld:
         ne = world_to_ne(ego.position)
         target, command = self.planner.run_step(ne)
         return Observation(
-            front_rgb=main, focus_rgb=focus, speed=float(ego.speed),
-            position=(float(ne[0]), float(ne[1])), compass=heading_to_compass(ego.heading),
-            timestamp=float(self.t), command=int(command),
+            front_rgb=main,
+            focus_rgb=focus,
+            speed=float(ego.speed),
+            position=(float(ne[0]), float(ne[1])),
+            compass=heading_to_compass(ego.heading),
+            timestamp=float(self.t),
+            command=int(command),
             target_point=(float(target[0]), float(target[1])),
-            privileged=Privileged(self.env.road, ego, self.path, self.env.road_map, self.env.signals))
+            privileged=Privileged(self.env.road, ego, self.path, self.env.road_map, self.env.signals),
+        )
 
-    def result(self) -> "EpisodeResult":
+    def result(self) -> EpisodeResult:
         m = self.monitor
         return EpisodeResult(
-            route_id=self.route.route_id, index=self.route.index, scenario=self.route.scenario,
+            route_id=self.route.route_id,
+            index=self.route.index,
+            scenario=self.route.scenario,
             infractions={k: list(v) for k, v in m.infractions.items()},
-            route_completion=m.route_completion, route_length=float(self.path.length),
-            duration_game=float(self.t), duration_system=float(time.perf_counter() - self._wall0),
-            outside_lanes_percent=m.outside_percent, completed=m.completed, crashed=m.crashed,
-            steps=self.steps)
+            route_completion=m.route_completion,
+            route_length=float(self.path.length),
+            duration_game=float(self.t),
+            duration_system=float(time.perf_counter() - self._wall0),
+            outside_lanes_percent=m.outside_percent,
+            completed=m.completed,
+            crashed=m.crashed,
+            steps=self.steps,
+        )
 
     def close(self) -> None:
         self.env.close()
@@ -249,28 +276,41 @@ class EpisodeResult:
     completed: bool
     crashed: bool
     steps: int
-    frames: list = field(default_factory=list, repr=False)   # [(front, focus)] if recorded
+    frames: list = field(default_factory=list, repr=False)  # [(front, focus)] if recorded
     controls: list = field(default_factory=list, repr=False)  # [(throttle, steer, brake)]
 
     def record_kwargs(self) -> dict:
-        return dict(route_id=self.route_id, index=self.index, infractions=self.infractions,
-                    route_completion=self.route_completion, route_length=self.route_length,
-                    duration_game=self.duration_game, duration_system=self.duration_system,
-                    outside_lanes_percent=self.outside_lanes_percent)
+        return dict(
+            route_id=self.route_id,
+            index=self.index,
+            infractions=self.infractions,
+            route_completion=self.route_completion,
+            route_length=self.route_length,
+            duration_game=self.duration_game,
+            duration_system=self.duration_system,
+            outside_lanes_percent=self.outside_lanes_percent,
+        )
 
     def to_record(self) -> dict:
         kw = self.record_kwargs()
         infractions = dict(kw.pop("infractions"))
-        infractions[OUTSIDE_ROUTE_LANES] = []   # make_record writes it from the percentage
+        infractions[OUTSIDE_ROUTE_LANES] = []  # make_record writes it from the percentage
         return make_record(infractions=infractions, **kw)
 
 
-RUN_ON_CONTROL = (0.0, 0.0, 0.0)   # past the route's end: coast straight on
+RUN_ON_CONTROL = (0.0, 0.0, 0.0)  # past the route's end: coast straight on
 
 
-def run_episode(route: Route, driver, sim_cfg: SimConfig | None = None, record_frames: bool = False,
-                on_step: Optional[Callable] = None, world: Optional[SimWorld] = None,
-                views: Optional[bool] = None, run_on: int = 0) -> EpisodeResult:
+def run_episode(
+    route: Route,
+    driver,
+    sim_cfg: SimConfig | None = None,
+    record_frames: bool = False,
+    on_step: Optional[Callable] = None,
+    world: Optional[SimWorld] = None,
+    views: Optional[bool] = None,
+    run_on: int = 0,
+) -> EpisodeResult:
     """Drive ``route`` with ``driver`` (``reset()``, ``set_route(plan)``, ``step(obs) ->
     (throttle, steer, brake)``) until the route ends: the one episode loop of evaluation and
     data collection. ``on_step(obs, control, world)`` is called after each control, before the

@@ -14,6 +14,7 @@ Terms (weights in ``train.loss``; docs/method.md gives each one's source):
 - loss_estimator: L1 between the predicted and the actual per-sample waypoint and control
   losses (the actual ones detached), which is what Prefer (eq. 4) is computed from.
 """
+
 from __future__ import annotations
 
 import logging
@@ -30,7 +31,7 @@ _warned_no_feature = False
 
 def _beta_kl(gt_alpha, gt_beta, alpha, beta) -> torch.Tensor:
     """(..., 2) -> (...) : 0.5 KL on acc + 0.5 KL on steer."""
-    kl = kl_divergence(Beta(gt_alpha, gt_beta), Beta(alpha, beta))     # (..., 2)
+    kl = kl_divergence(Beta(gt_alpha, gt_beta), Beta(alpha, beta))  # (..., 2)
     return 0.5 * kl[..., 0] + 0.5 * kl[..., 1]
 
 
@@ -71,18 +72,32 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (values * mask).sum() / mask.sum().clamp_min(1.0)
 
 
-def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
-                   weights: LossConfig) -> dict[str, torch.Tensor]:
+def compute_losses(
+    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], weights: LossConfig
+) -> dict[str, torch.Tensor]:
     """All terms and their weighted sum ``total``; every value is a scalar tensor."""
     global _warned_no_feature
-    wp_per = (out["waypoints"] - batch["waypoints"]).abs().mean(dim=(1, 2))            # (B,)
+    wp_per = (out["waypoints"] - batch["waypoints"]).abs().mean(dim=(1, 2))  # (B,)
     kappa = weights.action_concentration
-    ctrl_per = _control_loss(batch["action"], batch["action_alpha"], batch["action_beta"],
-                             batch["has_dist"], out["alpha"], out["beta"], kappa)       # (B,)
+    ctrl_per = _control_loss(
+        batch["action"],
+        batch["action_alpha"],
+        batch["action_beta"],
+        batch["has_dist"],
+        out["alpha"],
+        out["beta"],
+        kappa,
+    )  # (B,)
     steps = out["future_alpha"].shape[1]
-    fut = _control_loss(batch["future_action"][:, :steps], batch["future_alpha"][:, :steps],
-                        batch["future_beta"][:, :steps], batch["future_has_dist"][:, :steps],
-                        out["future_alpha"], out["future_beta"], kappa)                 # (B, F)
+    fut = _control_loss(
+        batch["future_action"][:, :steps],
+        batch["future_alpha"][:, :steps],
+        batch["future_beta"][:, :steps],
+        batch["future_has_dist"][:, :steps],
+        out["future_alpha"],
+        out["future_beta"],
+        kappa,
+    )  # (B, F)
     losses = {
         "waypoint": wp_per.mean(),
         "control": ctrl_per.mean(),
@@ -99,12 +114,15 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     losses["traj_feature"] = _masked_mean(((out["traj_feature"] - batch["feature"]) ** 2).mean(-1), has_feature)
     f_mask = batch["future_has_feature"][:, :steps]
     losses["future_feature"] = _masked_mean(
-        ((out["future_feature"] - batch["future_feature"][:, :steps]) ** 2).mean(-1), f_mask)
+        ((out["future_feature"] - batch["future_feature"][:, :steps]) ** 2).mean(-1), f_mask
+    )
     value = batch["value"].reshape(-1, 1)
-    losses["value"] = _masked_mean(((out["value_traj"] - value) ** 2 + (out["value_ctrl"] - value) ** 2)[:, 0],
-                                   batch["has_value"])
-    est = ((out["pred_loss_waypoint"][:, 0] - wp_per.detach()).abs()
-           + (out["pred_loss_control"][:, 0] - ctrl_per.detach()).abs())
+    losses["value"] = _masked_mean(
+        ((out["value_traj"] - value) ** 2 + (out["value_ctrl"] - value) ** 2)[:, 0], batch["has_value"]
+    )
+    est = (out["pred_loss_waypoint"][:, 0] - wp_per.detach()).abs() + (
+        out["pred_loss_control"][:, 0] - ctrl_per.detach()
+    ).abs()
     losses["loss_estimator"] = est.mean()
     losses["total"] = sum(getattr(weights, k) * v for k, v in losses.items())
     return losses
@@ -117,12 +135,17 @@ def decoded_actions(alpha: torch.Tensor, beta: torch.Tensor, rule: str = "tcp") 
     return torch.as_tensor(actions, dtype=alpha.dtype, device=alpha.device)
 
 
-def tcp_metric(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
-               rule: str = "tcp") -> dict[str, torch.Tensor]:
+def tcp_metric(
+    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], rule: str = "tcp"
+) -> dict[str, torch.Tensor]:
     """TCP's validation metric: waypoint L1 + throttle L1 + 5 x steer L1 + brake L1, the
     actions decoded by ``rule`` as the agent decodes them."""
     act = decoded_actions(out["alpha"], out["beta"], rule)
-    err = (act - batch["action"]).abs().mean(dim=0)                                    # (3,)
+    err = (act - batch["action"]).abs().mean(dim=0)  # (3,)
     wp = (out["waypoints"] - batch["waypoints"]).abs().mean()
-    return {"tcp_metric": wp + err[0] + 5 * err[1] + err[2], "throttle_l1": err[0],
-            "steer_l1": err[1], "brake_l1": err[2]}
+    return {
+        "tcp_metric": wp + err[0] + 5 * err[1] + err[2],
+        "throttle_l1": err[0],
+        "steer_l1": err[1],
+        "brake_l1": err[2],
+    }

@@ -15,6 +15,7 @@ kill at any moment leaves the last complete one; ``--resume`` then continues the
 had not stopped. :func:`check_resume_point` reads a file given to ``--resume`` before anything
 starts, safely (``weights_only=True``), and names what is wrong with it.
 """
+
 from __future__ import annotations
 
 import random
@@ -56,19 +57,23 @@ class ResumePoints(L.Callback):
         self.path = Path(out) / RESUME_FILE
         self.every_epochs, self.every_steps = every_epochs, every_steps
         self.saved_step = -1
-        self.rng: Optional[dict[str, Any]] = None     # restored states, applied at train start
+        self.rng: Optional[dict[str, Any]] = None  # restored states, applied at train start
 
     def _save(self, trainer: L.Trainer) -> None:
         trainer.save_checkpoint(self.path)
         self.saved_step = trainer.global_step
 
-    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs, batch,
-                           batch_idx: int) -> None:
+    def on_train_batch_end(self, trainer: L.Trainer, module: L.LightningModule, outputs, batch, batch_idx: int) -> None:
         step = trainer.global_step
         # the last batch of an epoch is left to the epoch-end point, which follows it and also
         # holds what the epoch end does (validation, the exported weights, the schedule's step)
-        if (self.every_steps and step > 0 and step % self.every_steps == 0 and step != self.saved_step
-                and batch_idx + 1 < trainer.num_training_batches):
+        if (
+            self.every_steps
+            and step > 0
+            and step % self.every_steps == 0
+            and step != self.saved_step
+            and batch_idx + 1 < trainer.num_training_batches
+        ):
             self._save(trainer)
 
     def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
@@ -80,18 +85,25 @@ class ResumePoints(L.Callback):
         # so the RNG continues where the checkpoint left it
         if self.rng is not None:
             torch.set_rng_state(self.rng["torch"])
-            np.random.set_state((self.rng["numpy_kind"], self.rng["numpy_keys"].numpy().astype(np.uint32),
-                                 *self.rng["numpy_rest"]))
+            np.random.set_state(
+                (self.rng["numpy_kind"], self.rng["numpy_keys"].numpy().astype(np.uint32), *self.rng["numpy_rest"])
+            )
             random.setstate(_as_tuples(self.rng["python"]))
             self.rng = None
 
     def state_dict(self) -> dict[str, Any]:
         kind, keys, *rest = np.random.get_state()
         # tensors and plain values only: the checkpoint loads with weights_only=True
-        return {"saved_step": self.saved_step,
-                "rng": {"torch": torch.get_rng_state(), "numpy_kind": kind,
-                        "numpy_keys": torch.from_numpy(keys.astype(np.int64)), "numpy_rest": list(rest),
-                        "python": random.getstate()}}
+        return {
+            "saved_step": self.saved_step,
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "numpy_kind": kind,
+                "numpy_keys": torch.from_numpy(keys.astype(np.int64)),
+                "numpy_rest": list(rest),
+                "python": random.getstate(),
+            },
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.saved_step = int(state.get("saved_step", -1))
@@ -112,15 +124,17 @@ def check_resume_point(path: str | Path, model: torch.nn.Module) -> None:
         raise ResumeError(f"--resume {path}: no such checkpoint file")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:   # refused by weights_only (a foreign pickle), truncated, not torch's
+    except Exception as exc:  # refused by weights_only (a foreign pickle), truncated, not torch's
         text = " ".join(str(exc).split()) or type(exc).__name__
         refusal = re.search(r"WeightsUnpickler error: (.*?)(?: Check the documentation|$)", text)
         reason = f"refused by weights_only=True: {refusal.group(1)}" if refusal else text[:200]
         raise ResumeError(f"--resume {path}: not a readable training checkpoint ({reason})") from None
     missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
     if missing:
-        raise ResumeError(f"--resume {path}: not a training checkpoint (no {', '.join(missing)}; "
-                          f"resume from <run>/{RESUME_FILE.as_posix()}, or start from weights with --init)")
+        raise ResumeError(
+            f"--resume {path}: not a training checkpoint (no {', '.join(missing)}; "
+            f"resume from <run>/{RESUME_FILE.as_posix()}, or start from weights with --init)"
+        )
     weights = state["state_dict"]
     if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
         raise ResumeError(f"--resume {path}: state_dict is not a mapping of names to tensors")

@@ -17,13 +17,15 @@ is written, the data is opened (a dataset without samples is refused), the ``--r
 loss that turns NaN or infinite stops the run before the optimizer step, and no weights that
 are not finite are ever written.
 """
+
 from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
-from typing import Iterator, Optional, Sequence
+from typing import Optional
 
 import lightning as L
 import torch
@@ -48,28 +50,32 @@ class WeightAverage(L.Callback):
     def __init__(self, decay: float):
         self.decay = decay
         self.average: Optional[dict[str, torch.Tensor]] = None
-        self.step = 0                                 # the trainer's global step at the last update
+        self.step = 0  # the trainer's global step at the last update
 
     def on_fit_start(self, trainer: L.Trainer, module: EfficientFuserModule) -> None:
-        if self.average is None:                      # else restored by load_state_dict (resume)
+        if self.average is None:  # else restored by load_state_dict (resume)
             self.average = _copy_state(module.model)
         # the live tensors, paired with their averages once: load_state_dict copies into them in
         # place, so the pairs stay valid; one foreach lerp instead of ~1200 (12 ms -> 3 ms a step)
         live = module.model.state_dict()
         floats = [k for k, v in live.items() if v.is_floating_point()]
         others = [k for k, v in live.items() if not v.is_floating_point()]
-        self._pairs = ([self.average[k] for k in floats], [live[k] for k in floats],
-                       [(self.average[k], live[k]) for k in others])
+        self._pairs = (
+            [self.average[k] for k in floats],
+            [live[k] for k in floats],
+            [(self.average[k], live[k]) for k in others],
+        )
 
     @torch.no_grad()
-    def on_train_batch_end(self, trainer: L.Trainer, module: EfficientFuserModule, outputs, batch,
-                           batch_idx: int) -> None:
-        if trainer.global_step == self.step:          # accumulating gradients: no step taken
+    def on_train_batch_end(
+        self, trainer: L.Trainer, module: EfficientFuserModule, outputs, batch, batch_idx: int
+    ) -> None:
+        if trainer.global_step == self.step:  # accumulating gradients: no step taken
             return
         self.step = trainer.global_step
         averages, values, others = self._pairs
         torch._foreach_lerp_(averages, values, 1.0 - self.decay)
-        for average, value in others:                 # integer buffers (BatchNorm's step count)
+        for average, value in others:  # integer buffers (BatchNorm's step count)
             average.copy_(value)
 
     def _swap_in(self, module: EfficientFuserModule) -> dict[str, torch.Tensor]:
@@ -136,11 +142,13 @@ class ExportWeights(L.Callback):
 def check_finite_weights(model: torch.nn.Module, epoch: int) -> None:
     """Refuse to write weights that are NaN or infinite (checked in one pass per epoch)."""
     values = [t for t in model.state_dict().values() if t.is_floating_point()]
-    largest = torch.stack(torch._foreach_norm(values, float("inf")))   # NaN stays NaN
+    largest = torch.stack(torch._foreach_norm(values, float("inf")))  # NaN stays NaN
     if not bool(torch.isfinite(largest).all()):
         names = [k for k, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
-        raise NonFiniteError(f"weights: {len(names)} tensors not finite after epoch {epoch} ({', '.join(names[:3])}"
-                             f"{', ...' if len(names) > 3 else ''}): training stopped, none written")
+        raise NonFiniteError(
+            f"weights: {len(names)} tensors not finite after epoch {epoch} ({', '.join(names[:3])}"
+            f"{', ...' if len(names) > 3 else ''}): training stopped, none written"
+        )
 
 
 def batch_plan(cfg: Config, world: int) -> tuple[int, int]:
@@ -149,23 +157,32 @@ def batch_plan(cfg: Config, world: int) -> tuple[int, int]:
     per_device = t.micro_batch_size or max(1, t.batch_size // world)
     accumulate = max(1, t.batch_size // (per_device * world))
     if per_device * world * accumulate != t.batch_size:
-        raise ConfigError(f"train.batch_size={t.batch_size} is not a multiple of "
-                          f"micro_batch_size x devices = {per_device} x {world}")
+        raise ConfigError(
+            f"train.batch_size={t.batch_size} is not a multiple of micro_batch_size x devices = {per_device} x {world}"
+        )
     return per_device, accumulate
 
 
-def open_data(cfg: Config, data: DataSpec,
-              val: Optional[DataSpec]) -> tuple[DrivingDataset, Optional[DrivingDataset]]:
+def open_data(cfg: Config, data: DataSpec, val: Optional[DataSpec]) -> tuple[DrivingDataset, Optional[DrivingDataset]]:
     """The training and validation sets, each of one root or several (or list files of them:
     data/roots.py); a missing root, one given twice, or one without samples is refused."""
-    return (DrivingDataset(data, cfg, train=True),
-            DrivingDataset(val, cfg, train=False) if val is not None else None)
+    return (DrivingDataset(data, cfg, train=True), DrivingDataset(val, cfg, train=False) if val is not None else None)
 
 
-def fit(cfg: Config, data: DataSpec, val: Optional[DataSpec] = None, out: Optional[Path] = None,
-        devices: int = 1, num_nodes: int = 1, accelerator: str = "auto", resume: Optional[Path] = None,
-        progress: bool = True, load_pretrained: bool = True, init: Optional[Path] = None,
-        callbacks: Sequence[L.Callback] = ()) -> Path:
+def fit(
+    cfg: Config,
+    data: DataSpec,
+    val: Optional[DataSpec] = None,
+    out: Optional[Path] = None,
+    devices: int = 1,
+    num_nodes: int = 1,
+    accelerator: str = "auto",
+    resume: Optional[Path] = None,
+    progress: bool = True,
+    load_pretrained: bool = True,
+    init: Optional[Path] = None,
+    callbacks: Sequence[L.Callback] = (),
+) -> Path:
     """Train ``cfg`` on ``data`` (a root, or several: data/roots.py), validating on ``val``;
     returns the output folder. ``init``: start from the weights of this checkpoint (loaded
     strictly; a fresh optimizer and schedule, unlike ``resume``). ``callbacks``: Lightning
@@ -201,14 +218,19 @@ def fit(cfg: Config, data: DataSpec, val: Optional[DataSpec] = None, out: Option
         precision=cfg.train.precision,
         accumulate_grad_batches=accumulate,
         check_val_every_n_epoch=cfg.train.val_every,
-        use_distributed_sampler=False,           # EpochSampler shards by rank itself
-        logger=[L.pytorch.loggers.TensorBoardLogger(str(out), name="tb"),
-                L.pytorch.loggers.CSVLogger(str(out), name="csv")],
+        use_distributed_sampler=False,  # EpochSampler shards by rank itself
+        logger=[
+            L.pytorch.loggers.TensorBoardLogger(str(out), name="tb"),
+            L.pytorch.loggers.CSVLogger(str(out), name="csv"),
+        ],
         # ExportWeights before ResumePoints: the point holds the epoch's best metric
-        callbacks=[*([average] if average is not None else []), ExportWeights(out, cfg, average),
-                   ResumePoints(out, cfg.train.checkpoint_every_epochs, cfg.train.checkpoint_every_steps),
-                   *callbacks],
-        enable_checkpointing=False,              # ResumePoints writes them
+        callbacks=[
+            *([average] if average is not None else []),
+            ExportWeights(out, cfg, average),
+            ResumePoints(out, cfg.train.checkpoint_every_epochs, cfg.train.checkpoint_every_steps),
+            *callbacks,
+        ],
+        enable_checkpointing=False,  # ResumePoints writes them
         plugins=[AtomicCheckpointIO()],
         enable_progress_bar=progress,
         enable_model_summary=False,
@@ -217,20 +239,27 @@ def fit(cfg: Config, data: DataSpec, val: Optional[DataSpec] = None, out: Option
         deterministic=False,
     )
     try:
-        trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None,
-                    weights_only=True)
-    except SystemExit:                           # Ctrl-C: Lightning stops and exits with 1
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None, weights_only=True)
+    except SystemExit:  # Ctrl-C: Lightning stops and exits with 1
         if trainer.interrupted and (out / RESUME_FILE).exists():
             log.info("interrupted; continue with --resume %s", out / RESUME_FILE)
         raise
     return out
 
 
-def train_command(*, data: list[str], config: str = "paper", val: Optional[list[str]] = None,
-                  out: Optional[Path] = None,
-                  devices: int = 1, num_nodes: int = 1, accelerator: str = "auto",
-                  resume: Optional[Path] = None, init: Optional[Path] = None,
-                  set: Optional[list[str]] = None) -> int:
+def train_command(
+    *,
+    data: list[str],
+    config: str = "paper",
+    val: Optional[list[str]] = None,
+    out: Optional[Path] = None,
+    devices: int = 1,
+    num_nodes: int = 1,
+    accelerator: str = "auto",
+    resume: Optional[Path] = None,
+    init: Optional[Path] = None,
+    set: Optional[list[str]] = None,
+) -> int:
     """Train on TCP-format data (a packed_data.npy or a folder of route folders).
 
     --data and --val take several roots (--data town01 town01_addition town03), or .txt files
@@ -250,6 +279,9 @@ def train_command(*, data: list[str], config: str = "paper", val: Optional[list[
     torch.set_float32_matmul_precision("high")
     folder = fit(cfg, data, val, out, devices, num_nodes, accelerator, resume, init=init)
     written = [str(folder / name) for name in ("best", "last") if (folder / name / "model.safetensors").exists()]
-    print(f"trained weights: {' and '.join(written)}" if written else
-          f"no weights written to {folder} (the run ended before its first epoch did)")
+    print(
+        f"trained weights: {' and '.join(written)}"
+        if written
+        else f"no weights written to {folder} (the run ended before its first epoch did)"
+    )
     return 0

@@ -21,6 +21,7 @@ What is faked, and how faithfully:
   position and compass heading: BGRA uint8 cameras, GNSS ``[lat, lon, alt]``, 7-value IMU,
   speedometer ``{'speed': m/s}``, each as ``(frame, data)``.
 """
+
 from __future__ import annotations
 
 import datetime
@@ -33,17 +34,18 @@ from typing import Any, Optional
 import numpy as np
 import pytest
 
-GPS_SCALE = (111324.60662786, 111319.490945)   # deg -> m (lat, lon), as data.gps_scale
+GPS_SCALE = (111324.60662786, 111319.490945)  # deg -> m (lat, lon), as data.gps_scale
 
 
 # ----------------------------------------------------------------------------------------------
 # carla
 
+
 class Location:
     def __init__(self, x: float = 0.0, y: float = 0.0, z: float = 0.0):
         self.x, self.y, self.z = float(x), float(y), float(z)
 
-    def distance(self, other: "Location") -> float:
+    def distance(self, other: Location) -> float:
         return math.sqrt((self.x - other.x) ** 2 + (self.y - other.y) ** 2 + (self.z - other.z) ** 2)
 
     def __repr__(self) -> str:
@@ -62,9 +64,16 @@ class Transform:
 
 
 class VehicleControl:
-    def __init__(self, throttle: float = 0.0, steer: float = 0.0, brake: float = 0.0,
-                 hand_brake: bool = False, reverse: bool = False, manual_gear_shift: bool = False,
-                 gear: int = 0):
+    def __init__(
+        self,
+        throttle: float = 0.0,
+        steer: float = 0.0,
+        brake: float = 0.0,
+        hand_brake: bool = False,
+        reverse: bool = False,
+        manual_gear_shift: bool = False,
+        gear: int = 0,
+    ):
         self.throttle, self.steer, self.brake = throttle, steer, brake
         self.hand_brake, self.reverse = hand_brake, reverse
         self.manual_gear_shift, self.gear = manual_gear_shift, gear
@@ -72,6 +81,7 @@ class VehicleControl:
 
 # ----------------------------------------------------------------------------------------------
 # agents.navigation.local_planner
+
 
 class RoadOption(Enum):
     VOID = -1
@@ -85,6 +95,7 @@ class RoadOption(Enum):
 
 # ----------------------------------------------------------------------------------------------
 # leaderboard
+
 
 class Track(Enum):
     SENSORS = "SENSORS"
@@ -185,8 +196,7 @@ class AutonomousAgent:
 
     def set_global_plan(self, global_plan_gps: list, global_plan_world_coord: list) -> None:
         ids = downsample_route(global_plan_world_coord, 50)
-        self._global_plan_world_coord = [(global_plan_world_coord[i][0], global_plan_world_coord[i][1])
-                                         for i in ids]
+        self._global_plan_world_coord = [(global_plan_world_coord[i][0], global_plan_world_coord[i][1]) for i in ids]
         self._global_plan = [global_plan_gps[i] for i in ids]
 
 
@@ -196,8 +206,14 @@ class SensorConfigurationInvalid(Exception):
 
 MAX_ALLOWED_RADIUS_SENSOR = 3.0
 SENSORS_ALLOWED = {
-    "SENSORS": {"sensor.camera.rgb", "sensor.lidar.ray_cast", "sensor.other.radar",
-                "sensor.other.gnss", "sensor.other.imu", "sensor.speedometer"},
+    "SENSORS": {
+        "sensor.camera.rgb",
+        "sensor.lidar.ray_cast",
+        "sensor.other.radar",
+        "sensor.other.gnss",
+        "sensor.other.imu",
+        "sensor.speedometer",
+    },
 }
 SENSORS_ALLOWED["MAP"] = SENSORS_ALLOWED["SENSORS"] | {"sensor.opendrive_map"}
 
@@ -227,6 +243,7 @@ class AgentWrapper:
 # ----------------------------------------------------------------------------------------------
 # installing the fakes
 
+
 def _module(name: str, **attrs: Any) -> types.ModuleType:
     module = types.ModuleType(name)
     module.__dict__.update(attrs)
@@ -237,33 +254,42 @@ def _module(name: str, **attrs: Any) -> types.ModuleType:
 def install(monkeypatch: pytest.MonkeyPatch) -> types.ModuleType:
     """Put the fake modules into ``sys.modules`` for the duration of a test."""
     modules = {
-        "carla": _module("carla", Location=Location, Rotation=Rotation, Transform=Transform,
-                         VehicleControl=VehicleControl),
+        "carla": _module(
+            "carla", Location=Location, Rotation=Rotation, Transform=Transform, VehicleControl=VehicleControl
+        ),
         "agents": _module("agents"),
         "agents.navigation": _module("agents.navigation"),
-        "agents.navigation.local_planner": _module("agents.navigation.local_planner",
-                                                   RoadOption=RoadOption),
+        "agents.navigation.local_planner": _module("agents.navigation.local_planner", RoadOption=RoadOption),
         "srunner": _module("srunner"),
         "srunner.scenariomanager": _module("srunner.scenariomanager"),
         "srunner.scenariomanager.timer": _module("srunner.scenariomanager.timer", GameTime=GameTime),
         "leaderboard": _module("leaderboard"),
         "leaderboard.utils": _module("leaderboard.utils"),
-        "leaderboard.utils.route_manipulation": _module("leaderboard.utils.route_manipulation",
-                                                        downsample_route=downsample_route),
+        "leaderboard.utils.route_manipulation": _module(
+            "leaderboard.utils.route_manipulation", downsample_route=downsample_route
+        ),
         "leaderboard.envs": _module("leaderboard.envs"),
-        "leaderboard.envs.sensor_interface": _module("leaderboard.envs.sensor_interface",
-                                                     SensorInterface=SensorInterface),
+        "leaderboard.envs.sensor_interface": _module(
+            "leaderboard.envs.sensor_interface", SensorInterface=SensorInterface
+        ),
         "leaderboard.autoagents": _module("leaderboard.autoagents"),
         "leaderboard.autoagents.autonomous_agent": _module(
-            "leaderboard.autoagents.autonomous_agent", Track=Track, AutonomousAgent=AutonomousAgent,
-            GameTime=GameTime, downsample_route=downsample_route, SensorInterface=SensorInterface),
+            "leaderboard.autoagents.autonomous_agent",
+            Track=Track,
+            AutonomousAgent=AutonomousAgent,
+            GameTime=GameTime,
+            downsample_route=downsample_route,
+            SensorInterface=SensorInterface,
+        ),
         "leaderboard.autoagents.agent_wrapper": _module(
-            "leaderboard.autoagents.agent_wrapper", AgentWrapper=AgentWrapper,
-            SensorConfigurationInvalid=SensorConfigurationInvalid),
+            "leaderboard.autoagents.agent_wrapper",
+            AgentWrapper=AgentWrapper,
+            SensorConfigurationInvalid=SensorConfigurationInvalid,
+        ),
     }
     for name, module in modules.items():
         monkeypatch.setitem(sys.modules, name, module)
-    for name, module in modules.items():   # packages expose their children as attributes
+    for name, module in modules.items():  # packages expose their children as attributes
         parent, _, child = name.rpartition(".")
         if parent:
             setattr(modules[parent], child, module)
@@ -279,6 +305,7 @@ def fake_leaderboard(monkeypatch: pytest.MonkeyPatch) -> types.ModuleType:
 # ----------------------------------------------------------------------------------------------
 # routes and sensor data as CARLA gives them
 
+
 def world_location(north: float, east: float) -> Location:
     """CARLA 0.9.10 world frame: x east, y south."""
     return Location(x=east, y=-north, z=0.0)
@@ -289,8 +316,7 @@ def gps_of(north: float, east: float) -> dict:
     return {"lat": north / GPS_SCALE[0], "lon": east / GPS_SCALE[1], "z": 0.0}
 
 
-def dense_route(points_ne: list[tuple[float, float]], options: list[RoadOption]
-                ) -> tuple[list, list]:
+def dense_route(points_ne: list[tuple[float, float]], options: list[RoadOption]) -> tuple[list, list]:
     """(global_plan_gps, global_plan_world_coord) as the leaderboard hands them to an agent."""
     gps = [(gps_of(n, e), o) for (n, e), o in zip(points_ne, options)]
     world = [(Transform(world_location(n, e)), o) for (n, e), o in zip(points_ne, options)]
@@ -300,12 +326,20 @@ def dense_route(points_ne: list[tuple[float, float]], options: list[RoadOption]
 class FakeVehicle:
     """Produces ``input_data`` for the sensors of an agent, for a car at a given pose."""
 
-    def __init__(self, sensors: list[dict], north: float = 0.0, east: float = 0.0,
-                 compass: float = 0.0, speed: float = 0.0, frame: int = 1000, colour=(10, 20, 30)):
+    def __init__(
+        self,
+        sensors: list[dict],
+        north: float = 0.0,
+        east: float = 0.0,
+        compass: float = 0.0,
+        speed: float = 0.0,
+        frame: int = 1000,
+        colour=(10, 20, 30),
+    ):
         self.sensors = sensors
         self.north, self.east, self.compass, self.speed = north, east, compass, speed
         self.frame = frame
-        self.colour = colour     # RGB painted into every camera image
+        self.colour = colour  # RGB painted into every camera image
 
     @property
     def time(self) -> float:
@@ -333,5 +367,4 @@ class FakeVehicle:
     def input_data(self, drop: tuple[str, ...] = (), frame_of: Optional[dict[str, int]] = None) -> dict:
         """``{id: (frame, data)}``; ``drop`` leaves sensors out, ``frame_of`` overrides frames."""
         frame_of = frame_of or {}
-        return {s["id"]: (frame_of.get(s["id"], self.frame), self.data(s))
-                for s in self.sensors if s["id"] not in drop}
+        return {s["id"]: (frame_of.get(s["id"], self.frame), self.data(s)) for s in self.sensors if s["id"] not in drop}
