@@ -480,7 +480,7 @@ def test_augmentation_is_deterministic_and_train_only(tmp_path):
 
 def test_inspect_json_reports_ego_values(tmp_path, capsys, monkeypatch):
     make_tcp_town(tmp_path)
-    monkeypatch.setattr("efficientfuser.data.commands._config", lambda c, s: CFG)
+    monkeypatch.setattr("efficientfuser.data.commands.command_config", lambda c, s: CFG)
     assert inspect_command(tmp_path, index=2, json=True) == 0
     info = json.loads(capsys.readouterr().out)
     np.testing.assert_allclose(info["waypoints"], [[2, 1], [4, 2], [6, 3], [8, 4]], atol=1e-5)

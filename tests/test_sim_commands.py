@@ -1,4 +1,4 @@
-"""``efficientfuser collect`` / ``evaluate`` on the embedded simulator (issue 5): worker
+"""``efficientfuser collect`` / ``evaluate`` on the embedded simulator: worker
 processes change nothing, the collector's output is what the dataset reads, a checkpoint
 drives and is scored and reported."""
 

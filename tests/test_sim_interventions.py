@@ -1,4 +1,4 @@
-"""Intervention data (HG-DAgger, issue 5): when the expert takes over, what is written, and that
+"""Intervention data (HG-DAgger): when the expert takes over, what is written, and that
 the collection does not depend on the number of worker processes."""
 
 from __future__ import annotations
