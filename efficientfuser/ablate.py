@@ -18,14 +18,18 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+from efficientfuser import safe_json
 from efficientfuser.atomic import atomic_path, write_text
 from efficientfuser.config import Config, ConfigError, load_config, recipe_names, recipe_overrides, recipe_summary
+from efficientfuser.run_lock import folder_lock
 
 
 @dataclass(frozen=True)
@@ -103,11 +107,77 @@ def read_record(path: Path) -> Optional[dict]:
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ConfigError(
-            f"{path}: not a JSON record ({exc.msg}, line {exc.lineno}); delete it to run it again"
-        ) from exc
+        return safe_json.read_json(path)
+    except safe_json.JSONFileError as exc:
+        raise ConfigError(f"{path}: not a JSON record ({exc.detail}); delete it to run it again") from None
+
+
+# what the tables print from a record, and the range each must lie in
+SCORE_RANGES = {
+    "driving_score": (0.0, 100.0),
+    "route_completion": (0.0, 100.0),
+    "infraction_penalty": (0.0, 1.0),
+    "collisions_vehicle_per_km": (0.0, math.inf),
+    "red_light_per_km": (0.0, math.inf),
+}
+RUN_RANGES = {"params_m": (0.0, math.inf), "gmacs": (0.0, math.inf), "wall_s": (0.0, math.inf)}
+RUN_NAME = re.compile(r"(?P<variant>.+)_seed(?P<seed>0|[1-9][0-9]*)")
+
+
+def _bad(path: Path, problem: str) -> ConfigError:
+    return ConfigError(f"{path}: {problem}; delete it to run it again")
+
+
+def _real(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_field(path: Path, record: dict, key: str, expected: object) -> None:
+    """``record[key]``: present and equal to ``expected`` (what the file's name says)."""
+    if key not in record:
+        raise _bad(path, f"no {key!r}")
+    value = record[key]
+    if type(value) is not type(expected) or value != expected:
+        raise _bad(path, f"{key} {value!r} is not the {expected!r} its file name says")
+
+
+def _check_numbers(path: Path, record: dict, ranges: dict[str, tuple[float, float]]) -> None:
+    for key, (low, high) in ranges.items():
+        value = record.get(key)
+        if not _real(value) or not low <= value <= high:
+            raise _bad(path, f"{key} must be a number in [{low}, {high}], got {value!r}")
+    stderr = record.get("driving_score_stderr")
+    if stderr is not None and (not _real(stderr) or stderr < 0):
+        raise _bad(path, f"driving_score_stderr must be a number >= 0 or null, got {stderr!r}")
+    routes = record.get("routes")
+    if not isinstance(routes, int) or isinstance(routes, bool) or routes < 1:
+        raise _bad(path, f"routes must be a whole number >= 1, got {routes!r}")
+
+
+def check_record(path: Path, record: object, name: str | tuple[str, int]) -> dict:
+    """``record`` (read from ``path``) as the tables need it: a JSON object whose variant and
+    seed (a run record, ``name`` = (variant, seed) from its file name) or mode (a mixing record,
+    ``name`` = the mode) are the ones its file name gives, with a known variant and the numbers
+    the tables print finite and in range. Anything else is a :class:`ConfigError` naming the
+    file and the field."""
+    if not isinstance(record, dict):
+        raise _bad(path, f"not a record (a JSON object), got {type(record).__name__}")
+    variant = record.get("variant")
+    if not isinstance(variant, str) or variant not in VARIANTS:
+        raise _bad(path, f"variant {variant!r} is not one of {list(VARIANTS)}")
+    if isinstance(name, tuple):
+        _check_field(path, record, "variant", name[0])
+        _check_field(path, record, "seed", name[1])
+        _check_numbers(path, record, {**SCORE_RANGES, **RUN_RANGES})
+        for key, kinds in (("checkpoint", (str,)), ("machine", (str, type(None)))):
+            if not isinstance(record.get(key), kinds):
+                raise _bad(path, f"{key} must be a string, got {record.get(key)!r}")
+    else:
+        _check_field(path, record, "mode", name)
+        _check_numbers(path, record, SCORE_RANGES)
+        if not isinstance(record.get("what"), str):
+            raise _bad(path, f"what must be a string, got {record.get('what')!r}")
+    return record
 
 
 def drive_record(summary: dict) -> dict:
@@ -142,7 +212,7 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
 
     path = sweep.run_record(variant, seed)
     if (done := read_record(path)) is not None:
-        return done
+        return check_record(path, done, (variant, seed))
     cfg = sweep.config(variant, seed)
     folder = sweep.run_folder(variant, seed)
     print(f"== ablate: {variant} ({VARIANTS[variant].what}), seed {seed} -> {folder}")
@@ -334,20 +404,35 @@ def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path) -> Path:
 
 def finished_records(sweep: Sweep) -> list[dict]:
     """Every run record in ``--results``, by variant (in VARIANTS' order) and seed: the tables hold
-    all that was driven, whichever variants and seeds this call was given."""
-    records = []
+    all that was driven, whichever variants and seeds this call was given. A file whose name is
+    not ``<variant>_seed<k>.json`` is left out with a warning; a record that is not what its name
+    says, or that holds another record's checkpoint (a copy), is refused."""
+    records, checkpoints = [], {}
     for path in sweep.run_records():
-        record = read_record(path)
-        if record.get("variant") not in VARIANTS:
-            raise ConfigError(f"{path}: variant {record.get('variant')!r} is not one of {list(VARIANTS)}")
+        name = RUN_NAME.fullmatch(path.stem)
+        if name is None:
+            print(f"warning: {path}: not named <variant>_seed<k>.json; left out of the tables", file=sys.stderr)
+            continue
+        record = check_record(path, read_record(path), (name["variant"], int(name["seed"])))
+        if (first := checkpoints.setdefault(record["checkpoint"], path)) != path:
+            raise _bad(path, f"checkpoint {record['checkpoint']!r} is also {first.name}'s (a copied record?)")
         records.append(record)
     order = list(VARIANTS)
     return sorted(records, key=lambda r: (order.index(r["variant"]), r["seed"]))
 
 
 def finished_mixing(sweep: Sweep) -> dict[str, dict]:
-    """Every mixing-mode record in ``--results``, in MIXING_MODES' order."""
-    return {mode: done for mode in MIXING_MODES if (done := read_record(sweep.mixing_record(mode))) is not None}
+    """Every mixing-mode record in ``--results``, in MIXING_MODES' order; all drive one model."""
+    records = {}
+    for mode in MIXING_MODES:
+        path = sweep.mixing_record(mode)
+        if (done := read_record(path)) is None:
+            continue
+        records[mode] = check_record(path, done, mode)
+        first = next(iter(records.values()))
+        if done["variant"] != first["variant"]:
+            raise _bad(path, f"variant {done['variant']!r} is not the {first['variant']!r} of the other modes")
+    return records
 
 
 def write_tables(sweep: Sweep) -> None:
@@ -382,9 +467,8 @@ def ablate_command(
     --mixing-variant is also driven with each mixing mode. Seeds run in the outer loop, so a
     sweep cut short has every variant's first seeds. Resumable: records in --results are kept
     and skipped; the tables there are rewritten after every record, from every record there
-    (so a call with fewer variants or seeds adds rows and drops none)."""
-    from efficientfuser.demo import HELDOUT, collect_expert, collect_heldout
-
+    (so a call with fewer variants or seeds adds rows and drops none). One sweep at a time
+    may use an --out or --results (a second is refused, naming the first)."""
     names = list(variants or DEFAULT_VARIANTS)
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
@@ -395,6 +479,15 @@ def ablate_command(
         raise ConfigError(f"--mixing-variant {mixing_variant!r} is not among --variants {names}")
     base = load_config(recipe, set or [])
     sweep = Sweep(recipe, list(set or []), Path(out), Path(results), repetitions or base.demo.repetitions)
+    # one sweep at a time in --out and --results (a rerun goes on from them)
+    with folder_lock(sweep.out), folder_lock(sweep.results):
+        return run_sweep(sweep, base, names, seeds, mixing, mixing_variant)
+
+
+def run_sweep(sweep: Sweep, base: Config, names: list[str], seeds: int, mixing: bool, mixing_variant: str) -> int:
+    """:func:`ablate_command`'s work, in its folders (held by the caller)."""
+    from efficientfuser.demo import HELDOUT, collect_expert, collect_heldout
+
     t0 = time.time()
     collect_expert(base, sweep.out / "data" / "expert")
     collect_heldout(base, sweep.out / HELDOUT)

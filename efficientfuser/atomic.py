@@ -25,6 +25,15 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+def _name_the_target(exc: OSError, tmp: Path, path: Path) -> None:
+    """An error of writing ``path`` names ``path``, not its hidden temporary file (a read-only
+    folder, a full disk): the temporary name means nothing to the user, who never gave it."""
+    if exc.filename is None or str(exc.filename) == str(tmp):
+        exc.filename = str(path)
+    if exc.filename2 is not None and str(exc.filename2) in (str(tmp), str(path)):
+        exc.filename2 = None
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """A temporary path for the ``with`` block to write ``path``'s new content to; published
@@ -37,6 +46,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         _fsync(tmp)
         os.replace(tmp, path)
         _fsync(path.parent)
+    except OSError as exc:
+        _name_the_target(exc, tmp, path)
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()

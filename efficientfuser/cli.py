@@ -21,7 +21,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from efficientfuser.errors import FILE_ERRORS, USER_ERROR_STATUS, UserError, one_line
+from efficientfuser.cli_checks import check_flags
+from efficientfuser.errors import FILE_ERRORS, USER_ERROR_STATUS, UserError, one_line, os_error_line
 
 # name -> "module:function". A space in the name makes a command group ("data check").
 COMMANDS: dict[str, str] = {
@@ -117,9 +118,18 @@ def _call_arguments(func: Callable[..., Any], parsed: dict[str, Any]) -> dict[st
     return kwargs
 
 
+class _Parser(argparse.ArgumentParser):
+    """A parser whose own refusals (``--episodes x``, an unknown flag) are one line too, exit
+    status 2, like every other bad input (its subcommands' parsers are of this class too)."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(USER_ERROR_STATUS, f"error: {self.prog}: {message}\n")
+
+
 def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, Callable[..., Any] | None]:
-    parser = argparse.ArgumentParser(prog="efficientfuser", description=__doc__.splitlines()[0])
-    subs = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser = _Parser(prog="efficientfuser", description=__doc__.splitlines()[0])
+    # the parser's own names start with "_": a command's flag may be --command (attention's)
+    subs = parser.add_subparsers(dest="_command", metavar="COMMAND")
     groups: dict[str, argparse._SubParsersAction] = {}
     chosen: Callable[..., Any] | None = None
     words = [a for a in argv if not a.startswith("-")][:2]
@@ -129,7 +139,7 @@ def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, Callable[...
         if group:
             if group not in groups:
                 gp = subs.add_parser(group, help=f"{group} commands")
-                groups[group] = gp.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+                groups[group] = gp.add_subparsers(dest="_subcommand", metavar="SUBCOMMAND")
             holder = groups[group]
         wanted = words[: len(name.split(" "))] == name.split(" ")
         if wanted:
@@ -142,11 +152,21 @@ def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, Callable[...
                 formatter_class=argparse.RawDescriptionHelpFormatter,
             )
             _parser_for(func, sub)
-            sub.set_defaults(_func=func)
+            sub.set_defaults(_func=func, _name=name)
             chosen = func
         else:
             holder.add_parser(leaf, help=f"(see efficientfuser {name} --help)")
     return parser, chosen
+
+
+# the flags that name a command's output, first found first: what a write error without a
+# file name (a full disk) is reported against
+OUTPUT_FLAGS = ("out", "plot", "onnx", "lanes", "results")
+
+
+def _output(command: str, parsed: dict[str, Any]) -> str:
+    given = [str(parsed[k]) for k in OUTPUT_FLAGS if parsed.get(k) is not None]
+    return f"{given[0]} (the output of {command})" if given else f"efficientfuser {command}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,16 +177,24 @@ def main(argv: list[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
+    name = ns._name
+    parsed = {k: v for k, v in vars(ns).items() if not k.startswith("_")}
     # the one error path: a bad input is one line naming its file or field, exit status 2; any
     # other exception is a bug and keeps its traceback
     try:
+        # every flag within its range (cli_checks.py), before anything is made or written
+        check_flags(name, parsed)
         # an options dataclass validates its flags as it is built
-        kwargs = _call_arguments(
-            func, {k: v for k, v in vars(ns).items() if k not in ("_func", "command", "subcommand")}
-        )
+        kwargs = _call_arguments(func, parsed)
         result = func(**kwargs)
     except (UserError, *FILE_ERRORS) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
+        return USER_ERROR_STATUS
+    except OSError as exc:  # a full disk, a file-size limit: one line naming the file or the output
+        line = os_error_line(exc, _output(name, parsed))
+        if line is None:
+            raise
+        print(f"error: {line}", file=sys.stderr)
         return USER_ERROR_STATUS
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -21,6 +21,7 @@ from typing import Optional
 
 from efficientfuser.atomic import write_text
 from efficientfuser.config import Config, load_config
+from efficientfuser.run_lock import folder_lock
 
 DONE = ".done"  # written last into a finished collection
 
@@ -35,15 +36,21 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", set
     expert and the baseline (it drives blind) drive sim-short, and the scores are printed and
     saved.
     --set dotted.key=value overrides the recipe, e.g. --set demo.repetitions=2 or
-    --set train.epochs=1 (the first training)."""
+    --set train.epochs=1 (the first training). Run again on its --out, it goes on from what
+    is there; one job at a time may use an --out (a second is refused, naming the first)."""
+    cfg = load_config(config, set or [])
+    with folder_lock(out):
+        return run_demo(cfg, Path(out))
+
+
+def run_demo(cfg: Config, out: Path) -> int:
+    """:func:`demo_command`'s work, in ``out`` (held by the caller)."""
     from efficientfuser.sim.driver_factory import DriverSpec, checkpoint_config
     from efficientfuser.sim.evaluation import evaluate
     from efficientfuser.sim.report import score_table, write_report
 
-    cfg = load_config(config, set or [])
     d = cfg.demo
     t0 = time.time()
-    out = Path(out)
     print(f"[1/4] collecting expert drives into {out / 'data' / 'expert'} and {out / HELDOUT}")
     collect_expert(cfg, out / "data" / "expert")
     collect_heldout(cfg, out / HELDOUT)
@@ -150,7 +157,8 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
     d = cfg.demo
     data, run = out / "data", out / "model"
     if not (run / "best" / "model.safetensors").exists():
-        fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True)
+        # overwrite: a run cut short before its first best/ is trained again from the start
+        fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True, overwrite=True)
     checkpoint = run / "best"
     prepare_checkpoint(checkpoint, d.backend)
     rounds = len(tunes)
@@ -173,7 +181,7 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
                 backend=d.backend,
             )
             print(f"  {describe(stats)}; in {data / f'interventions{suffix}'}")
-            fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint)
+            fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint, overwrite=True)
         checkpoint = tuned / "best"
         prepare_checkpoint(checkpoint, d.backend)
     return checkpoint
@@ -183,12 +191,30 @@ def prepare_checkpoint(checkpoint: Path, backend: str) -> None:
     """Make ``checkpoint`` drivable on ``backend``: for onnx, its graph beside the weights
     (written again when the weights are newer)."""
     graph, weights = Path(checkpoint) / "model.onnx", Path(checkpoint) / "model.safetensors"
-    if backend == "onnx" and (not graph.exists() or graph.stat().st_mtime < weights.stat().st_mtime):
+    if backend == "onnx" and not _graph_is_current(graph, weights):
         from efficientfuser.checkpoint import load_checkpoint
         from efficientfuser.deploy.export import export_onnx
 
         model, cfg = load_checkpoint(checkpoint)
         export_onnx(model, cfg, graph, dynamo=False)
+
+
+def _graph_is_current(graph: Path, weights: Path) -> bool:
+    """Whether ``graph`` exists, is not older than ``weights`` and carries their fingerprints (a
+    graph from an earlier export of other weights, or one with no fingerprint, is written anew)."""
+    if not graph.exists() or graph.stat().st_mtime < weights.stat().st_mtime:
+        return False
+    import onnx
+    from google.protobuf.message import DecodeError
+
+    from efficientfuser.deploy.fingerprint import GraphError, check_graph
+
+    try:  # a graph that does not parse is written anew too
+        meta = {p.key: p.value for p in onnx.load(str(graph), load_external_data=False).metadata_props}
+        check_graph(meta, graph, weights, load_config(weights.parent / "config.yaml"), "--onnx")
+    except (GraphError, DecodeError, OSError):
+        return False
+    return True
 
 
 def round_configs(

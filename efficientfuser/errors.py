@@ -9,12 +9,18 @@ and keeps its traceback. Each package raises its own subclass (``ConfigError``, 
 
 from __future__ import annotations
 
+import errno
+
 # the exit status of a run refused for a bad input
 USER_ERROR_STATUS = 2
 
 # operating-system errors that name a file the user gave (a missing --data folder, an --out
 # that is a file, a results path without read permission): reported as user errors too
 FILE_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+# operating-system errors of the disk a command writes to, not of the program: a full disk or
+# quota, a file-size limit (``ulimit -f``), a read-only file system
+WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS})
 
 
 class UserError(Exception):
@@ -32,3 +38,14 @@ def one_line(exc: BaseException) -> str:
     else:
         text = str(exc) or type(exc).__name__
     return "; ".join(part.strip() for part in text.splitlines() if part.strip())
+
+
+def os_error_line(exc: OSError, output: str) -> str | None:
+    """An operating-system error as one line: ``<file>: <what>`` where it names its file,
+    ``<output>: <what>`` (``output``: what the command writes) for a write error that names
+    none (a full disk, a file-size limit); None for any other, a bug that keeps its traceback."""
+    if exc.filename is not None:
+        return one_line(exc)
+    if exc.errno in WRITE_ERRNOS:
+        return f"{output}: {exc.strerror or one_line(exc)}"
+    return None

@@ -60,12 +60,27 @@ def state_mismatch(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor])
     return f"missing keys: {missing[:10]}; unexpected keys: {unexpected[:10]}; mismatched shapes: {mismatched[:10]}"
 
 
+def first_non_finite(state: dict[str, torch.Tensor]) -> Optional[str]:
+    """The name of the first floating-point tensor of ``state`` (in its order) that holds a NaN
+    or an infinity, or None."""
+    import torch
+
+    for name, tensor in state.items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            return name
+    return None
+
+
 def load_strict(
     module: torch.nn.Module, state: dict[str, torch.Tensor], source: str | Path, error: type[Exception] = WeightsError
 ) -> None:
     """``module.load_state_dict(state, strict=True)``, failing with every missing, unexpected
-    and mismatched key named (the first 10 of each)."""
+    and mismatched key named (the first 10 of each), or with the first tensor that holds a NaN
+    or an infinity (weights that cannot drive)."""
     problem = state_mismatch(module.state_dict(), state)
     if problem is not None:
         raise error(f"{source}: weights do not fit the network; {problem}")
+    bad = first_non_finite(state)
+    if bad is not None:
+        raise error(f"{source}: tensor {bad} holds non-finite values (NaN or inf)")
     module.load_state_dict(state, strict=True)

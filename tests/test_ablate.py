@@ -4,6 +4,7 @@ the collection and the drives replaced by fakes: each is tested where it lives).
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -11,7 +12,17 @@ import pytest
 import efficientfuser.demo as demo
 import efficientfuser.deploy.profile as profile
 import efficientfuser.sim.evaluation as sim_evaluation
-from efficientfuser.ablate import VARIANTS, ablate_command, mean_and_stderr, mixing_checkpoint, variant_rows
+from efficientfuser.ablate import (
+    MIXING_MODES,
+    VARIANTS,
+    Sweep,
+    ablate_command,
+    finished_mixing,
+    finished_records,
+    mean_and_stderr,
+    mixing_checkpoint,
+    variant_rows,
+)
 from efficientfuser.config import ConfigError, load_config
 from efficientfuser.machine import machine_name
 
@@ -209,3 +220,96 @@ def test_a_mixing_copy_changes_only_its_settings(tmp_path):
     assert changed.control.mixing == "tcp"
     changed.control.mixing = cfg.control.mixing
     assert changed.to_dict() == cfg.to_dict()
+
+
+def run_record(variant: str = "full", seed: int = 0, **change) -> dict:
+    record = {
+        "variant": variant,
+        "seed": seed,
+        **{k: v for k, v in fake_summary(85.0).items() if k != "infractions_per_km_pooled"},
+        "collisions_vehicle_per_km": 0.5,
+        "red_light_per_km": 0.0,
+        "params_m": 7.2,
+        "gmacs": 0.1,
+        "checkpoint": f"runs/{variant}/seed{seed}/best",
+        "wall_s": 60.0,
+        "machine": "a test",
+    }
+    return {**record, **change}
+
+
+def results_with(tmp_path: Path, runs: dict[str, object], mixing: dict[str, object] = {}) -> Sweep:  # noqa: B006
+    for folder, records in (("runs", runs), ("mixing", mixing)):
+        (tmp_path / folder).mkdir(parents=True, exist_ok=True)
+        for name, record in records.items():
+            (tmp_path / folder / f"{name}.json").write_text(json.dumps(record))
+    return Sweep("sim_demo", [], tmp_path, tmp_path, 1)
+
+
+def test_valid_records_make_the_tables_and_a_stray_name_is_left_out_with_a_warning(tmp_path, capsys):
+    sweep = results_with(tmp_path, {"full_seed0": run_record(), "full_seed0 copy": run_record()})
+    assert [(r["variant"], r["seed"]) for r in finished_records(sweep)] == [("full", 0)]
+    assert "full_seed0 copy.json: not named <variant>_seed<k>.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "name, record, message",
+    [
+        ("full_seed0", None, "full_seed0.json: not a record (a JSON object), got NoneType"),
+        ("full_seed0", [run_record()], "full_seed0.json: not a record (a JSON object), got list"),
+        ("full_seed0", {k: v for k, v in run_record().items() if k != "seed"}, "full_seed0.json: no 'seed'"),
+        ("full_seed0", run_record(driving_score="85"), "full_seed0.json: driving_score must be a number"),
+        ("full_seed0", run_record(variant=["full"]), "full_seed0.json: variant ['full'] is not one of"),
+        ("full_seed1", run_record(seed=0), "full_seed1.json: seed 0 is not the 1 its file name says"),
+        ("full_seed0", run_record("no_focus"), "full_seed0.json: variant 'no_focus' is not the 'full'"),
+        ("full_seed0", run_record(seed=False), "full_seed0.json: seed False is not the 0"),
+        ("full_seed0", run_record(driving_score=float("nan")), "driving_score must be a number in [0.0, 100.0]"),
+        ("full_seed0", run_record(route_completion=-1e9), "route_completion must be a number in [0.0, 100.0]"),
+        ("full_seed0", run_record(routes=0), "full_seed0.json: routes must be a whole number >= 1"),
+        ("full_seed0", run_record(checkpoint=None), "full_seed0.json: checkpoint must be a string"),
+    ],
+)
+def test_a_malformed_run_record_is_refused_naming_its_file_and_field(tmp_path, name, record, message):
+    sweep = results_with(tmp_path, {name: record})
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        finished_records(sweep)
+
+
+def test_a_copied_record_is_not_a_second_seed(tmp_path):
+    copy = run_record(seed=1, checkpoint=run_record()["checkpoint"])  # copied, its seed edited
+    sweep = results_with(tmp_path, {"full_seed0": run_record(), "full_seed1": copy})
+    with pytest.raises(ConfigError, match=r"full_seed1.json: checkpoint .* is also full_seed0.json's"):
+        finished_records(sweep)
+
+
+def mixing_record(mode: str, **change) -> dict:
+    return {"mode": mode, "what": MIXING_MODES[mode].what, "variant": "full", **run_record(), **change}
+
+
+@pytest.mark.parametrize(
+    "records, message",
+    [
+        ({"tcp": {k: v for k, v in mixing_record("tcp").items() if k != "variant"}}, "tcp.json: variant None"),
+        ({"tcp": mixing_record("control")}, "tcp.json: mode 'control' is not the 'tcp' its file name says"),
+        ({"tcp": mixing_record("tcp", what=3)}, "tcp.json: what must be a string"),
+        ({"tcp": mixing_record("tcp", driving_score_stderr=-1)}, "tcp.json: driving_score_stderr must be"),
+        (
+            {"tcp": mixing_record("tcp"), "control": mixing_record("control", variant="depth1")},
+            "control.json: variant 'depth1' is not the 'full' of the other modes",
+        ),
+    ],
+)
+def test_a_malformed_mixing_record_is_refused_naming_its_file_and_field(tmp_path, records, message):
+    sweep = results_with(tmp_path, {}, records)
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        finished_mixing(sweep)
+    assert finished_mixing(results_with(tmp_path / "ok", {}, {"tcp": mixing_record("tcp")})).keys() == {"tcp"}
+
+
+def test_a_resumed_sweep_refuses_a_record_that_is_not_its_own(fakes, tmp_path):
+    runs = tmp_path / "res" / "runs"
+    runs.mkdir(parents=True)
+    (runs / "full_seed0.json").write_text(json.dumps(run_record("full", 1)))
+    with pytest.raises(ConfigError, match=re.escape("full_seed0.json: seed 1 is not the 0")):
+        sweep(tmp_path)
+    assert fakes["train"] == []

@@ -82,6 +82,30 @@ def _garbage_supervision(a: Path) -> Path:
     return p
 
 
+def _out_of_range(**changes):
+    def damage(a: Path) -> Path:
+        _edit_json(_meas(a, 0), **changes)
+        return _meas(a, 0)
+
+    damage.__name__ = "_" + "_".join(f"{k}_{v}" for k, v in changes.items())
+    return damage
+
+
+def _raw_json(text: str, name: str):
+    def damage(a: Path) -> Path:
+        _meas(a, 0).write_text(text)
+        return _meas(a, 0)
+
+    damage.__name__ = name
+    return damage
+
+
+def _duplicate_key(a: Path) -> Path:
+    text = _meas(a, 0).read_text()
+    _meas(a, 0).write_text(text.replace('"speed":', '"speed": 3.0, "speed":', 1))
+    return _meas(a, 0)
+
+
 CASES = [
     (_missing_image, "missing_file", "rgb"),
     (_truncated_png, "unreadable_image", "rgb"),
@@ -92,6 +116,16 @@ CASES = [
     (_missing_supervision, "missing_file", None),
     (_nan_supervision, "non_finite", "action"),
     (_garbage_supervision, "unreadable_file", None),
+    (_out_of_range(speed=-500), "out_of_range", "speed"),
+    (_out_of_range(speed=1e30), "out_of_range", "speed"),
+    (_out_of_range(x=1e300), "out_of_range", "x"),
+    (_out_of_range(y_target=-2e6), "out_of_range", "y_target"),
+    (_out_of_range(theta=100.0), "out_of_range", "theta"),
+    (_out_of_range(speed=True), "not_a_number", "speed"),
+    (_out_of_range(target_command=True), "not_a_number", "target_command"),
+    (_duplicate_key, "duplicate_key", "speed"),
+    (_raw_json("[" * 100_000 + "]" * 100_000, "_deep_json"), "unreadable_file", None),
+    (_raw_json('{"speed": ' + "7" * 5000 + "}", "_huge_integer"), "unreadable_file", None),
 ]
 
 
@@ -157,3 +191,24 @@ def test_writer_rejects_bad_frames(tmp_path):
     assert not (tmp_path / "ep" / "rgb" / "0001.png").exists()
     with pytest.raises(FileExistsError):
         EpisodeWriter(tmp_path, "ep")
+
+
+def test_a_gap_in_frame_numbers_is_a_problem_and_no_sample_spans_it(tmp_path):
+    a, _ = make_tcp_town(tmp_path)
+    frames = sorted((a / "measurements").glob("*.json"))
+    assert len(frames) == 6
+    for sub, ext in (("measurements", "json"), ("rgb", "png"), ("supervision", "npy")):
+        (a / sub / f"0005.{ext}").rename(a / sub / f"0014.{ext}")  # 0000-0004, then 0014
+    report = check_dataset(tmp_path, CFG)
+    assert report.counts == {"frame_gap": 1}, [str(p) for p in report.problems]
+    assert report.problems[0].path == str(_meas(a, 14)) and "from 0004 to 0014" in str(report.problems[0])
+    ds = DrivingDataset(tmp_path, CFG, train=False)
+    assert len(ds) == 1 + 2  # route A keeps its one sample not spanning the gap, route B both
+    assert ds.source.describe(0).endswith("routes_a frame 0000")
+
+
+def test_valid_frames_still_read_exactly(tmp_path):
+    """The new checks leave every valid frame as it was read before (the writer's own too)."""
+    make_tcp_town(tmp_path)
+    ds = DrivingDataset(tmp_path, CFG, train=False)
+    assert len(ds) == 4 and check_dataset(tmp_path, CFG).ok

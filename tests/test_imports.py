@@ -12,7 +12,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "efficientfuser"
 # module's layer is its top-level module's or subpackage's (efficientfuser.deploy.bench: deploy);
 # the package's own __init__ sits with the lowest.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("", "errors", "atomic", "road_option", "interface", "machine"),
+    ("", "errors", "atomic", "run_lock", "road_option", "interface", "machine", "safe_json"),
     ("weights",),
     ("config",),
     ("model", "rig"),
@@ -25,7 +25,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("sim",),
     ("demo",),
     ("ablate",),
-    ("cli", "warm_bytecode"),
+    ("cli", "cli_checks", "warm_bytecode"),
 )
 LAYER = {name: level for level, names in enumerate(LAYERS, 1) for name in names}
 

@@ -358,3 +358,32 @@ def test_creep_in_policy_after_standing():
         ControlConfig(creep_throttle=0.9)  # above max_throttle 0.75
     with pytest.raises(ValueError, match="control.creep_after_s"):
         ControlConfig(creep_after_s=-1.0)
+
+
+@pytest.mark.parametrize(
+    "override, reason",
+    [
+        (dict(position=(1e300, 0.0)), "position (1e+300, 0.0) is beyond the network's float32 range"),
+        (dict(position=(3e38, 3e38), compass=0.7), "does not fit the network's float32 input"),
+        (dict(timestamp="10.0"), "timestamp is not a real number"),
+        (dict(timestamp=True), "timestamp is not a real number"),
+        (dict(stamps=stamps_at(10.0, front_rgb="10.0")), "stamps['front_rgb'] is not a real number"),
+        (dict(stamps=stamps_at(10.0, compass=None)), "missing stamps['compass']"),
+    ],
+)
+def test_overflowing_target_and_string_stamps_brake(override, reason):
+    model, r = FakeModel(), readings()
+    for name, value in override.items():
+        setattr(r, name, value)
+    assert_full_brake(*policy(model).step(r), reason)
+    assert not model.calls
+
+
+def test_clock_going_back_brakes_once_and_reset_forgets_it():
+    p = policy()
+    assert p.step(readings(timestamp=10.0))[1]["reason"] is None
+    assert p.step(readings(timestamp=10.0))[1]["reason"] is None  # the same time again is no fault
+    assert_full_brake(*p.step(readings(timestamp=9.0)), "clock fault: time went back from 10.0 s to 9.0 s")
+    assert p.step(readings(timestamp=9.05))[1]["reason"] is None  # the next tick follows the new clock
+    p.reset()  # a new episode may start its clock anew
+    assert p.step(readings(timestamp=1.0))[1]["reason"] is None

@@ -355,3 +355,38 @@ def test_make_record_reads_outside_lanes_percent_from_the_message():
     assert rec["scores"]["score_penalty"] == pytest.approx(0.75)
     with pytest.raises(ValueError, match="pass outside_lanes_percent"):
         R.make_record("r", 0, {"outside_route_lanes": ["went off"]}, 100.0, 40.0, 1.0, 1.0)
+
+
+def test_a_record_repeated_in_one_file_is_refused_naming_the_file_and_route(tmp_path, capsys):
+    from efficientfuser.cli import main
+
+    twice = _write(tmp_path / "twice.json", _broken(lambda recs: recs.append(json.loads(json.dumps(recs[0])))))
+    with pytest.raises(R.ResultsError, match=r"twice.json: record 2 \(route_id='RouteScenario_0', index 0\) repeats"):
+        read_results(twice)
+    assert main(["score", str(twice)]) == 2
+    assert "twice.json: record 2 (route_id='RouteScenario_0', index 0) repeats record 0" in capsys.readouterr().err
+    # a repetition is another drive of the route: same route_id, its own index
+    again = _write(tmp_path / "reps.json", _broken(lambda recs: recs.append({**recs[0], "index": 2})))
+    assert len(read_results(again)) == 3
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("[" * 100_000 + "]" * 100_000, "nested deeper than 64 levels"),
+        ('{"_checkpoint": {"records": [], "progress": [' + "9" * 5000 + ", 1]}}", "an integer of 5000 digits"),
+        ('{"_checkpoint": {"records": []}, "_checkpoint": {"records": []}}', "'_checkpoint' is given twice"),
+    ],
+    ids=["deep", "huge_integer", "duplicate_key"],
+)
+def test_hostile_json_is_one_line_naming_the_file(tmp_path, capsys, text, match):
+    from efficientfuser.cli import main
+
+    path = tmp_path / "hostile.json"
+    path.write_text(text)
+    with pytest.raises(R.ResultsError, match=match) as info:
+        read_results(path)
+    assert str(info.value).startswith(f"{path}: ")
+    assert main(["score", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {path}: ") and "\n" not in err

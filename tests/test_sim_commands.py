@@ -131,7 +131,7 @@ def test_demo_drives_checkpoints_on_onnxruntime_as_on_torch(tmp_path):
     assert graph.stat().st_mtime_ns > stamp
     with pytest.raises(ConfigError, match="demo.backend"):
         demo_command(out=tmp_path / "demo", set=["demo.backend=tensorrt"])  # refused before any work
-    with pytest.raises(ConfigError, match="demo.intervention_weight: must be >= 0, got -1"):
+    with pytest.raises(ConfigError, match="--set demo.intervention_weight=-1: must be >= 0, got -1"):
         demo_command(out=tmp_path / "demo", set=["demo.intervention_weight=-1"])
     assert not (tmp_path / "demo").exists()
 

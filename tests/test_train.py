@@ -344,7 +344,7 @@ def test_freeze_image_stages_is_checked_against_the_model():
     from efficientfuser.config import ConfigError
     from efficientfuser.train.module import EfficientFuserModule
 
-    with pytest.raises(ConfigError, match="train.freeze_image_stages: must be >= 0"):
+    with pytest.raises(ConfigError, match="--set train.freeze_image_stages=-1: must be >= 0"):
         load_config("cpu_tiny", ["train.freeze_image_stages=-1"])
     with pytest.raises(ConfigError, match="train.freeze_image_stages: the image path has 3 stages"):
         EfficientFuserModule(load_config("cpu_tiny", TINY + ["train.freeze_image_stages=4"]), load_pretrained=False)

@@ -223,9 +223,9 @@ class RunOptions:
         p = Path(path)
         if p.suffix not in (".yaml", ".yml") or p.name == "config.yaml":
             return cls(checkpoint=str(p))
-        import yaml
+        from efficientfuser.config.yaml_io import read_yaml
 
-        data = yaml.safe_load(p.read_text()) or {}
+        data = read_yaml(p) or {}
         unknown = sorted(set(data) - {"checkpoint", "backend", "device", "run_every"})
         if unknown or "checkpoint" not in data:
             raise ValueError(

@@ -4,7 +4,6 @@ server), their ports, files and commands, and what their results files say of th
 from __future__ import annotations
 
 import copy
-import json
 import os
 import sys
 import xml.etree.ElementTree as ET
@@ -12,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+from efficientfuser import safe_json
 from efficientfuser.errors import UserError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -298,7 +298,7 @@ def read_progress(path: Path) -> Optional[tuple[int, int]]:
     """``_checkpoint.progress`` of a leaderboard results file, or None (missing, unreadable,
     being written, or no progress yet)."""
     try:
-        data = json.loads(path.read_text())
+        data = safe_json.read_json(path)
         done, total = data["_checkpoint"]["progress"]
         return int(done), int(total)
     except (OSError, ValueError, KeyError, TypeError):

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Protocol
 
+from efficientfuser import safe_json
 from efficientfuser.agents.carla_plan import (
     AGENT_FILE,
     REPO_ROOT,
@@ -353,7 +354,7 @@ def _check_plan_file(plan: EvalPlan, resume: bool) -> None:
     path = plan.out / "plan.json"
     if resume and path.exists():
         try:
-            old = json.loads(path.read_text())
+            old = safe_json.read_json(path)
         except ValueError:
             old = None
         if old is not None and old != plan.to_json():

@@ -20,6 +20,7 @@ from efficientfuser.config.recipes import recipe_data, resolve_recipe
 from efficientfuser.config.sections import AgentConfig, ControlConfig, DataConfig, ModelConfig, TrainConfig
 from efficientfuser.config.sim import TOPDOWN_FIELDS, SimConfig
 from efficientfuser.config.validation import ConfigError
+from efficientfuser.config.yaml_io import MAX_SET_CHARS, NoAliasLoader
 
 
 @dataclass
@@ -177,11 +178,14 @@ _FLOAT = re.compile(r"^\s*[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+\s*$")
 
 def _override_value(item: str, raw: str):
     """A ``--set`` value as YAML reads it, except that ``1e-4`` is a number (YAML 1.1, which
-    PyYAML follows, wants ``1.0e-4``)."""
+    PyYAML follows, wants ``1.0e-4``). No aliases, and at most 64 kB (:mod:`.yaml_io`)."""
+    if len(raw) > MAX_SET_CHARS:
+        key = item.split("=", 1)[0].strip()
+        raise ConfigError(f"--set {key}: a value of {len(raw)} characters, more than the {MAX_SET_CHARS} allowed")
     if _FLOAT.match(raw):
         return float(raw)
     try:
-        return yaml.safe_load(raw)
+        return yaml.load(raw, Loader=NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(f"--set {item!r}: the value is not valid YAML ({problem})") from None
@@ -197,8 +201,38 @@ def load_config(name_or_path: str | Path, overrides: list[str] | None = None) ->
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected dotted.key=value")
         key, raw = item.split("=", 1)
-        _set_dotted(data, key.strip(), _override_value(item, raw))
+        value = _override_value(item, raw)
+        try:
+            _set_dotted(data, key.strip(), value)
+        except ConfigError as exc:
+            raise ConfigError(f"--set {item}: {exc}") from None
     try:
         return config_from_dict(data)
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
+        raise _blamed(path, list(overrides or []), exc) from exc
+
+
+def _blamed(path: Path, overrides: list[str], exc: ConfigError) -> ConfigError:
+    """A config that does not build, blamed on what gave the faulty field: the ``--set`` that set
+    it (or its section), else all the ``--set`` items when the recipe alone builds, else the file."""
+    field_name, _, what = str(exc).partition(": ")
+    for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        if field_name == key:
+            return ConfigError(f"--set {item}: {what}")
+        if field_name.startswith((key + ".", key + "[")) or key.startswith(field_name + "."):
+            return ConfigError(f"--set {item}: {exc}")
+    if overrides and _builds(path):
+        return ConfigError(f"{' '.join(f'--set {item}' for item in overrides)}: {exc}")
+    return ConfigError(f"{path}: {exc}")
+
+
+def _builds(path: Path) -> bool:
+    """Whether the recipe or config at ``path`` builds as it is, without overrides."""
+    data = recipe_data(path)
+    data.setdefault("name", path.stem if path.name != "config.yaml" else path.parent.name)
+    try:
+        config_from_dict(data)
+    except ConfigError:
+        return False
+    return True

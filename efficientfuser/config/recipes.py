@@ -18,6 +18,7 @@ from typing import Any
 import yaml
 
 from efficientfuser.config.validation import ConfigError
+from efficientfuser.config.yaml_io import read_yaml
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
 META_KEYS = ("base", "summary")  # about a recipe, not fields of the configuration
@@ -48,13 +49,9 @@ def resolve_recipe(name_or_path: str | Path) -> Path:
 
 
 def read_mapping(path: Path) -> dict[str, Any]:
-    """The mapping a YAML file holds (an empty file is an empty mapping)."""
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot be read as text ({exc})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
+    """The mapping a YAML file holds (an empty file is an empty mapping), read by
+    :func:`~efficientfuser.config.yaml_io.read_yaml` (no aliases, at most 1 MB)."""
+    data = read_yaml(path) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: must hold a mapping of sections")
     return data

@@ -14,8 +14,11 @@ turning status; "control" or "trajectory": one branch alone).
 
 Safety: a missing or stale reading (one without a time stamp counts as stale), a reading
 stamped in the future, a speed that is not a real number within [``control.min_speed``,
-``control.max_speed``], NaN/inf in inputs or outputs, a malformed image, a missing route, or an
-exception anywhere (the model included) gives a full brake (throttle 0, steer 0, brake 1),
+``control.max_speed``], NaN/inf in inputs or outputs, a malformed image, a missing route, a
+tick whose time is earlier than the previous tick's (a clock that went back), a time stamp that
+is not a real number (a string, a bool), a position or a target point beyond the network's
+float32 range (a position such as 1e300), or an exception anywhere (the model included) gives a
+full brake (throttle 0, steer 0, brake 1),
 with the reason logged and in ``diagnostics["reason"]`` (``branch = "safety"``).
 ``step`` never raises and never returns a control out of range. A NaN compass is read as 0
 (CARLA's IMU sends NaN for a few frames at start; TCP does the same); an infinite one brakes.
@@ -51,6 +54,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["SensorReadings", "Controls", "DrivingPolicy", "TorchModel", "SafetyStop"]
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 REQUIRED_OUTPUTS = ("waypoints", "alpha", "beta", "pred_loss_control", "pred_loss_waypoint")
 
 
@@ -123,15 +127,21 @@ def _finite_number(value: Any, name: str) -> float:
     return number
 
 
+def _real(value: Any, name: str) -> float:
+    """A real number (not a bool, not a string, not None), finite."""
+    if value is None:
+        raise SafetyStop(f"missing {name}")
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SafetyStop(f"{name} is not a real number: {value!r} ({type(value).__name__})")
+    number = float(value)
+    if not math.isfinite(number):
+        raise SafetyStop(f"{name} is not finite: {number}")
+    return number
+
+
 def _speed(value: Any, low: float, high: float) -> float:
     """A speed reading: a real number (not a bool, not a string), finite, in [low, high]."""
-    if value is None:
-        raise SafetyStop("missing speed")
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise SafetyStop(f"speed is not a real number: {value!r} ({type(value).__name__})")
-    speed = float(value)
-    if not math.isfinite(speed):
-        raise SafetyStop(f"speed is not finite: {speed}")
+    speed = _real(value, "speed")
     if not low <= speed <= high:
         raise SafetyStop(f"speed {speed} m/s is outside [control.min_speed, control.max_speed] = [{low}, {high}]")
     return speed
@@ -183,6 +193,7 @@ class DrivingPolicy:
         self.creep = Creep(c.creep_after_s, c.creep_for_s, c.creep_throttle)
         self.steps = 0
         self._last_reason: Optional[str] = None
+        self._last_time: Optional[float] = None
 
     # ------------------------------------------------------------------------------------------
     @classmethod
@@ -192,9 +203,10 @@ class DrivingPolicy:
         """A policy for a checkpoint folder (or its weights file), with the ``config.yaml`` beside
         the weights; ``backend`` ("torch" / "onnx") overrides ``control.backend``. The ONNX file
         is ``control.onnx_path`` (relative to the checkpoint folder; a single graph or a two-lane
-        folder) or ``model.onnx`` there; ``threads``: the cores the network may use, onnxruntime's
-        for a single graph or torch's (process-wide) in eager mode (default all; the simulator's
-        worker processes take one each)."""
+        folder) or ``model.onnx`` there, refused unless exported from these weights and this
+        network; ``threads``: the cores the network may use, onnxruntime's for a single graph or
+        torch's (process-wide) in eager mode (default all; the simulator's worker processes take
+        one each)."""
         from efficientfuser.checkpoint import resolve_checkpoint
         from efficientfuser.config import BACKENDS, load_config
 
@@ -217,7 +229,7 @@ class DrivingPolicy:
         onnx_path = Path(cfg.control.onnx_path) if cfg.control.onnx_path else Path("model.onnx")
         if not onnx_path.is_absolute():
             onnx_path = weights.parent / onnx_path
-        return cls(open_onnx(onnx_path, threads), cfg)
+        return cls(open_onnx(onnx_path, threads, weights=weights, cfg=cfg), cfg)  # of these weights only
 
     def to(self, device: Optional[str] = None) -> DrivingPolicy:
         """Run the network on the torch ``device`` (default: cuda when available); an ONNX
@@ -238,6 +250,7 @@ class DrivingPolicy:
         self.creep.reset()
         self.steps = 0
         self._last_reason = None
+        self._last_time = None
 
     # ------------------------------------------------------------------------------------------
     def step(self, readings: SensorReadings) -> tuple[Controls, dict]:
@@ -302,15 +315,16 @@ class DrivingPolicy:
     def _check_stamps(self, r: SensorReadings, used: list[str]) -> None:
         """Every reading used needs a stamp: one without is as good as stale. A stamp older than
         ``control.stale_after`` is stale; one later than the tick's time by more than
-        ``control.future_tolerance`` is a clock fault. Both brake."""
+        ``control.future_tolerance`` is a clock fault, and so is a tick earlier than the one
+        before. All brake; time stamps must be real numbers."""
         c = self.cfg.control
-        now = _finite_number(r.timestamp, "timestamp")
+        now = self._tick_time(r.timestamp)
         stamps = r.stamps or {}
         for name in used:
             if name not in stamps:
                 raise SafetyStop(f"stale {name}: no time stamp (every reading the policy uses needs one)")
         for name, stamp in stamps.items():
-            age = now - _finite_number(stamp, f"stamps[{name!r}]")
+            age = now - _real(stamp, f"stamps[{name!r}]")
             if age > c.stale_after:
                 raise SafetyStop(f"stale {name}: {age:.3f} s old (control.stale_after = {c.stale_after} s)")
             if age < -c.future_tolerance:
@@ -318,6 +332,16 @@ class DrivingPolicy:
                     f"clock fault: {name} stamped {-age:.3f} s after the tick's time "
                     f"(control.future_tolerance = {c.future_tolerance} s)"
                 )
+
+    def _tick_time(self, timestamp: Any) -> float:
+        """The tick's time; one earlier than the previous tick's brakes this tick (the next tick
+        is compared with this one, and the stall timer starts over)."""
+        now = _real(timestamp, "timestamp")
+        previous, self._last_time = self._last_time, now
+        if previous is not None and now < previous:
+            self.creep.reset()
+            raise SafetyStop(f"clock fault: time went back from {previous} s to {now} s")
+        return now
 
     def _outputs(self, raw: Any) -> dict[str, np.ndarray]:
         if not isinstance(raw, dict):
@@ -352,8 +376,15 @@ class DrivingPolicy:
         front, focus, speed, position, compass = self._check_readings(r)
         if len(self.planner) == 0:
             raise SafetyStop("no route set (call set_route)")
+        if not np.all(np.abs(position) <= FLOAT32_MAX):
+            raise SafetyStop(f"position {tuple(position.tolist())} is beyond the network's float32 range")
         target_global, command = self.planner.run_step(position)
         target_ego = global_to_ego(target_global, position, compass)
+        if not np.all(np.abs(target_ego) <= FLOAT32_MAX):
+            raise SafetyStop(
+                f"target point {tuple(target_ego.tolist())} does not fit the network's float32 input "
+                f"(position {tuple(position.tolist())})"
+            )
         diagnostics.update(
             position=tuple(position.tolist()),
             target_global=tuple(target_global.tolist()),

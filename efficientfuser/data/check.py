@@ -12,7 +12,7 @@ from pathlib import Path
 
 from efficientfuser.config import Config
 
-from .errors import MISSING_FILE, NO_SAMPLES, DataError
+from .errors import FRAME_GAP, MISSING_FILE, NO_SAMPLES, DataError
 from .images import read_rgb
 from .roots import DataSpec, data_roots, describe_roots
 from .sources import FolderSource, PackedSource, describe_empty, open_source
@@ -20,6 +20,7 @@ from .tcp import (
     FOCUS_DIR,
     NO_TOWN,
     focus_image_path,
+    frame_gaps,
     image_path,
     list_frames,
     measurement_path,
@@ -89,6 +90,17 @@ def _check_image(path: Path, hw: tuple[int, int] | None, decode: bool, field_nam
         raise DataError(path, field_name, "file is missing", kind=MISSING_FILE)
 
 
+def _gap_problems(route: Path, frames: list[int]) -> list[DataError]:
+    """One problem per place the route's frame numbers skip, naming the frame after it."""
+    problems = []
+    for a, b in frame_gaps(frames):
+        what = f"skip from {a:04d} to {b:04d} ({b - a - 1} missing)" if b > a else f"give {b:04d} twice"
+        problems.append(
+            DataError(measurement_path(route, b), None, f"frame numbers {what}; no sample spans it", kind=FRAME_GAP)
+        )
+    return problems
+
+
 def _check_folders(src: FolderSource, cfg: Config, report: CheckReport, decode: bool) -> None:
     report.routes += len(src.routes)
     dim = cfg.model.feature_dim
@@ -96,6 +108,7 @@ def _check_folders(src: FolderSource, cfg: Config, report: CheckReport, decode: 
         frames = list_frames(route)
         report.frames += len(frames)
         report.add_town(town_of(route.relative_to(src.root), src.root), 1, len(frames))
+        report.problems += _gap_problems(route, frames)
         for frame in frames:
             _attempt(report, lambda: read_measurement(measurement_path(route, frame)))
             _attempt(report, lambda: read_supervision(supervision_path(route, frame), dim))

@@ -10,6 +10,7 @@ from typing import Optional
 import numpy as np
 
 from efficientfuser.config import Config, load_config
+from efficientfuser.errors import CommandError
 
 from .check import check_dataset
 from .dataset import DrivingDataset
@@ -89,7 +90,10 @@ def inspect_command(
 ) -> int:
     """Print sample INDEX's model inputs and targets (ego frame: x forward, y left, metres)."""
     dataset = DrivingDataset(path, command_config(config, set), train=False)
-    info = inspection(dataset, index)
+    try:
+        info = inspection(dataset, index)
+    except IndexError as exc:  # the dataset's message says how many samples there are
+        raise CommandError(f"--index: {exc}") from None
     if json:
         print(_json.dumps(info, indent=1))
         return 0

@@ -19,6 +19,10 @@ BAD_VALUE = "bad_value"
 BAD_COMMAND = "bad_command"
 UNSAFE_PICKLE = "unsafe_pickle"
 NO_SAMPLES = "no_samples"
+DUPLICATE_KEY = "duplicate_key"  # a JSON object giving one key twice
+NOT_A_NUMBER = "not_a_number"  # a true/false where a number belongs
+OUT_OF_RANGE = "out_of_range"  # a finite number no real frame holds (a speed of -500 m/s)
+FRAME_GAP = "frame_gap"  # a route's frame numbers skip (0003 -> 0014)
 
 
 class DataError(UserError, ValueError):

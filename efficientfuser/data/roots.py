@@ -31,8 +31,20 @@ def data_roots(spec: DataSpec) -> list[Path]:
     for item in items:
         path = Path(item)
         roots += read_list_file(path) if is_list_file(path) else [path]
+    for root in roots:
+        _refuse_other_files(root)
     _refuse_repeats(roots)
     return roots
+
+
+def _refuse_other_files(root: Path) -> None:
+    """A root that exists is a folder or a ``.npy`` packed index: any other file is refused as
+    what it is (not as a missing folder)."""
+    if root.exists() and not root.is_dir() and root.suffix != ".npy":
+        what = "a list file inside a list file" if root.suffix == LIST_SUFFIX else "a file"
+        raise DataError(
+            root, None, f"is {what}, not a dataset folder (of route folders) or a packed_data.npy", kind=BAD_VALUE
+        )
 
 
 def is_list_file(path: Path) -> bool:

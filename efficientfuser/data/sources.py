@@ -2,7 +2,7 @@
 
 Both produce :class:`RawSample` (global frame, paths to images); :mod:`.sample` turns one
 into tensors. Samples of route folders are ordered by route path, then frame number; a frame
-needs ``model.num_waypoints`` later frames in its route to be a sample. Several roots
+needs ``model.num_waypoints`` later frames in its route, numbered without a gap, to be a sample. Several roots
 (:mod:`.roots`) are one :class:`MultiSource`: their samples one after the other, in the order
 the roots are given.
 """
@@ -32,6 +32,7 @@ from .tcp import (
     Supervision,
     find_routes,
     focus_image_path,
+    frame_gaps,
     image_path,
     list_frames,
     measurement_path,
@@ -39,6 +40,7 @@ from .tcp import (
     parse_supervision,
     read_measurement,
     read_supervision,
+    sample_positions,
     supervision_path,
 )
 
@@ -64,6 +66,13 @@ def needed_future(cfg: Config) -> int:
     return cfg.data.waypoint_stride * max(cfg.model.num_waypoints, cfg.model.future_steps)
 
 
+def _log_gaps(route: Path, frames: list[int]) -> None:
+    gaps = frame_gaps(frames)
+    if gaps:
+        shown = ", ".join(f"{a:04d} -> {b:04d}" for a, b in gaps[:3]) + (", ..." if len(gaps) > 3 else "")
+        log.warning("%s: frame numbers skip (%s); no sample spans a gap", route, shown)
+
+
 class FolderSource:
     """Samples straight from route folders found under ``root``. Each frame's measurement and
     supervision are parsed once and kept (a few hundred bytes each; a sample reads its own and
@@ -77,8 +86,10 @@ class FolderSource:
         self.frames: dict[Path, list[int]] = {r: list_frames(r) for r in self.routes}
         # (route, position of the frame in its route's frame list)
         self.index: list[tuple[Path, int]] = [
-            (route, pos) for route in self.routes for pos in range(len(self.frames[route]) - n_future)
+            (route, pos) for route in self.routes for pos in sample_positions(self.frames[route], n_future)
         ]
+        for route in self.routes:
+            _log_gaps(route, self.frames[route])
         self._measurements: dict[tuple[Path, int], Measurement] = {}
         self._supervisions: dict[tuple[Path, int], Supervision] = {}
 
@@ -453,8 +464,9 @@ def describe_empty(source: Source, cfg: Config) -> str:
         return f"no route folders (folders holding {MEAS_DIR}/) under it"
     need = needed_future(cfg) + 1
     return (
-        f"{len(source.routes)} route folder(s), none with more than {need - 1} frames: a sample needs "
-        f"{need - 1} later frames in its route (model.num_waypoints x data.waypoint_stride)"
+        f"{len(source.routes)} route folder(s), none with more than {need - 1} frames in a row: a sample "
+        f"needs {need - 1} later frames in its route, numbered without a gap "
+        "(model.num_waypoints x data.waypoint_stride)"
     )
 
 

@@ -8,7 +8,6 @@ ego frame happens in :mod:`.sample`.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -20,7 +19,20 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .errors import BAD_COMMAND, BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINITE, UNREADABLE_FILE, DataError
+from efficientfuser import safe_json
+
+from .errors import (
+    BAD_COMMAND,
+    BAD_VALUE,
+    DUPLICATE_KEY,
+    MISSING_FILE,
+    MISSING_KEY,
+    NON_FINITE,
+    NOT_A_NUMBER,
+    OUT_OF_RANGE,
+    UNREADABLE_FILE,
+    DataError,
+)
 from .features import VALID_COMMANDS
 from .safe_pickle import load_npy
 
@@ -30,6 +42,13 @@ RGB_DIR, FOCUS_DIR, MEAS_DIR, SUP_DIR = "rgb", "rgb_focus", "measurements", "sup
 MEASUREMENT_KEYS = ("x", "y", "theta", "speed", "x_target", "y_target", "target_command")
 SUPERVISION_KEYS = ("action", "action_mu", "action_sigma", "features", "only_ap_brake", "value")
 ONLY_AP_BRAKE_BETA = (0.8, 5.5)  # TCP's acc Beta(alpha, beta) target when only_ap_brake
+MAX_MEASUREMENT_BYTES = 1 << 20  # a frame's measurements are a few hundred bytes
+# What a real frame holds: CARLA maps span a few km, a car drives under 70 m/s (the policy's
+# own sensor-fault bound, control.max_speed; reversing reads slightly negative), and a compass
+# is an angle (CARLA's [0, 2 pi], the simulator's [-pi, pi)). A finite value outside is refused.
+MAX_POSITION = 1e6  # metres, north or east, of the ego and of its target point
+SPEED_RANGE = (-5.0, 70.0)  # m/s
+MAX_THETA = 4 * math.pi  # rad, either way
 
 
 @dataclass(frozen=True)
@@ -92,6 +111,32 @@ def _finite_number(x: float, where: str, shown: str) -> float:
     return x
 
 
+def _measured(d: Mapping[str, Any], key: str, where: str, shown: str) -> float:
+    """A measurement's number: a JSON ``true``/``false`` is no number (``_number`` would read 1.0)."""
+    value = d.get(key)
+    if isinstance(value, (bool, np.bool_)) or getattr(value, "dtype", None) == np.bool_:
+        raise DataError(where, shown, f"must be a number, got {value!r}", kind=NOT_A_NUMBER)
+    return _number(d, key, where, shown)
+
+
+def _range(key: str) -> tuple[float, float]:
+    if key == "speed":
+        return SPEED_RANGE
+    if key == "theta":
+        return (-MAX_THETA, MAX_THETA)
+    return (-MAX_POSITION, MAX_POSITION)
+
+
+def _in_range(v: dict[str, float], where: str, shown: dict[str, str]) -> None:
+    for key in ("x", "y", "theta", "speed", "x_target", "y_target"):
+        low, high = _range(key)
+        if not low <= v[key] <= high:
+            unit = "rad" if key == "theta" else "m/s" if key == "speed" else "m"
+            raise DataError(
+                where, shown[key], f"{v[key]:g} {unit} is outside [{low:g}, {high:g}] {unit}", kind=OUT_OF_RANGE
+            )
+
+
 def parse_command(value: float, where: str, shown: str) -> int:
     if not math.isfinite(value) or value != int(value) or int(value) not in VALID_COMMANDS:
         raise DataError(
@@ -106,17 +151,20 @@ def parse_measurement(
     """TCP measurement dict (``x`` north, ``y`` east metres) -> :class:`Measurement`.
 
     ``names`` maps a TCP key to the name shown in errors (the packed index spells them
-    differently). A NaN compass is taken as 0 (as TCP does); every other non-finite is an error.
+    differently). A NaN compass is taken as 0 (as TCP does); every other non-finite is an error,
+    and so are a ``true``/``false`` where a number belongs and a finite value outside what a
+    real frame holds (:data:`MAX_POSITION`, :data:`SPEED_RANGE`, :data:`MAX_THETA`).
     """
     if not isinstance(d, Mapping):
         raise DataError(where, None, f"must be a JSON object, got {type(d).__name__}", kind=BAD_VALUE)
     names = names or {}
     shown = {k: names.get(k, k) for k in MEASUREMENT_KEYS}
-    v = {k: _number(d, k, str(where), shown[k]) for k in MEASUREMENT_KEYS}
+    v = {k: _measured(d, k, str(where), shown[k]) for k in MEASUREMENT_KEYS}
     if math.isnan(v["theta"]):
         v["theta"] = 0.0
     for k in ("x", "y", "theta", "speed", "x_target", "y_target"):
         _finite_number(v[k], str(where), shown[k])
+    _in_range(v, str(where), shown)
     return Measurement(
         north=v["x"],
         east=v["y"],
@@ -166,12 +214,18 @@ def parse_supervision(
 
 
 def read_json(path: str | Path) -> Any:
+    """A measurement file's value, by :func:`efficientfuser.safe_json.read_json` (at most 1 MB,
+    64 levels deep, integers of at most 100 digits, no key twice in one object)."""
     path = Path(path)
     if not path.is_file():
         raise DataError(path, None, "file is missing", kind=MISSING_FILE)
     try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return safe_json.read_json(path, max_bytes=MAX_MEASUREMENT_BYTES)
+    except safe_json.DuplicateKeyError as exc:
+        raise DataError(path, exc.key, "given twice in one object (which value holds?)", kind=DUPLICATE_KEY) from None
+    except safe_json.JSONFileError as exc:
+        raise DataError(path, None, exc.detail, kind=UNREADABLE_FILE) from None
+    except OSError as exc:
         raise DataError(path, None, f"not readable JSON ({exc})", kind=UNREADABLE_FILE) from exc
 
 
@@ -285,3 +339,16 @@ def list_frames(route: Path) -> list[int]:
         if ext == ".json" and stem.isdigit():
             frames.append(int(stem))
     return sorted(frames)
+
+
+def frame_gaps(frames: list[int]) -> list[tuple[int, int]]:
+    """The places a route's ascending frame numbers skip: (frame before, frame after) pairs."""
+    return [(a, b) for a, b in zip(frames, frames[1:]) if b != a + 1]
+
+
+def sample_positions(frames: list[int], n_future: int) -> list[int]:
+    """The positions in ``frames`` that start a sample: each followed by ``n_future`` frames
+    numbered one after the other. A gap (a frame lost or deleted) leaves out the samples whose
+    futures would span it, which would otherwise stand frames further apart than 0.5 s for the
+    next step; a route numbered without gaps gives every position with enough frames after it."""
+    return [pos for pos in range(len(frames) - n_future) if frames[pos + n_future] - frames[pos] == n_future]

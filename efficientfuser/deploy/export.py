@@ -1,7 +1,9 @@
 """ONNX export: one graph, inputs and outputs named as the model's, the config embedded.
 
 The graph's metadata holds the resolved configuration (``efficientfuser_config``, YAML), so an
-exported file describes itself exactly as a checkpoint folder does.
+exported file describes itself exactly as a checkpoint folder does, and the fingerprints of the
+weights and the network it was exported from (deploy/fingerprint.py), so that a checkpoint's
+graph is driven only with the weights it came from. The weights are inside the one file.
 """
 
 from __future__ import annotations
@@ -10,12 +12,12 @@ from pathlib import Path
 from typing import Optional
 
 import torch
-import yaml
 
 from efficientfuser.atomic import atomic_path
 from efficientfuser.config import Config, load_config
+from efficientfuser.deploy.fingerprint import graph_metadata
 from efficientfuser.deploy.graph_writer import write_graph
-from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
+from efficientfuser.interface import INPUT_NAMES, OUTPUT_NAMES
 from efficientfuser.model import EfficientFuser, build_model, example_inputs
 
 
@@ -39,22 +41,23 @@ def export_onnx(
     same outputs (tested), for graphs written often (every checkpoint the demo drives).
     ``lean``: export :func:`efficientfuser.deploy.lean.lean_copy` of the network (the same
     outputs in fewer nodes); ``False`` exports the network as built."""
-    import onnx
-
     from efficientfuser.deploy.lean import lean_copy
 
     out = Path(out)
+    metadata = graph_metadata(model, cfg, out)  # of the weights as given, before the lean copy
     model = lean_copy(model) if lean else model.eval()
     inputs = example_inputs(cfg.model, batch=batch)
     with atomic_path(out) as tmp:
         # the wrapper in eval mode too: the TorchScript exporter restores the mode it finds
         write_graph(
-            _TupleOutputs(model).eval(), tuple(inputs[k] for k in INPUT_NAMES), tmp, INPUT_NAMES, OUTPUT_NAMES, dynamo
+            _TupleOutputs(model).eval(),
+            tuple(inputs[k] for k in INPUT_NAMES),
+            tmp,
+            INPUT_NAMES,
+            OUTPUT_NAMES,
+            dynamo,
+            metadata,
         )
-        proto = onnx.load(str(tmp))
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = CONFIG_METADATA_KEY, yaml.safe_dump(cfg.to_dict(), sort_keys=False)
-        onnx.save(proto, str(tmp))
     return out
 
 

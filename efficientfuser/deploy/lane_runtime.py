@@ -11,9 +11,10 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from efficientfuser.config import Config, config_from_dict
+from efficientfuser.config.yaml_io import read_yaml
+from efficientfuser.deploy.fingerprint import NETWORK_KEY, WEIGHTS_KEY, GraphError
 from efficientfuser.deploy.session import cpu_session
 from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
 
@@ -50,19 +51,25 @@ class LaneRuntime:
         meta_file = self.folder / LANES_META
         if not meta_file.exists():
             raise FileNotFoundError(f"{meta_file}: not a lanes folder (export it with --lanes)")
-        meta = yaml.safe_load(meta_file.read_text())
+        meta = read_yaml(meta_file)
         self.config: Config = config_from_dict(meta[CONFIG_METADATA_KEY])
+        # the fingerprints of the export (deploy/fingerprint.py); every graph carries the same
+        self.metadata: dict[str, str] = {k: str(meta[k]) for k in (WEIGHTS_KEY, NETWORK_KEY) if k in meta}
 
-        def session(name: str):
-            return cpu_session(self.folder / name, threads=1)
+        def session(name: str, **options):
+            made = cpu_session(self.folder / name, **options)
+            own = made.get_modelmeta().custom_metadata_map
+            if {k: own[k] for k in (WEIGHTS_KEY, NETWORK_KEY) if k in own} != self.metadata:
+                raise GraphError(f"{self.folder / name}: not from the same export as {meta_file}")
+            return made
 
-        self.lanes = {v: [session(f"{v}_{i}.onnx") for i in range(STAGES)] for v in VIEWS}
+        self.lanes = {v: [session(f"{v}_{i}.onnx", threads=1) for i in range(STAGES)] for v in VIEWS}
         self.embed_halves = (
-            (session("main_embed_top.onnx"), session("main_embed_bottom.onnx"))
+            (session("main_embed_top.onnx", threads=1), session("main_embed_bottom.onnx", threads=1))
             if meta.get("split_main_embed", False)
             else None
         )
-        self.head = cpu_session(self.folder / "head.onnx", spin=True)  # both cores
+        self.head = session("head.onnx", spin=True)  # both cores
         self.pool = ThreadPoolExecutor(max_workers=1)  # the focus lane; main runs in the caller
 
     def _focus_lane(self, feeds: dict[str, np.ndarray], hand: _Handover) -> None:

@@ -18,6 +18,8 @@ bottom half before its own stem. The split is exact without a halo on the top ha
 S the last output row of the top half reads input rows up to H/2 - 1. The bottom half starts S
 rows early and drops its first output row, the only one that read the zero padding at the cut.
 The folder's ``lanes.yaml``, written last, holds the config and says whether the split is used.
+It and every graph carry the fingerprints of the weights and the network (deploy/fingerprint.py);
+each graph holds its own weights, so the folder can be copied or moved whole.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import yaml
 
 from efficientfuser.atomic import atomic_path, write_text
 from efficientfuser.config import Config, ConfigError
+from efficientfuser.deploy.fingerprint import NETWORK_KEY, WEIGHTS_KEY, graph_metadata
 from efficientfuser.deploy.graph_writer import write_graph
 from efficientfuser.deploy.lane_runtime import LANES_META, STAGES, VIEWS
 from efficientfuser.deploy.lean import lean_copy
@@ -102,10 +105,16 @@ class _Head(torch.nn.Module):
 
 
 def _export(
-    module: torch.nn.Module, args: tuple, names: list[str], out: Path, outputs: list[str], dynamo: bool
+    module: torch.nn.Module,
+    args: tuple,
+    names: list[str],
+    out: Path,
+    outputs: list[str],
+    dynamo: bool,
+    metadata: dict[str, str],
 ) -> None:
     with atomic_path(out) as tmp:
-        write_graph(module, args, tmp, names, outputs, dynamo)
+        write_graph(module, args, tmp, names, outputs, dynamo, metadata)
 
 
 def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo: bool = True) -> Path:
@@ -117,6 +126,8 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
             "model.focus_view is false (export one graph with --onnx)"
         )
     folder = Path(folder)
+    meta = graph_metadata(model, cfg, folder)  # of the weights as given, before the lean copy
+    fingerprints = {k: meta[k] for k in (WEIGHTS_KEY, NETWORK_KEY)}
     folder.mkdir(parents=True, exist_ok=True)
     model = lean_copy(model)
     x = example_inputs(cfg.model, batch=1)
@@ -130,15 +141,15 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
     if stride is not None:
         half = cfg.model.main_size[0] // 2
         top, bottom = _EmbedRows(model, 0, half, 0), _EmbedRows(model, half - stride, cfg.model.main_size[0], 1)
-        _export(top, (x["main"],), ["main"], folder / "main_embed_top.onnx", ["out"], dynamo)
-        _export(bottom, (x["main"],), ["main"], folder / "main_embed_bottom.onnx", ["out"], dynamo)
+        _export(top, (x["main"],), ["main"], folder / "main_embed_top.onnx", ["out"], dynamo, fingerprints)
+        _export(bottom, (x["main"],), ["main"], folder / "main_embed_bottom.onnx", ["out"], dynamo, fingerprints)
         with torch.no_grad():
             embedded = torch.cat([top(x["main"]), bottom(x["main"])], dim=2)
-        _export(_MainStage0(model), (embedded,), ["embedded"], folder / "main_0.onnx", ["out"], dynamo)
+        _export(_MainStage0(model), (embedded,), ["embedded"], folder / "main_0.onnx", ["out"], dynamo, fingerprints)
     for v in VIEWS:
         other = "focus" if v == "main" else "main"
         if not (v == "main" and stride is not None):
-            _export(_Stem(model, v), (x[v],), [v], folder / f"{v}_0.onnx", ["out"], dynamo)
+            _export(_Stem(model, v), (x[v],), [v], folder / f"{v}_0.onnx", ["out"], dynamo, fingerprints)
         for i in range(1, STAGES):
             _export(
                 _Stage(model, v, i),
@@ -147,6 +158,7 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
                 folder / f"{v}_{i}.onnx",
                 ["out"],
                 dynamo,
+                fingerprints,
             )
     _export(
         _Head(model),
@@ -155,12 +167,18 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
         folder / "head.onnx",
         list(OUTPUT_NAMES),
         dynamo,
+        fingerprints,
     )
     # written last, atomically: a folder without it is not a lanes folder (LaneRuntime says so)
     write_text(
         folder / LANES_META,
         yaml.safe_dump(
-            {CONFIG_METADATA_KEY: cfg.to_dict(), "stages": STAGES, "split_main_embed": stride is not None},
+            {
+                CONFIG_METADATA_KEY: cfg.to_dict(),
+                "stages": STAGES,
+                "split_main_embed": stride is not None,
+                **fingerprints,
+            },
             sort_keys=False,
         ),
     )

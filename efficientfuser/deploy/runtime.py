@@ -6,9 +6,10 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-import yaml
 
 from efficientfuser.config import Config, config_from_dict
+from efficientfuser.config.yaml_io import parse_yaml
+from efficientfuser.deploy.fingerprint import check_graph
 from efficientfuser.deploy.lane_runtime import LaneRuntime
 from efficientfuser.deploy.session import cpu_session, session_options
 from efficientfuser.interface import CONFIG_METADATA_KEY, INPUT_NAMES, OUTPUT_NAMES
@@ -40,8 +41,11 @@ class OnnxModel:
             raise FileNotFoundError(f"{self.path}: no such ONNX file")
         self.session = cpu_session(self.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
+        self.metadata: dict[str, str] = dict(meta)
         self.config: Optional[Config] = (
-            config_from_dict(yaml.safe_load(meta[CONFIG_METADATA_KEY])) if CONFIG_METADATA_KEY in meta else None
+            config_from_dict(parse_yaml(meta[CONFIG_METADATA_KEY], f"{self.path}: metadata {CONFIG_METADATA_KEY}"))
+            if CONFIG_METADATA_KEY in meta
+            else None
         )
         self.batch = self.session.get_inputs()[0].shape[0]
         # the graph's inputs: the exporter drops one the network does not read (the focus view
@@ -59,10 +63,15 @@ class OnnxModel:
         return dict(zip(OUTPUT_NAMES, self.session.run(list(OUTPUT_NAMES), feeds)))
 
 
-def open_onnx(path: str | Path, threads: Optional[int] = None):
+def open_onnx(
+    path: str | Path, threads: Optional[int] = None, weights: Optional[Path] = None, cfg: Optional[Config] = None
+):
     """An exported model: a single graph (.onnx file, on ``threads`` cores, default all) or a
-    two-lane folder (deploy/lanes.py, which takes two cores by design)."""
+    two-lane folder (deploy/lanes.py, which takes two cores by design). With a checkpoint's
+    ``weights`` file and its ``cfg``, the graph must have been exported from them (else
+    GraphError, deploy/fingerprint.py)."""
     path = Path(path)
-    if path.is_dir():
-        return LaneRuntime(path)
-    return OnnxModel(path, threads)
+    model = LaneRuntime(path) if path.is_dir() else OnnxModel(path, threads)
+    if weights is not None:
+        check_graph(model.metadata, path, Path(weights), cfg, "--lanes" if path.is_dir() else "--onnx")
+    return model

@@ -27,6 +27,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
+from efficientfuser.atomic import atomic_path
 from efficientfuser.errors import UserError
 from efficientfuser.model.efficientfuser import INPUT_NAMES
 
@@ -268,8 +269,8 @@ def render_attention_figure(
     if title:
         fig.suptitle(title, fontsize=10)
     out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, format="png")
+    with atomic_path(out) as tmp:  # a write cut short leaves no partial image under the name
+        fig.savefig(tmp, format="png")
     return out
 
 

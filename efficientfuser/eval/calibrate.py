@@ -38,6 +38,7 @@ from typing import Optional
 
 import numpy as np
 
+from efficientfuser import safe_json
 from efficientfuser.config import Config, ConfigError
 from efficientfuser.config.demo import OBJECTIVES
 from efficientfuser.control.mixing import (
@@ -277,4 +278,4 @@ def calibration_of(checkpoint: Path) -> Optional[dict]:
     from efficientfuser.checkpoint import resolve_checkpoint
 
     path = resolve_checkpoint(checkpoint)[1].parent / CALIBRATION_FILE
-    return jsonlib.loads(path.read_text()) if path.exists() else None
+    return safe_json.read_json(path) if path.exists() else None

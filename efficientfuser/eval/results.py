@@ -10,7 +10,8 @@ naming the file, the record and the field at fault.
 Merging several files (parallel shards, repetitions): all records are kept, in file order;
 records sharing a ``route_id`` (the leaderboard's repetitions, or the same route run on
 different shards) are all counted, so every mean is over all records. Giving the same file
-twice is refused, since it would silently double every route.
+twice is refused, since it would silently double every route, and so is a record repeated
+within one file (the same ``route_id`` and ``index``: one drive).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Optional
 
+from efficientfuser import safe_json
 from efficientfuser.atomic import write_text
 from efficientfuser.eval.records import INFRACTION_KEYS, INFRACTION_LABELS, ResultsError, validate_record
 from efficientfuser.eval.scoring import leaderboard_global_record, summarize
@@ -95,6 +97,21 @@ def _values(global_record: dict) -> list[str]:
 # reading and merging
 
 
+def check_repeats(records: Sequence[dict], source: str) -> None:
+    """Refuse a route record given twice in one file: within a file (a leaderboard's, a merge of
+    its shards, the embedded simulator's) each ``(route_id, index)`` is one drive, repetitions
+    included, so a repeat would count one drive twice."""
+    first: dict[tuple, int] = {}
+    for i, r in enumerate(records):
+        key = (r["route_id"], r["index"])
+        j = first.setdefault(key, i)
+        if j != i:
+            raise ResultsError(
+                f"{source}: record {i} (route_id={key[0]!r}, index {key[1]}) repeats record {j}; "
+                "one drive would be counted twice"
+            )
+
+
 def read_checkpoint(path: str | Path) -> dict:
     """The whole results file, with every record checked (see :func:`read_results`)."""
     path = Path(path)
@@ -103,15 +120,9 @@ def read_checkpoint(path: str | Path) -> dict:
     if not path.is_file():
         raise ResultsError(f"{path}: not a file (give the results JSON files, e.g. {path}/*.json)")
     try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise ResultsError(
-            f"{path}: not UTF-8 text, so not a results JSON ({exc.reason} at byte {exc.start})"
-        ) from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ResultsError(f"{path}: not valid JSON (truncated or partial file?): {exc}") from None
+        data = safe_json.read_json(path)
+    except safe_json.JSONFileError as exc:
+        raise ResultsError(str(exc)) from None
     if not isinstance(data, dict) or not isinstance(data.get("_checkpoint"), dict):
         raise ResultsError(f"{path}: _checkpoint: missing; not a leaderboard results file")
     checkpoint = data["_checkpoint"]
@@ -119,6 +130,7 @@ def read_checkpoint(path: str | Path) -> dict:
     if not isinstance(records, list):
         raise ResultsError(f"{path}: _checkpoint.records: missing or not a list")
     checkpoint["records"] = [validate_record(r, str(path), i) for i, r in enumerate(records)]
+    check_repeats(checkpoint["records"], str(path))
     progress = checkpoint.get("progress", [])
     if progress and (
         not isinstance(progress, list) or len(progress) != 2 or not all(isinstance(v, int) for v in progress)

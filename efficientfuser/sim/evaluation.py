@@ -2,12 +2,15 @@
 (each with its own simulator and driver) and scored like the leaderboard.
 
 Every route is seeded on its own, so the results do not depend on the number of workers. The
-results file is in the CARLA leaderboard's format and is scored by the same code.
+results file is in the CARLA leaderboard's format and is scored by the same code. Each drive is
+recorded as it finishes (:mod:`efficientfuser.sim.drives`), so a stopped evaluation run again
+goes on from the drives it finished.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Optional
 
@@ -17,6 +20,7 @@ from efficientfuser.eval.results import write_results
 from efficientfuser.eval.scoring import summarize
 from efficientfuser.rig import camera_rig
 from efficientfuser.sim.driver_factory import DriverSpec, check_driver, check_model, checkpoint_config, make_driver
+from efficientfuser.sim.drives import DriveLog
 from efficientfuser.sim.pool import map_routes
 from efficientfuser.sim.suites import Route, get_suite, repeated
 from efficientfuser.sim.world import SimWorld, run_episode
@@ -36,9 +40,31 @@ def _run_route(route: Route) -> dict:
     return result.to_record()
 
 
-def evaluate_routes(spec: DriverSpec, routes: list[Route], workers: int = 1, progress: bool = True) -> list[dict]:
-    """Leaderboard records of ``routes`` in route order, driven on ``workers`` processes."""
-    return list(map_routes(_run_route, routes, _init_worker, spec, workers, f"evaluate {spec.name}", progress))
+def _run_numbered(item: tuple[int, Route]) -> tuple[int, dict]:
+    position, route = item
+    return position, _run_route(route)
+
+
+def evaluate_routes(
+    spec: DriverSpec,
+    routes: list[Route],
+    workers: int = 1,
+    progress: bool = True,
+    done: Optional[dict[int, dict]] = None,
+    keep: Optional[Callable[[int, dict], None]] = None,
+) -> list[dict]:
+    """Leaderboard records of ``routes`` in route order, driven on ``workers`` processes;
+    ``done``: the records of routes driven before, by position (not driven again); ``keep``:
+    called with the position and the record of each drive as it finishes."""
+    records = dict(done or {})
+    todo = [(i, route) for i, route in enumerate(routes) if i not in records]
+    if todo:
+        desc = f"evaluate {spec.name}"
+        for position, record in map_routes(_run_numbered, todo, _init_worker, spec, workers, desc, progress, False):
+            if keep is not None:
+                keep(position, record)
+            records[position] = record
+    return [records[i] for i in range(len(routes))]
 
 
 def driving_spec(driver: str, checkpoint: Optional[Path], backend: Optional[str], cfg: Optional[Config]) -> DriverSpec:
@@ -71,15 +97,18 @@ def evaluate(
 ) -> dict:
     """Drive ``suite`` (its first ``limit`` routes when > 0) ``repetitions`` times with ``driver``
     (:func:`driving_spec`: the model in its checkpoint's world, the others in ``cfg``'s); writes
-    ``out`` (leaderboard results) and returns the summary of
+    ``out`` (leaderboard results; stopped, it keeps the drives it finished and a rerun goes on
+    from them: :mod:`efficientfuser.sim.drives`) and returns the summary of
     :func:`efficientfuser.eval.scoring.summarize`."""
     spec = driving_spec(driver, checkpoint, backend, cfg)
     if limit < 0:
         raise ConfigError(f"--limit: must be >= 0 (0 = the whole suite), got {limit}")
     routes = repeated(get_suite(suite)[: limit or None], repetitions)
     t0 = time.time()
-    records = evaluate_routes(spec, routes, workers, progress)
+    drives = DriveLog(Path(out), spec, routes)
+    records = evaluate_routes(spec, routes, workers, progress, drives.open(), drives.keep)
     write_results(out, records, total_routes=len(routes))
+    drives.close()
     summary = summarize(records)
     summary["wall_s"] = round(time.time() - t0, 1)
     return summary

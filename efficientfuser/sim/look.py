@@ -11,7 +11,7 @@ from efficientfuser.config import ConfigError, load_config
 from efficientfuser.config.sim_checks import checked_sim_config
 from efficientfuser.rig import camera_rig
 from efficientfuser.sim.driver_factory import DriverSpec, check_driver, checkpoint_config
-from efficientfuser.sim.route_gif import recorded_drive, side_by_side
+from efficientfuser.sim.route_gif import recorded_drive, side_by_side, write_gif, write_png
 from efficientfuser.sim.suites import get_suite
 
 
@@ -31,9 +31,6 @@ def render_command(
 
     The rig and the simulator are --config's (with --set overrides), or the checkpoint's when
     --driver model drives with --checkpoint; --driver expert (default), baseline or tracker."""
-    import imageio.v2 as imageio
-    from PIL import Image
-
     check_driver(driver)
     if driver == "model" and checkpoint is None:
         raise ConfigError("--checkpoint: needed to render the model's drive")
@@ -51,8 +48,8 @@ def render_command(
         if frames and frames[0][k] is not None:
             (out / name).mkdir(parents=True, exist_ok=True)
             for i, pair in enumerate(frames):
-                Image.fromarray(pair[k]).save(out / name / f"{i * every:04d}.png")
-    imageio.mimsave(out / "drive.gif", [side_by_side(*pair) for pair in frames], duration=0.2 * every, loop=0)
+                write_png(out / name / f"{i * every:04d}.png", pair[k])
+    write_gif(out / "drive.gif", [side_by_side(*pair) for pair in frames], duration=0.2 * every)
     rig = camera_rig(cfg)
     cameras = {
         "views": cfg.sim.views,

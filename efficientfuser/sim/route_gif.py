@@ -7,6 +7,7 @@ from typing import Optional
 
 import numpy as np
 
+from efficientfuser.atomic import atomic_path
 from efficientfuser.rig import camera_rig
 from efficientfuser.sim.driver_factory import DriverSpec, make_driver
 from efficientfuser.sim.suites import Route, get_suite
@@ -36,9 +37,23 @@ def side_by_side(front: np.ndarray, focus: Optional[np.ndarray]) -> np.ndarray:
 def route_gif(spec: DriverSpec, out: Path, suite: str, route_index: int = 0) -> Path:
     """Drive one route of ``suite`` and save its front and focus images side by side as a GIF
     (the front alone when the focus view is cut from it), every second step."""
+    result = recorded_drive(spec, get_suite(suite)[route_index])
+    return write_gif(out, [side_by_side(front, focus) for front, focus in result.frames[::2]], duration=0.2)
+
+
+def write_gif(out: str | Path, frames: list[np.ndarray], duration: float) -> Path:
+    """``frames`` as a looping GIF ``out``, ``duration`` seconds each, written atomically."""
     import imageio.v2 as imageio
 
-    result = recorded_drive(spec, get_suite(suite)[route_index])
-    frames = [side_by_side(front, focus) for front, focus in result.frames[::2]]
-    imageio.mimsave(out, frames, duration=0.2, loop=0)
-    return out
+    with atomic_path(out) as tmp:
+        imageio.mimsave(tmp, frames, duration=duration, loop=0)  # GIF: by the suffix, kept
+    return Path(out)
+
+
+def write_png(out: str | Path, rgb: np.ndarray) -> Path:
+    """The image ``rgb`` as the PNG file ``out``, written atomically."""
+    from PIL import Image
+
+    with atomic_path(out) as tmp:
+        Image.fromarray(rgb).save(tmp, format="PNG")
+    return Path(out)

@@ -20,6 +20,9 @@ from __future__ import annotations
 
 import random
 import re
+import resource
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Optional
 
@@ -41,21 +44,52 @@ class ResumeError(UserError, ValueError):
     """A file given to ``--resume`` that is not a resume point of this network."""
 
 
+class WriteError(UserError):
+    """A file of the run that could not be written (disk full, a file-size limit, ...)."""
+
+
+def _write_reason(exc: Exception) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY:
+        return f"the write failed under a file-size limit of {limit} bytes (ulimit -f)"
+    return f"the write failed ({' '.join(str(exc).split())[:120]}); is the disk full?"
+
+
+@contextmanager
+def named_write(target: str | Path, note: str = "") -> Iterator[None]:
+    """A write of ``target`` in the ``with`` block whose failure is a :class:`WriteError` naming
+    ``target`` (not the hidden temporary file it went to), with ``note`` after the reason.
+    torch's writer reports a short write as a RuntimeError, hence that too."""
+    try:
+        yield
+    except WriteError:
+        raise
+    except (OSError, RuntimeError) as exc:
+        raise WriteError(f"{target}: could not be written ({_write_reason(exc)}){note}") from exc
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """Lightning's checkpoint writer, through a temporary file, fsync and rename."""
+    """Lightning's checkpoint writer, through a temporary file, fsync and rename; a failed write
+    is named (:func:`named_write`) and leaves the previous resume point."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Optional[Any] = None) -> None:
-        with atomic_path(path) as tmp:
-            torch.save(checkpoint, tmp)
+        with named_write(path, "; the previous resume point is kept, last/ and best/ were not updated"):
+            with atomic_path(path) as tmp:
+                torch.save(checkpoint, tmp)
 
 
 class ResumePoints(L.Callback):
     """Writes ``<out>/checkpoints/last.ckpt`` every ``every_epochs`` epochs and every
-    ``every_steps`` optimizer steps (0: none within an epoch), and carries the RNG states."""
+    ``every_steps`` optimizer steps (0: none within an epoch), and carries the RNG states.
+    ``by_caller``: the epoch-end point is left to whoever calls :meth:`epoch_end` (the callback
+    that exports the weights, so that the point is written before them)."""
 
-    def __init__(self, out: Path, every_epochs: int = 1, every_steps: int = 0):
+    def __init__(self, out: Path, every_epochs: int = 1, every_steps: int = 0, by_caller: bool = False):
         self.path = Path(out) / RESUME_FILE
         self.every_epochs, self.every_steps = every_epochs, every_steps
+        self.by_caller = by_caller
         self.saved_step = -1
         self.rng: Optional[dict[str, Any]] = None  # restored states, applied at train start
 
@@ -76,9 +110,14 @@ class ResumePoints(L.Callback):
         ):
             self._save(trainer)
 
-    def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+    def epoch_end(self, trainer: L.Trainer) -> None:
+        """The epoch-end point, when one is due (every rank calls it: the save is collective)."""
         if (trainer.current_epoch + 1) % self.every_epochs == 0:
             self._save(trainer)
+
+    def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
+        if not self.by_caller:
+            self.epoch_end(trainer)
 
     def on_train_start(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         # after the loader's iterator is made (which draws its workers' seed from torch's RNG),

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
@@ -35,10 +36,14 @@ from efficientfuser.config import Config, ConfigError, load_config
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.data.roots import DataSpec
 from efficientfuser.errors import CommandError
+from efficientfuser.run_lock import folder_lock
 from efficientfuser.train.module import DrivingDataModule, EfficientFuserModule, NonFiniteError
-from efficientfuser.train.resume import RESUME_FILE, AtomicCheckpointIO, ResumePoints, check_resume_point
+from efficientfuser.train.resume import RESUME_FILE, AtomicCheckpointIO, ResumePoints, check_resume_point, named_write
+from efficientfuser.train.run_folder import claim_folder, lead_process, resumed_config
 
 log = logging.getLogger(__name__)
+
+SIGTERM_STATUS = 128 + signal.SIGTERM  # the exit status of a run stopped by SIGTERM, as a shell reports one
 
 
 class WeightAverage(L.Callback):
@@ -113,24 +118,33 @@ def _copy_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 class ExportWeights(L.Callback):
     """After every epoch: ``last/`` and, when validation improves, ``best/`` (safetensors +
-    config.yaml), written by rank 0 only; the weights of ``average`` when given."""
+    config.yaml), written by rank 0 only; the weights of ``average`` when given. The epoch's
+    resume point (``points``) is written first, so a failed write never leaves ``last/`` or
+    ``best/`` ahead of the point they follow (the point holds the epoch's best metric)."""
 
-    def __init__(self, out: Path, cfg: Config, average: Optional[WeightAverage] = None):
-        self.out, self.cfg, self.average = out, cfg, average
+    def __init__(
+        self, out: Path, cfg: Config, average: Optional[WeightAverage] = None, points: Optional[ResumePoints] = None
+    ):
+        self.out, self.cfg, self.average, self.points = out, cfg, average, points
         self.best = float("inf")
+        if points is not None:
+            points.by_caller = True
 
     def on_train_epoch_end(self, trainer: L.Trainer, module: EfficientFuserModule) -> None:
-        if not trainer.is_global_zero:
-            return
         metric = trainer.callback_metrics.get("val/tcp_metric")
         value = float(metric) if metric is not None else -float(trainer.current_epoch)
         improved = value <= self.best
         self.best = min(self.best, value)
+        exported = self.average.average if self.average is not None else module.model.state_dict()
+        check_finite_state(exported, trainer.current_epoch)
+        if self.points is not None:
+            self.points.epoch_end(trainer)
+        if not trainer.is_global_zero:
+            return
         with self.average.applied(module) if self.average is not None else nullcontext():
-            check_finite_weights(module.model, trainer.current_epoch)
-            save_checkpoint(self.out / "last", module.model, self.cfg)
-            if improved:
-                save_checkpoint(self.out / "best", module.model, self.cfg)
+            for name in ("last", "best") if improved else ("last",):
+                with named_write(self.out / name):
+                    save_checkpoint(self.out / name, module.model, self.cfg)
 
     def state_dict(self) -> dict:
         return {"best": self.best}
@@ -141,10 +155,15 @@ class ExportWeights(L.Callback):
 
 def check_finite_weights(model: torch.nn.Module, epoch: int) -> None:
     """Refuse to write weights that are NaN or infinite (checked in one pass per epoch)."""
-    values = [t for t in model.state_dict().values() if t.is_floating_point()]
+    check_finite_state(model.state_dict(), epoch)
+
+
+def check_finite_state(state: dict[str, torch.Tensor], epoch: int) -> None:
+    """:func:`check_finite_weights` of a state dict (the model's, or its weight average)."""
+    values = [t for t in state.values() if t.is_floating_point()]
     largest = torch.stack(torch._foreach_norm(values, float("inf")))  # NaN stays NaN
     if not bool(torch.isfinite(largest).all()):
-        names = [k for k, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+        names = [k for k, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
         raise NonFiniteError(
             f"weights: {len(names)} tensors not finite after epoch {epoch} ({', '.join(names[:3])}"
             f"{', ...' if len(names) > 3 else ''}): training stopped, none written"
@@ -182,21 +201,24 @@ def fit(
     load_pretrained: bool = True,
     init: Optional[Path] = None,
     callbacks: Sequence[L.Callback] = (),
+    overwrite: bool = False,
 ) -> Path:
     """Train ``cfg`` on ``data`` (a root, or several: data/roots.py), validating on ``val``;
     returns the output folder. ``init``: start from the weights of this checkpoint (loaded
     strictly; a fresh optimizer and schedule, unlike ``resume``). ``callbacks``: Lightning
     callbacks run after this module's own at every hook (the kill test's stops the run at a
-    given step)."""
+    given step). An ``out`` holding a run is refused unless ``resume`` continues it or
+    ``overwrite`` starts it again; a resume keeps the run's config (train/run_folder.py). The
+    folder is locked while the run writes it (run_lock.py)."""
     out = Path(out or Path("runs") / cfg.name)
+    cfg = resumed_config(cfg, out, resume)
     L.seed_everything(cfg.train.seed, workers=True, verbose=False)
     if accelerator == "cpu" or not torch.cuda.is_available():
         # Leave a core to each loader worker: oversubscribed OpenMP threads spin and slow the
         # step several times over (measured: 2 threads on 2 busy cores ran 4x slower than 1).
         cores = os.cpu_count() or 1
         torch.set_num_threads(max(1, cores // devices - cfg.train.num_workers))
-    world = devices * num_nodes
-    per_device, accumulate = batch_plan(cfg, world)
+    per_device, accumulate = batch_plan(cfg, devices * num_nodes)
     # everything that can be refused is checked before anything is written to `out`
     train_set, val_set = open_data(cfg, data, val)
     module = EfficientFuserModule(cfg, load_pretrained=load_pretrained and init is None)
@@ -204,10 +226,33 @@ def fit(
         load_weights(module.model, init)
     if resume is not None:
         check_resume_point(resume, module.model)
-    cfg.save(out / "config.yaml")
-    datamodule = DrivingDataModule(cfg, train_set, val_set, per_device)
+    lead = lead_process()  # DDP's other ranks run this same call in the same folder
+    with folder_lock(out) if lead else nullcontext():
+        if lead:
+            claim_folder(out, resume, overwrite)
+        with named_write(out / "config.yaml"):
+            cfg.save(out / "config.yaml")
+        datamodule = DrivingDataModule(cfg, train_set, val_set, per_device)
+        trainer = make_trainer(cfg, out, devices, num_nodes, accelerator, accumulate, progress, callbacks)
+        run_trainer(trainer, module, datamodule, resume, out)
+    return out
+
+
+def make_trainer(
+    cfg: Config,
+    out: Path,
+    devices: int,
+    num_nodes: int,
+    accelerator: str,
+    accumulate: int,
+    progress: bool,
+    callbacks: Sequence[L.Callback],
+) -> L.Trainer:
+    """The Lightning trainer of :func:`fit`, with this module's callbacks before ``callbacks``."""
     average = WeightAverage(cfg.train.ema_decay) if cfg.train.ema_decay > 0 else None
-    trainer = L.Trainer(
+    points = ResumePoints(out, cfg.train.checkpoint_every_epochs, cfg.train.checkpoint_every_steps)
+    world = devices * num_nodes
+    return L.Trainer(
         default_root_dir=str(out),
         max_epochs=cfg.train.epochs,
         max_steps=cfg.train.max_steps,
@@ -223,11 +268,12 @@ def fit(
             L.pytorch.loggers.TensorBoardLogger(str(out), name="tb"),
             L.pytorch.loggers.CSVLogger(str(out), name="csv"),
         ],
-        # ExportWeights before ResumePoints: the point holds the epoch's best metric
+        # ExportWeights writes the epoch-end resume point (holding the epoch's best metric)
+        # before the epoch's weights
         callbacks=[
             *([average] if average is not None else []),
-            ExportWeights(out, cfg, average),
-            ResumePoints(out, cfg.train.checkpoint_every_epochs, cfg.train.checkpoint_every_steps),
+            ExportWeights(out, cfg, average, points),
+            points,
             *callbacks,
         ],
         enable_checkpointing=False,  # ResumePoints writes them
@@ -238,13 +284,25 @@ def fit(
         num_sanity_val_steps=0,
         deterministic=False,
     )
+
+
+def run_trainer(
+    trainer: L.Trainer, module: EfficientFuserModule, datamodule: DrivingDataModule, resume: Optional[Path], out: Path
+) -> None:
+    """``trainer.fit``; stopped by a signal, the exit status tells it (Lightning's own would be
+    0 for SIGTERM, 1 for Ctrl-C): KeyboardInterrupt (130) for SIGINT, 143 for SIGTERM."""
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None, weights_only=True)
-    except SystemExit:  # Ctrl-C: Lightning stops and exits with 1
-        if trainer.interrupted and (out / RESUME_FILE).exists():
-            log.info("interrupted; continue with --resume %s", out / RESUME_FILE)
-        raise
-    return out
+    except SystemExit:
+        if not trainer.interrupted:
+            raise
+        point = out / RESUME_FILE
+        then = f"; continue with --resume {point}" if point.exists() else " before its first resume point"
+        if trainer.received_sigterm:
+            log.info("stopped by SIGTERM%s", then)
+            raise SystemExit(SIGTERM_STATUS) from None
+        log.info("interrupted%s", then)
+        raise KeyboardInterrupt from None
 
 
 def train_command(
@@ -259,6 +317,7 @@ def train_command(
     resume: Optional[Path] = None,
     init: Optional[Path] = None,
     set: Optional[list[str]] = None,
+    overwrite: bool = False,
 ) -> int:
     """Train on TCP-format data (a packed_data.npy or a folder of route folders).
 
@@ -269,15 +328,21 @@ def train_command(
     (gradient accumulation up to train.batch_size) or --set train.precision=bf16-mixed.
     --init CKPT starts from a trained checkpoint's weights (fine-tuning); --resume
     RUN/checkpoints/last.ckpt continues a run, stopped or killed, from its last resume point
-    (written every train.checkpoint_every_epochs epochs and train.checkpoint_every_steps steps).
+    (written every train.checkpoint_every_epochs epochs and train.checkpoint_every_steps steps),
+    keeping its recipe: it may change only train.epochs, train.max_steps, train.num_workers and
+    how often resume points are written. An --out that holds a run is refused unless resumed,
+    or started again with --overwrite; one job at a time may write a folder (a second is
+    refused, naming the first). Stopped by Ctrl-C the command exits 130, by SIGTERM 143.
     """
     # force: a handler on the stderr of this call, not on one a previous call in this process had
     logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
     if init is not None and resume is not None:
         raise CommandError("--init and --resume: give one (--resume already restores the weights)")
+    if overwrite and resume is not None:
+        raise CommandError("--overwrite and --resume: give one (--resume continues the run in its folder)")
     cfg = load_config(config, set or [])
     torch.set_float32_matmul_precision("high")
-    folder = fit(cfg, data, val, out, devices, num_nodes, accelerator, resume, init=init)
+    folder = fit(cfg, data, val, out, devices, num_nodes, accelerator, resume, init=init, overwrite=overwrite)
     written = [str(folder / name) for name in ("best", "last") if (folder / name / "model.safetensors").exists()]
     print(
         f"trained weights: {' and '.join(written)}"
