@@ -203,10 +203,10 @@ def test_demo_rounds_fine_tune_their_epochs_and_the_last_its_own():
     assert all(t.data.weights == weights for t in tunes)
     assert [t.train.epochs for t in round_configs(cfg, 2, 1, 0, weights)] == [1, 1]  # 0: as the others
     assert round_configs(cfg, 0, 1, 2, weights) == []
-    with pytest.raises(ConfigError, match="demo.last_finetune_epochs: must be >= 0, got -1"):
+    with pytest.raises(ConfigError, match="--set demo.last_finetune_epochs=-1: must be >= 0, got -1"):
         demo_command(out=Path("/nonexistent/demo"), set=["demo.last_finetune_epochs=-1"])
     assert [t.train.freeze_image_stages for t in round_configs(cfg, 2, 1, 2, weights, freeze=1)] == [1, 1]
-    with pytest.raises(ConfigError, match="demo.finetune_freeze: must be 0 to 3"):
+    with pytest.raises(ConfigError, match="--set demo.finetune_freeze=4: must be 0 to 3"):
         demo_command(out=Path("/nonexistent/demo"), set=["demo.finetune_freeze=4"])
 
 

@@ -346,7 +346,7 @@ def test_freeze_image_stages_is_checked_against_the_model():
 
     with pytest.raises(ConfigError, match="--set train.freeze_image_stages=-1: must be >= 0"):
         load_config("cpu_tiny", ["train.freeze_image_stages=-1"])
-    with pytest.raises(ConfigError, match="train.freeze_image_stages: the image path has 3 stages"):
+    with pytest.raises(ConfigError, match="--set train.freeze_image_stages=4: the image path has 3 stages"):
         EfficientFuserModule(load_config("cpu_tiny", TINY + ["train.freeze_image_stages=4"]), load_pretrained=False)
     full = EfficientFuserModule(load_config("cpu_tiny", TINY + ["train.freeze_image_stages=3"]), load_pretrained=False)
     trainable = {n.split(".")[0] for n, p in full.model.named_parameters() if p.requires_grad}

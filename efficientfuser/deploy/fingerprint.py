@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import yaml
 
+from efficientfuser import safe_json
 from efficientfuser.checkpoint import CONFIG_FILE
 from efficientfuser.config import Config
 from efficientfuser.errors import UserError
@@ -43,7 +44,7 @@ def safetensors_fingerprint(blob: bytes, source: str | Path) -> str:
     view = memoryview(blob)
     try:
         size = int.from_bytes(view[:8], "little")
-        header = json.loads(bytes(view[8 : 8 + size]))
+        header = safe_json.loads(bytes(view[8 : 8 + size]).decode(), str(source))
         data = view[8 + size :]
         entries = sorted((k, v) for k, v in header.items() if k != "__metadata__")
         digest = hashlib.sha256()

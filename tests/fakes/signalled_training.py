@@ -32,5 +32,8 @@ class SignalAtStep(L.Callback):
 
 if __name__ == "__main__":
     name, step, *arguments = sys.argv[1:]
+    # a shell that runs the tests in the background starts its children with SIGINT ignored;
+    # this child stands for a command in a terminal, where Ctrl-C raises KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     run.fit = functools.partial(run.fit, callbacks=[SignalAtStep(getattr(signal, name), int(step))])
     sys.exit(main(arguments))
