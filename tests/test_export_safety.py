@@ -225,3 +225,47 @@ def test_a_drive_image_cut_short_leaves_no_file(tmp_path, monkeypatch, kind):
     write_gif(tmp_path / "out" / "drive.gif", [frame, frame], duration=0.2)
     write_png(tmp_path / "out" / "0000.png", frame)
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["0000.png", "drive.gif"]
+
+
+def _matmul_graph() -> onnx.ModelProto:
+    """y = x @ W for a 32 x 32 W: a graph small enough to build by hand."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    weight = numpy_helper.from_array(np.arange(1024, dtype=np.float32).reshape(32, 32), "W")
+    node = helper.make_node("MatMul", ["x", "W"], ["y"])
+    graph = helper.make_graph(
+        [node],
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 32])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 32])],
+        [weight],
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_a_graph_whose_weights_lie_elsewhere_is_refused_naming_the_file(tmp_path):
+    from efficientfuser.deploy.session import GraphFileError
+
+    inside = tmp_path / "inside.onnx"
+    onnx.save(_matmul_graph(), str(inside))
+    cpu_session(inside)  # a self-contained graph opens
+    outside = tmp_path / "ckpt" / "model.onnx"
+    outside.parent.mkdir()
+    model = _matmul_graph()
+    weight = model.graph.initializer[0]
+    (tmp_path / "w.data").write_bytes(weight.raw_data)  # beside the checkpoint folder, not in it
+    onnx.external_data_helper.set_external_data(weight, location="../w.data")
+    weight.data_location, weight.raw_data = onnx.TensorProto.EXTERNAL, b""
+    outside.write_bytes(model.SerializeToString())  # (onnx.save itself refuses such a path)
+    with pytest.raises(GraphFileError, match=r"model.onnx: its weight W lies in an external file \(../w.data\)"):
+        cpu_session(outside)
+
+
+def test_a_corrupt_graph_is_one_line_naming_it(tmp_path):
+    from efficientfuser.deploy.runtime import OnnxModel
+    from efficientfuser.deploy.session import GraphFileError
+
+    bad = tmp_path / "model.onnx"
+    bad.write_bytes(b"\x08\x07garbage that is no protobuf" * 10)
+    with pytest.raises(GraphFileError, match="model.onnx: not a readable ONNX graph"):
+        OnnxModel(bad)
