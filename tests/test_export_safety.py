@@ -112,8 +112,10 @@ def test_a_graph_of_another_network_is_refused(checkpoint, own_copy):
     load_config(own_copy / "config.yaml", ["model.decoder_depth=3"]).save(own_copy / "config.yaml")
     with pytest.raises(GraphError, match="model.onnx: exported from another network"):
         DrivingPolicy.from_checkpoint(own_copy, backend="onnx")
-    # the control section may change after the export
+    # the control section may change after the export, and so may eq. 4's k (calibrate-mixing)
     load_config(checkpoint[2] / "config.yaml", ["control.mixing=tcp"]).save(own_copy / "config.yaml")
+    DrivingPolicy.from_checkpoint(own_copy, backend="onnx")
+    load_config(checkpoint[2] / "config.yaml", ["model.k_c=0.01", "model.k_w=10"]).save(own_copy / "config.yaml")
     DrivingPolicy.from_checkpoint(own_copy, backend="onnx")
 
 

@@ -65,9 +65,15 @@ def state_fingerprint(state: Mapping[str, torch.Tensor]) -> str:
     return safetensors_fingerprint(save(tensors), "the network's weights")
 
 
+# eq. 4's k, which calibrate-mixing writes into the checkpoint's config after the graph is
+# exported: the policy applies the config's k to the graph's predicted losses itself
+CALIBRATED_FIELDS = ("k_c", "k_w")
+
+
 def network_fingerprint(cfg: Config) -> str:
-    """The fingerprint of the network's config section."""
-    text = json.dumps(cfg.to_dict()["model"], sort_keys=True)
+    """The fingerprint of the network's config section (less :data:`CALIBRATED_FIELDS`)."""
+    section = {k: v for k, v in cfg.to_dict()["model"].items() if k not in CALIBRATED_FIELDS}
+    text = json.dumps(section, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
