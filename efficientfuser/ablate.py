@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import shutil
 import sys
 import time
@@ -26,10 +25,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from efficientfuser import safe_json
 from efficientfuser.atomic import atomic_path, write_text
 from efficientfuser.config import Config, ConfigError, load_config, recipe_names, recipe_overrides, recipe_summary
 from efficientfuser.run_lock import folder_lock
+from efficientfuser.sweep_records import RUN_NAME, bad_record, check_record, read_record
 
 
 @dataclass(frozen=True)
@@ -102,84 +101,6 @@ class Sweep:
         return self.out / "runs" / variant / f"seed{seed}"
 
 
-def read_record(path: Path) -> Optional[dict]:
-    """The record at ``path``, None where there is none; one that is not JSON is named."""
-    if not path.exists():
-        return None
-    try:
-        return safe_json.read_json(path)
-    except safe_json.JSONFileError as exc:
-        raise ConfigError(f"{path}: not a JSON record ({exc.detail}); delete it to run it again") from None
-
-
-# what the tables print from a record, and the range each must lie in
-SCORE_RANGES = {
-    "driving_score": (0.0, 100.0),
-    "route_completion": (0.0, 100.0),
-    "infraction_penalty": (0.0, 1.0),
-    "collisions_vehicle_per_km": (0.0, math.inf),
-    "red_light_per_km": (0.0, math.inf),
-}
-RUN_RANGES = {"params_m": (0.0, math.inf), "gmacs": (0.0, math.inf), "wall_s": (0.0, math.inf)}
-RUN_NAME = re.compile(r"(?P<variant>.+)_seed(?P<seed>0|[1-9][0-9]*)")
-
-
-def _bad(path: Path, problem: str) -> ConfigError:
-    return ConfigError(f"{path}: {problem}; delete it to run it again")
-
-
-def _real(value: object) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _check_field(path: Path, record: dict, key: str, expected: object) -> None:
-    """``record[key]``: present and equal to ``expected`` (what the file's name says)."""
-    if key not in record:
-        raise _bad(path, f"no {key!r}")
-    value = record[key]
-    if type(value) is not type(expected) or value != expected:
-        raise _bad(path, f"{key} {value!r} is not the {expected!r} its file name says")
-
-
-def _check_numbers(path: Path, record: dict, ranges: dict[str, tuple[float, float]]) -> None:
-    for key, (low, high) in ranges.items():
-        value = record.get(key)
-        if not _real(value) or not low <= value <= high:
-            raise _bad(path, f"{key} must be a number in [{low}, {high}], got {value!r}")
-    stderr = record.get("driving_score_stderr")
-    if stderr is not None and (not _real(stderr) or stderr < 0):
-        raise _bad(path, f"driving_score_stderr must be a number >= 0 or null, got {stderr!r}")
-    routes = record.get("routes")
-    if not isinstance(routes, int) or isinstance(routes, bool) or routes < 1:
-        raise _bad(path, f"routes must be a whole number >= 1, got {routes!r}")
-
-
-def check_record(path: Path, record: object, name: str | tuple[str, int]) -> dict:
-    """``record`` (read from ``path``) as the tables need it: a JSON object whose variant and
-    seed (a run record, ``name`` = (variant, seed) from its file name) or mode (a mixing record,
-    ``name`` = the mode) are the ones its file name gives, with a known variant and the numbers
-    the tables print finite and in range. Anything else is a :class:`ConfigError` naming the
-    file and the field."""
-    if not isinstance(record, dict):
-        raise _bad(path, f"not a record (a JSON object), got {type(record).__name__}")
-    variant = record.get("variant")
-    if not isinstance(variant, str) or variant not in VARIANTS:
-        raise _bad(path, f"variant {variant!r} is not one of {list(VARIANTS)}")
-    if isinstance(name, tuple):
-        _check_field(path, record, "variant", name[0])
-        _check_field(path, record, "seed", name[1])
-        _check_numbers(path, record, {**SCORE_RANGES, **RUN_RANGES})
-        for key, kinds in (("checkpoint", (str,)), ("machine", (str, type(None)))):
-            if not isinstance(record.get(key), kinds):
-                raise _bad(path, f"{key} must be a string, got {record.get(key)!r}")
-    else:
-        _check_field(path, record, "mode", name)
-        _check_numbers(path, record, SCORE_RANGES)
-        if not isinstance(record.get("what"), str):
-            raise _bad(path, f"what must be a string, got {record.get('what')!r}")
-    return record
-
-
 def drive_record(summary: dict) -> dict:
     """What a record keeps of an evaluation summary."""
     per_km = summary.get("infractions_per_km_pooled", {})
@@ -212,7 +133,7 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
 
     path = sweep.run_record(variant, seed)
     if (done := read_record(path)) is not None:
-        return check_record(path, done, (variant, seed))
+        return check_record(path, done, (variant, seed), VARIANTS)
     cfg = sweep.config(variant, seed)
     folder = sweep.run_folder(variant, seed)
     print(f"== ablate: {variant} ({VARIANTS[variant].what}), seed {seed} -> {folder}")
@@ -413,9 +334,9 @@ def finished_records(sweep: Sweep) -> list[dict]:
         if name is None:
             print(f"warning: {path}: not named <variant>_seed<k>.json; left out of the tables", file=sys.stderr)
             continue
-        record = check_record(path, read_record(path), (name["variant"], int(name["seed"])))
+        record = check_record(path, read_record(path), (name["variant"], int(name["seed"])), VARIANTS)
         if (first := checkpoints.setdefault(record["checkpoint"], path)) != path:
-            raise _bad(path, f"checkpoint {record['checkpoint']!r} is also {first.name}'s (a copied record?)")
+            raise bad_record(path, f"checkpoint {record['checkpoint']!r} is also {first.name}'s (a copied record?)")
         records.append(record)
     order = list(VARIANTS)
     return sorted(records, key=lambda r: (order.index(r["variant"]), r["seed"]))
@@ -428,10 +349,10 @@ def finished_mixing(sweep: Sweep) -> dict[str, dict]:
         path = sweep.mixing_record(mode)
         if (done := read_record(path)) is None:
             continue
-        records[mode] = check_record(path, done, mode)
+        records[mode] = check_record(path, done, mode, VARIANTS)
         first = next(iter(records.values()))
         if done["variant"] != first["variant"]:
-            raise _bad(path, f"variant {done['variant']!r} is not the {first['variant']!r} of the other modes")
+            raise bad_record(path, f"variant {done['variant']!r} is not the {first['variant']!r} of the other modes")
     return records
 
 

@@ -23,7 +23,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("train", "eval"),
     ("agents",),
     ("sim",),
-    ("demo",),
+    ("demo", "sweep_records"),
     ("ablate",),
     ("cli", "cli_checks", "warm_bytecode"),
 )
