@@ -371,11 +371,9 @@ class DrivingPolicy:
                 raise SafetyStop(f"model output {key!r} must be > 0 (Beta parameters), got {out[key]}")
         return out
 
-    def _step(self, r: SensorReadings, diagnostics: dict) -> Controls:
-        cfg = self.cfg
-        front, focus, speed, position, compass = self._check_readings(r)
-        if len(self.planner) == 0:
-            raise SafetyStop("no route set (call set_route)")
+    def _target(self, position: np.ndarray, compass: float) -> tuple[np.ndarray, np.ndarray, int]:
+        """The route planner's target (world and ego frame) and command at ``position``; a
+        position or target point beyond float32 (the network's input) stops the car."""
         if not np.all(np.abs(position) <= FLOAT32_MAX):
             raise SafetyStop(f"position {tuple(position.tolist())} is beyond the network's float32 range")
         target_global, command = self.planner.run_step(position)
@@ -385,6 +383,14 @@ class DrivingPolicy:
                 f"target point {tuple(target_ego.tolist())} does not fit the network's float32 input "
                 f"(position {tuple(position.tolist())})"
             )
+        return target_global, target_ego, command
+
+    def _step(self, r: SensorReadings, diagnostics: dict) -> Controls:
+        cfg = self.cfg
+        front, focus, speed, position, compass = self._check_readings(r)
+        if len(self.planner) == 0:
+            raise SafetyStop("no route set (call set_route)")
+        target_global, target_ego, command = self._target(position, compass)
         diagnostics.update(
             position=tuple(position.tolist()),
             target_global=tuple(target_global.tolist()),

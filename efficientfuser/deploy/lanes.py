@@ -117,6 +117,32 @@ def _export(
         write_graph(module, args, tmp, names, outputs, dynamo, metadata)
 
 
+def _stage_maps(model: EfficientFuser, x: dict[str, torch.Tensor]) -> dict[str, list[torch.Tensor]]:
+    """Each view's feature map after each stage, on the example inputs ``x`` (each stage graph's
+    example inputs)."""
+    with torch.no_grad():
+        maps = {v: [model.stem(v, x[v])] for v in VIEWS}
+        for i in range(1, STAGES):
+            m, f = maps["main"][-1], maps["focus"][-1]
+            maps["main"].append(model.stage(i, "main", m, f))
+            maps["focus"].append(model.stage(i, "focus", f, m))
+    return maps
+
+
+def _export_split_embed(
+    model: EfficientFuser, cfg: Config, main: torch.Tensor, stride: int, folder: Path, dynamo: bool, fingerprints: dict
+) -> None:
+    """The main view's embedding as two graphs of its top and bottom rows (``stride`` rows of
+    overlap), and the rest of its stage 0 as a third."""
+    half = cfg.model.main_size[0] // 2
+    top, bottom = _EmbedRows(model, 0, half, 0), _EmbedRows(model, half - stride, cfg.model.main_size[0], 1)
+    _export(top, (main,), ["main"], folder / "main_embed_top.onnx", ["out"], dynamo, fingerprints)
+    _export(bottom, (main,), ["main"], folder / "main_embed_bottom.onnx", ["out"], dynamo, fingerprints)
+    with torch.no_grad():
+        embedded = torch.cat([top(main), bottom(main)], dim=2)
+    _export(_MainStage0(model), (embedded,), ["embedded"], folder / "main_0.onnx", ["out"], dynamo, fingerprints)
+
+
 def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo: bool = True) -> Path:
     """Write the lane graphs into ``folder`` (static batch 1) with ``lanes.yaml`` describing them
     (``dynamo``: as in :func:`efficientfuser.deploy.export.export_onnx`)."""
@@ -131,21 +157,10 @@ def export_lanes(model: EfficientFuser, cfg: Config, folder: str | Path, dynamo:
     folder.mkdir(parents=True, exist_ok=True)
     model = lean_copy(model)
     x = example_inputs(cfg.model, batch=1)
-    with torch.no_grad():
-        maps = {v: [model.stem(v, x[v])] for v in VIEWS}
-        for i in range(1, STAGES):
-            m, f = maps["main"][-1], maps["focus"][-1]
-            maps["main"].append(model.stage(i, "main", m, f))
-            maps["focus"].append(model.stage(i, "focus", f, m))
+    maps = _stage_maps(model, x)
     stride = embed_split_rows(model)
     if stride is not None:
-        half = cfg.model.main_size[0] // 2
-        top, bottom = _EmbedRows(model, 0, half, 0), _EmbedRows(model, half - stride, cfg.model.main_size[0], 1)
-        _export(top, (x["main"],), ["main"], folder / "main_embed_top.onnx", ["out"], dynamo, fingerprints)
-        _export(bottom, (x["main"],), ["main"], folder / "main_embed_bottom.onnx", ["out"], dynamo, fingerprints)
-        with torch.no_grad():
-            embedded = torch.cat([top(x["main"]), bottom(x["main"])], dim=2)
-        _export(_MainStage0(model), (embedded,), ["embedded"], folder / "main_0.onnx", ["out"], dynamo, fingerprints)
+        _export_split_embed(model, cfg, x["main"], stride, folder, dynamo, fingerprints)
     for v in VIEWS:
         other = "focus" if v == "main" else "main"
         if not (v == "main" and stride is not None):
