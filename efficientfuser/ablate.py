@@ -126,7 +126,7 @@ def link_shared(link: Path, target: Path) -> None:
 
 def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
     """Train, calibrate and drive one (variant, seed), unless its record exists; its record."""
-    from efficientfuser.demo import calibrate_checkpoint, demo_tunes, train_and_tune
+    from efficientfuser.demo import check_suites, choose_calibration, demo_tunes, train_and_tune
     from efficientfuser.deploy.profile import profile_config
     from efficientfuser.machine import machine_name
     from efficientfuser.sim.evaluation import evaluate
@@ -137,14 +137,15 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
     cfg = sweep.config(variant, seed)
     folder = sweep.run_folder(variant, seed)
     print(f"== ablate: {variant} ({VARIANTS[variant].what}), seed {seed} -> {folder}")
+    check_suites(cfg)
     link_shared(folder / "data" / "expert", sweep.out / "data" / "expert")
     t0 = time.time()
     checkpoint = train_and_tune(cfg, demo_tunes(cfg), folder)
     d = cfg.demo
-    calibration = calibrate_checkpoint(checkpoint, sweep.out / "heldout", d.calibration_objective)
+    calibration, _, _ = choose_calibration(cfg, checkpoint, sweep.out / "heldout", folder / "val")
     summary = evaluate(
         "model",
-        "sim-short",
+        d.suite,
         folder / "model" / "results.json",
         checkpoint,
         d.workers,
@@ -207,7 +208,7 @@ def run_mixing(sweep: Sweep, variant: str, base: dict) -> None:
             calibration = calibrate_checkpoint(folder, sweep.out / "heldout", m.objective) if m.objective else None
             summary = evaluate(
                 "model",
-                "sim-short",
+                cfg.demo.suite,
                 folder / "results.json",
                 folder,
                 cfg.demo.workers,
@@ -255,7 +256,8 @@ def markdown_tables(rows: list[dict], mixing: dict[str, dict], meta: dict) -> st
         return "" if v is None else f" ± {v:.1f}"
 
     lines = [
-        f"Machine: {meta['machine']}. Recipe `{meta['recipe']}`, sim-short x {meta['repetitions']} "
+        f"Machine: {meta['machine']}. Recipe `{meta['recipe']}`, {meta.get('suite', 'sim-short')} "
+        f"x {meta['repetitions']} "
         f"repetitions a run; DS ± its standard error across seeds.",
         "",
         "| variant | seeds | DS | per seed | RC | penalty | collisions / km | red lights / km | "
@@ -361,7 +363,13 @@ def write_tables(sweep: Sweep) -> None:
     rows, mixing = variant_rows(records), finished_mixing(sweep)
     # the machines that trained the runs (one seed draws another network on each kind of CPU)
     machines = "; ".join(dict.fromkeys(r.get("machine", "not recorded") for r in records))
-    meta = {"machine": machines, "recipe": sweep.recipe, "overrides": sweep.overrides, "repetitions": sweep.repetitions}
+    meta = {
+        "machine": machines,
+        "recipe": sweep.recipe,
+        "overrides": sweep.overrides,
+        "repetitions": sweep.repetitions,
+        "suite": sweep.config(next(iter(VARIANTS)), 0).demo.suite,
+    }
     write_text(
         sweep.results / "ablation.json", json.dumps({"meta": meta, "variants": rows, "mixing": mixing}, indent=2)
     )

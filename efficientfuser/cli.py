@@ -42,6 +42,8 @@ COMMANDS: dict[str, str] = {
     "interventions": "efficientfuser.sim.commands:interventions_command",
     "evaluate": "efficientfuser.sim.commands:evaluate_command",
     "sim render": "efficientfuser.sim.look:render_command",
+    "sim towns": "efficientfuser.sim.town_commands:towns_command",
+    "sim suites": "efficientfuser.sim.town_commands:suites_command",
     "demo": "efficientfuser.demo:demo_command",
 }
 

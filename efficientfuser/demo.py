@@ -1,10 +1,12 @@
-"""``make demo``: collect expert drives, train a small EfficientFuser, let it drive under the
-expert's watch and fine-tune it on the expert's takeovers, drive it closed loop on ``sim-short``
-beside the expert and the baseline (it drives blind), and print and save the scores.
+"""``make demo``: collect expert drives in the training towns, train a small EfficientFuser, let
+it drive under the expert's watch and fine-tune it on the expert's takeovers (training towns
+too), calibrate eq. 4 in the validation town, then drive it closed loop on the test town's
+``test-short`` beside the expert and the baseline (it drives blind), and print and save the scores.
 
 Everything lands under ``--out`` (default ``outputs/demo``): ``data/expert`` and
-``data/interventions`` (TCP layout), ``heldout/`` (expert drives of other routes, never trained
-on, where eq. 4's ``k_c`` and ``k_w`` are calibrated), ``model/`` (first training run) and ``model_tuned/``
+``data/interventions`` (TCP layout), ``heldout/`` (expert drives in the validation town, never
+trained on, where eq. 4's ``k_c`` and ``k_w`` are calibrated), ``val/`` (the validation suite's
+drives), ``model/`` (first training run) and ``model_tuned/``
 (the fine-tuned run; its ``best/`` is the checkpoint driven; round r > 1 of interventions
 adds ``data/interventions_r`` and ``model_tuned_r``; with the onnx backend each driven
 ``best/`` also holds its ``model.onnx``), ``<policy>/results.json``
@@ -20,7 +22,7 @@ from pathlib import Path
 from typing import Optional
 
 from efficientfuser.atomic import write_text
-from efficientfuser.config import Config, load_config
+from efficientfuser.config import Config, ConfigError, load_config
 from efficientfuser.run_lock import folder_lock
 
 DONE = ".done"  # written last into a finished collection
@@ -31,10 +33,11 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", set
 
     Collect expert drives; train; then each intervention round: the model drives other
     training routes while the expert watches, the stretches where the expert had to take over
-    join the data, and the model is fine-tuned on all of it (HG-DAgger); then eq. 4's k_c and
-    k_w are calibrated on held-out expert drives (calibrate-mixing); last, the model, the
-    expert and the baseline (it drives blind) drive sim-short, and the scores are printed and
-    saved.
+    join the data, and the model is fine-tuned on all of it (HG-DAgger), all in the training
+    towns; then eq. 4's k_c and k_w are calibrated on expert drives in the validation town
+    (calibrate-mixing; the objective chosen by driving the validation suite); last, the model,
+    the expert and the baseline (it drives blind) drive the test town's suite (demo.suite),
+    and the scores are printed and saved.
     --set dotted.key=value overrides the recipe, e.g. --set demo.repetitions=2 or
     --set train.epochs=1 (the first training). Run again on its --out, it goes on from what
     is there; one job at a time may use an --out (a second is refused, naming the first)."""
@@ -50,19 +53,28 @@ def run_demo(cfg: Config, out: Path) -> int:
     from efficientfuser.sim.report import score_table, write_report
 
     d = cfg.demo
+    check_suites(cfg)
     t0 = time.time()
-    print(f"[1/4] collecting expert drives into {out / 'data' / 'expert'} and {out / HELDOUT}")
+    print(
+        f"[1/4] collecting expert drives in the training towns into {out / 'data' / 'expert'}, "
+        f"and in the validation town into {out / HELDOUT}"
+    )
     collect_expert(cfg, out / "data" / "expert")
     collect_heldout(cfg, out / HELDOUT)
     print(f"[2/4] training {cfg.name} ({cfg.train.epochs} epochs)")
     checkpoint = train_and_tune(cfg, demo_tunes(cfg), out)
-    calibration = calibrate_checkpoint(checkpoint, out / HELDOUT, d.calibration_objective)
-    print("[4/4] driving sim-short: model, expert, baseline")
+    print(f"[4/4] calibrating eq. 4 in the validation town and driving {d.val_suite}, then {d.suite}")
+    calibration, val_model, objective_ds = choose_calibration(cfg, checkpoint, out / HELDOUT, out / "val")
+    validation = {"model": val_model}
+    for driver in ("expert", "baseline"):
+        validation[driver] = evaluate(
+            driver, d.val_suite, out / "val" / driver / "results.json", None, d.workers, d.val_repetitions, cfg=cfg
+        )
     summaries = {}
     for driver in ("model", "expert", "baseline"):
         summaries[driver] = evaluate(
             driver,
-            "sim-short",
+            d.suite,
             out / driver / "results.json",
             checkpoint,
             d.workers,
@@ -70,28 +82,88 @@ def run_demo(cfg: Config, out: Path) -> int:
             backend=d.backend,
             cfg=cfg,
         )
-    keys = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes")
-    summary = {
-        name: {k: s[k] for k in keys} | {"collisions_vehicle": s["infraction_counts"].get("collisions_vehicle", 0)}
-        for name, s in summaries.items()
-    }
-    summary["model"]["ds_fraction_of_expert"] = round(
-        summaries["model"]["driving_score"] / max(summaries["expert"]["driving_score"], 1e-6), 3
-    )
+    summary = {"suite": d.suite, **brief(summaries)}
     summary["model"]["checkpoint"] = str(checkpoint)
     summary["model"]["calibration"] = calibration
+    summary["validation"] = {"suite": d.val_suite, "objective_driving_score": objective_ds, **brief(validation)}
     summary["wall_s"] = round(time.time() - t0, 1)
     write_text(out / "summary.json", json.dumps(summary, indent=2))
     # the GIF's model runs on its config's backend
     gif = DriverSpec("model", checkpoint_config(checkpoint), str(checkpoint))
-    write_report(out, summaries, "sim-short", gif_driver=gif)
+    write_report(
+        out, summaries, d.suite, gif_driver=gif, notes=f"Validation ({d.val_suite}):\n\n" + score_table(validation)
+    )
+    print(f"{d.val_suite} (validation town):")
+    print(score_table(validation))
+    print(f"{d.suite} (test town):")
     print(score_table(summaries))
     # one decimal: 89.7 % must not print as the bar's 90 %
     print(
-        f"model DS = {summary['model']['ds_fraction_of_expert']:.1%} of the expert's; "
+        f"model DS on {d.suite} = {summary['model']['ds_fraction_of_expert']:.1%} of the expert's; "
         f"{out / 'summary.json'} and {out / 'report.md'} written in {summary['wall_s']:.0f} s"
     )
     return 0
+
+
+SUMMARY_KEYS = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes")
+
+
+def brief(summaries: dict[str, dict]) -> dict[str, dict]:
+    """The summary.json entries of each policy's evaluation; the model's DS as a share of the
+    expert's."""
+    out = {
+        name: {k: s[k] for k in SUMMARY_KEYS}
+        | {
+            "collisions_vehicle": s["infraction_counts"].get("collisions_vehicle", 0),
+            "red_light_per_km": s.get("infractions_per_km_pooled", {}).get("red_light", 0.0),
+        }
+        for name, s in summaries.items()
+    }
+    if "model" in out and "expert" in out:
+        out["model"]["ds_fraction_of_expert"] = round(
+            summaries["model"]["driving_score"] / max(summaries["expert"]["driving_score"], 1e-6), 3
+        )
+    return out
+
+
+def check_suites(cfg: Config) -> None:
+    """``demo.suite`` and ``demo.val_suite`` are known suites, and the choices are not checked on
+    a test suite (the protocol)."""
+    from efficientfuser.sim.suites import SUITES
+
+    d = cfg.demo
+    for name in ("suite", "val_suite"):
+        if getattr(d, name) not in SUITES:
+            raise ConfigError(f"demo.{name}: unknown suite {getattr(d, name)!r} (known: {', '.join(SUITES)})")
+    if SUITES[d.val_suite].split == "test":
+        raise ConfigError(
+            f"demo.val_suite: {d.val_suite} is a test suite; choices are made on training or validation drives"
+        )
+
+
+def choose_calibration(cfg: Config, checkpoint: Path, heldout: Path, out: Path) -> tuple[Optional[dict], dict, dict]:
+    """eq. 4's k_c, k_w chosen on ``heldout`` (the validation town's expert drives) by the
+    recipe's objective, or with ``demo.calibration_objective: val`` by each objective in turn,
+    keeping the one whose model drives ``demo.val_suite`` best (the first on a tie); returns the
+    calibration, the model's summary on the validation suite under it, and each objective's DS
+    there."""
+    from efficientfuser.config.demo import CHOOSE_ON_VAL, OBJECTIVES
+    from efficientfuser.sim.evaluation import evaluate
+
+    d = cfg.demo
+    objectives = OBJECTIVES if d.calibration_objective == CHOOSE_ON_VAL else (d.calibration_objective,)
+    tried = {}
+    for objective in objectives:
+        calibration = calibrate_checkpoint(checkpoint, heldout, objective)
+        results = out / (f"model_{objective}" if calibration else "model") / "results.json"
+        summary = evaluate("model", d.val_suite, results, checkpoint, d.workers, d.val_repetitions, backend=d.backend)
+        tried[objective] = (calibration, summary)
+        if calibration is None:
+            break
+    best = max(tried, key=lambda o: tried[o][1]["driving_score"])
+    if tried[best][0] is not None and best != list(tried)[-1]:
+        calibrate_checkpoint(checkpoint, heldout, best)
+    return tried[best][0], tried[best][1], {o: round(t[1]["driving_score"], 2) for o, t in tried.items()}
 
 
 HELDOUT = "heldout"  # under --out: the calibration drives, outside data/

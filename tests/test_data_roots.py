@@ -186,17 +186,15 @@ def test_data_check_reports_the_towns_of_folders_and_packed_indexes(tmp_path, ca
     make_synthetic_dataset(data / "town05_addition", 1, 7, CFG)
     make_synthetic_dataset(data / "misc", 1, 5, CFG)
     report = check_dataset(data, CFG)
-    towns = {
-        "Town01": {"routes": 2, "frames": 12},
-        "Town05": {"routes": 1, "frames": 7},
-        "(no town)": {"routes": 1, "frames": 5},
-    }
-    assert report.ok and report.as_dict()["towns"] == towns
+    assert report.ok and report.as_dict()["towns"] == {"Town01": 12, "Town05": 7, "(no town)": 5}
+    assert report.as_dict()["town_routes"] == {"Town01": 2, "Town05": 1, "(no town)": 1}
     assert list(report.as_dict()["towns"]) == ["Town01", "Town05", "(no town)"]
+    assert report.as_dict()["splits"] == {} and report.as_dict()["warnings"] == []
     # a packed index: from its image paths (TCP's, relative to the dataset root)
     a, b = make_tcp_town(tmp_path / "tcp")
     packed = pack_tcp_town(tmp_path / "tcp" / "town01", [a, b], tmp_path / "tcp")
-    assert check_dataset(packed, CFG).as_dict()["towns"] == {"Town01": {"routes": 2, "frames": 4}}
+    packed_report = check_dataset(packed, CFG).as_dict()
+    assert packed_report["towns"] == {"Town01": 4} and packed_report["town_routes"] == {"Town01": 2}
     # several paths at once, text and JSON
     sets = ["--set", "model.main_size=[64,64]", "model.focus_size=[64,64]", "data.camera_size=[64,160]"]
     from efficientfuser.cli import main
@@ -210,4 +208,5 @@ def test_data_check_reports_the_towns_of_folders_and_packed_indexes(tmp_path, ca
     assert check_command([data / "town01", data / "misc"], json=True) == 1  # default camera size
     both = json.loads(capsys.readouterr().out)
     assert both["roots"] == [str(data / "town01"), str(data / "misc")]
-    assert both["towns"] == {"Town01": {"routes": 2, "frames": 12}, "(no town)": {"routes": 1, "frames": 5}}
+    assert both["towns"] == {"Town01": 12, "(no town)": 5}
+    assert both["town_routes"] == {"Town01": 2, "(no town)": 1}

@@ -362,7 +362,7 @@ def test_road_shortcuts_agree_with_highway_env():
 
 
 def test_the_maps_say_where_traffic_appears_and_meets_the_ego():
-    from efficientfuser.sim.maps import get_map
+    from efficientfuser.sim.towns import get_map
 
     merge = get_map("merge")
     assert merge.spawn_lanes() == [("M:a", "M:b", 0), ("M:r", "M:q", 0), ("M:q", "M:b", 0)]

@@ -13,7 +13,7 @@ from efficientfuser.rig import CameraSpec, camera_rig
 from efficientfuser.sim.camera import Box, CameraView, light_boxes
 from efficientfuser.sim.drivers import Expert
 from efficientfuser.sim.lights import GREEN, RED, YELLOW, SignalTiming
-from efficientfuser.sim.maps import get_map
+from efficientfuser.sim.towns import get_map
 from efficientfuser.sim.suites import get_suite
 from efficientfuser.sim.traffic import TrafficVehicle
 from efficientfuser.sim.world import SimWorld, run_episode

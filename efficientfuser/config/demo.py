@@ -12,6 +12,8 @@ from efficientfuser.config.sections import BACKENDS, IMAGE_STAGES
 from efficientfuser.config.validation import ConfigSection, _check
 
 OBJECTIVES = ("branch_choice", "mix_error")  # calibrate-mixing --objective (eval/calibrate.py)
+CHOOSE_ON_VAL = "val"  # demo.calibration_objective: each objective tried, the one that drives
+# the validation suite best kept
 
 
 @dataclass
@@ -37,8 +39,12 @@ class DemoConfig(ConfigSection):
     calibration_episodes: int = 8  # held-out expert drives of other training routes ...
     calibration_waiting: int = 4  # ... and waiting ones, where k_c and k_w of eq. 4 are
     # chosen (calibrate-mixing); 0 and 0: no calibration
-    calibration_objective: str = "branch_choice"  # calibrate-mixing --objective
-    repetitions: int = 4  # sim-short driven this many times, the traffic reseeded
+    calibration_objective: str = "branch_choice"  # calibrate-mixing --objective, or "val":
+    # each objective in turn, the one whose model drives val_suite best kept
+    suite: str = "test-short"  # the suite the demo reports (`sim suites`)
+    val_suite: str = "val-short"  # where the demo's choices are checked (never a test suite)
+    val_repetitions: int = 1  # val_suite driven this many times per choice
+    repetitions: int = 4  # the reported suite driven this many times, the traffic reseeded
     # each time: one repetition's 32 routes leave the score's
     # standard error at ~5 points
     backend: str = "onnx"  # what drives: the checkpoints exported beside their weights
@@ -69,11 +75,12 @@ class DemoConfig(ConfigSection):
             f"must be 0 to {IMAGE_STAGES} (the image path's stages), got {self.finetune_freeze}",
         )
         _check(self.repetitions >= 1, s, "repetitions", f"must be >= 1, got {self.repetitions}")
+        _check(self.val_repetitions >= 1, s, "val_repetitions", f"must be >= 1, got {self.val_repetitions}")
         _check(
-            self.calibration_objective in OBJECTIVES,
+            self.calibration_objective in OBJECTIVES + (CHOOSE_ON_VAL,),
             s,
             "calibration_objective",
-            f"must be one of {OBJECTIVES}, got {self.calibration_objective!r}",
+            f"must be one of {OBJECTIVES + (CHOOSE_ON_VAL,)}, got {self.calibration_objective!r}",
         )
         _check(self.backend in BACKENDS, s, "backend", f"must be one of {BACKENDS}, got {self.backend!r}")
         _check(self.workers >= 1, s, "workers", f"must be >= 1, got {self.workers}")

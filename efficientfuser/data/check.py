@@ -1,14 +1,20 @@
 """Scan a dataset for every problem without training (``efficientfuser data check``).
 
 A dataset is one root or several (:mod:`.roots`), checked one after the other into one report,
-which also counts the routes and frames of each CARLA town (:func:`.tcp.town_of`)."""
+which also counts the routes and frames of each town: a route's ``episode.json`` town where it
+has one (:func:`.writer.read_episode_meta`), else its CARLA town by its path (:func:`.tcp.town_of`).
+Validation data (``--val``) is checked into a report of its own, and the two compared: a route
+folder or a town in both, and episodes of a validation or test split among the training data,
+are warnings (:func:`split_warnings`, :func:`val_warnings`)."""
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Optional
 
 from efficientfuser.config import Config
 
@@ -29,6 +35,9 @@ from .tcp import (
     supervision_path,
     town_of,
 )
+from .writer import read_episode_meta
+
+HELD_OUT_SPLITS = ("val", "test")  # splits whose episodes do not belong among training data
 
 
 @dataclass
@@ -40,7 +49,12 @@ class CheckReport:
     samples: int = 0
     problems: list[DataError] = field(default_factory=list)
     roots: list[str] = field(default_factory=list)
-    towns: dict[str, dict[str, int]] = field(default_factory=dict)  # town -> routes, frames
+    town_frames: Counter[str] = field(default_factory=Counter)
+    town_routes: Counter[str] = field(default_factory=Counter)
+    split_frames: Counter[tuple[str, str]] = field(default_factory=Counter)  # (town, split) -> frames
+    route_folders: dict[str, tuple[str, int]] = field(default_factory=dict)  # real path -> (as found, frames)
+    warnings: list[str] = field(default_factory=list)
+    val: Optional[CheckReport] = None  # the --val data's own report
 
     @property
     def counts(self) -> dict[str, int]:
@@ -48,18 +62,30 @@ class CheckReport:
 
     @property
     def ok(self) -> bool:
-        return not self.problems
+        """No problem here nor in the --val data (warnings do not count)."""
+        return not self.problems and (self.val is None or self.val.ok)
 
-    def add_town(self, town: str, routes: int, frames: int) -> None:
-        entry = self.towns.setdefault(town, {"routes": 0, "frames": 0})
-        entry["routes"] += routes
-        entry["frames"] += frames
+    def add_route(self, shown: Path, town: str, frames: int, split: Optional[str]) -> None:
+        """One route folder (``shown``: the way it was found) of ``town``, ``frames`` frames."""
+        self.town_routes[town] += 1
+        self.town_frames[town] += frames
+        if split is not None:
+            self.split_frames[(town, split)] += frames
+        self.route_folders.setdefault(os.path.realpath(shown), (str(shown), frames))
 
-    def sorted_towns(self) -> dict[str, dict[str, int]]:
+    def sorted_towns(self) -> list[str]:
         """The towns by name, routes without one last."""
-        return dict(sorted(self.towns.items(), key=lambda kv: (kv[0] == NO_TOWN, kv[0])))
+        return sorted(self.town_routes, key=lambda town: (town == NO_TOWN, town))
 
-    def as_dict(self) -> dict:
+    def splits(self) -> dict[str, int]:
+        """Frames of each split, of the episodes that record one."""
+        out: Counter[str] = Counter()
+        for (_, split), frames in self.split_frames.items():
+            out[split] += frames
+        return dict(sorted(out.items()))
+
+    def as_dict(self) -> dict[str, Any]:
+        towns = self.sorted_towns()
         return {
             "path": self.path,
             "roots": self.roots,
@@ -67,11 +93,21 @@ class CheckReport:
             "routes": self.routes,
             "frames": self.frames,
             "samples": self.samples,
-            "towns": self.sorted_towns(),
+            "towns": {town: self.town_frames[town] for town in towns},
+            "town_routes": {town: self.town_routes[town] for town in towns},
+            "splits": self.splits(),
             "ok": self.ok,
             "counts": self.counts,
             "problems": [p.as_dict() for p in self.problems],
+            "warnings": self.warnings,
+            "val": None if self.val is None else self.val.as_dict(),
         }
+
+
+def _meta_town(meta: Optional[dict[str, Any]], route: str | Path, root: str | Path) -> tuple[str, Optional[str]]:
+    """(town, split) of a route: its ``episode.json``'s where given, else the town by its path."""
+    meta = meta or {}
+    return meta.get("town") or town_of(route, root), meta.get("split")
 
 
 def _attempt(report: CheckReport, step: Callable[[], object]) -> bool:
@@ -107,7 +143,8 @@ def _check_folders(src: FolderSource, cfg: Config, report: CheckReport, decode: 
     for route in src.routes:
         frames = list_frames(route)
         report.frames += len(frames)
-        report.add_town(town_of(route.relative_to(src.root), src.root), 1, len(frames))
+        town, split = _meta_town(read_episode_meta(route), route.relative_to(src.root), src.root)
+        report.add_route(route, town, len(frames), split)
         report.problems += _gap_problems(route, frames)
         for frame in frames:
             _attempt(report, lambda: read_measurement(measurement_path(route, frame)))
@@ -120,15 +157,13 @@ def _check_folders(src: FolderSource, cfg: Config, report: CheckReport, decode: 
 
 def _check_packed(src: PackedSource, cfg: Config, report: CheckReport, decode: bool) -> None:
     report.frames += len(src)
-    routes: dict[str, tuple[str, int]] = {}  # route -> (town, frames)
+    routes: Counter[str] = Counter()  # route -> frames
     for i in range(len(src)):
         raw = None
 
         def build() -> None:
             nonlocal raw
-            route = src.route_name(i)
-            town, count = routes.get(route, (town_of(route, src.path.parent), 0))
-            routes[route] = (town, count + 1)
+            routes[src.route_name(i)] += 1
             raw = src.raw(i)
 
         if not _attempt(report, build) or raw is None:
@@ -137,8 +172,11 @@ def _check_packed(src: PackedSource, cfg: Config, report: CheckReport, decode: b
         if raw.focus_image is not None:
             _attempt(report, lambda: _check_image(raw.focus_image, None, decode, FOCUS_DIR))
     report.routes += len(routes)  # the image folders above rgb/
-    for town, count in routes.values():
-        report.add_town(town, 1, count)
+    for route, count in routes.items():
+        folder = src.base / route  # where the index's images are (its episode.json, if any)
+        meta = read_episode_meta(folder) if folder.is_dir() else None
+        town, split = _meta_town(meta, route, src.path.parent)
+        report.add_route(folder, town, count, split)
 
 
 def _check_root(root: Path, cfg: Config, report: CheckReport, decode: bool) -> str:
@@ -158,9 +196,7 @@ def _check_root(root: Path, cfg: Config, report: CheckReport, decode: bool) -> s
     return "packed" if isinstance(src, PackedSource) else "folders"
 
 
-def check_dataset(path: DataSpec, cfg: Config, decode_images: bool = True) -> CheckReport:
-    """Every problem of the dataset at ``path`` (one root, several, list files), each a
-    :class:`DataError` (file, field, kind)."""
+def _check_roots(path: DataSpec, cfg: Config, decode_images: bool) -> CheckReport:
     shown = str(path) if isinstance(path, (str, Path)) else describe_roots([Path(p) for p in path])
     try:
         roots = data_roots(path)
@@ -169,4 +205,45 @@ def check_dataset(path: DataSpec, cfg: Config, decode_images: bool = True) -> Ch
     report = CheckReport(path=shown, kind="", roots=[str(r) for r in roots])
     kinds = [_check_root(root, cfg, report, decode_images) for root in roots]
     report.kind = "+".join(k for k in ("folders", "packed", "unknown") if k in kinds)
+    return report
+
+
+def split_warnings(report: CheckReport) -> list[str]:
+    """One line for each town whose episodes of a validation or test split are in ``report``
+    (training data)."""
+    return [
+        f"{report.path}: {frames} frames from town {town} (split {split}) among training data"
+        for (town, split), frames in sorted(report.split_frames.items())
+        if split in HELD_OUT_SPLITS and frames > 0
+    ]
+
+
+def val_warnings(train: CheckReport, val: CheckReport) -> list[str]:
+    """One line for each route folder (by its real path) in both the training and the
+    validation data, and for each town (of a name: not :data:`.tcp.NO_TOWN`) in both."""
+    lines = []
+    for real in sorted(set(train.route_folders) & set(val.route_folders)):
+        shown, frames = train.route_folders[real]
+        lines.append(f"{shown}: route folder in both the training data and --val {val.path} ({frames} frames)")
+    for town in train.sorted_towns():
+        if town != NO_TOWN and val.town_routes.get(town):
+            lines.append(
+                f"{train.path}: town {town} is in both the training data ({train.town_frames[town]} frames) "
+                f"and --val {val.path} ({val.town_frames[town]} frames)"
+            )
+    return lines
+
+
+def check_dataset(
+    path: DataSpec, cfg: Config, decode_images: bool = True, val: Optional[DataSpec] = None
+) -> CheckReport:
+    """Every problem of the dataset at ``path`` (one root, several, list files), each a
+    :class:`DataError` (file, field, kind); ``val``, validation data, is checked too (the
+    report's ``val``), and the warnings name what the two share. A malformed ``episode.json``
+    raises its :class:`DataError`: without it the towns and splits compared are unknown."""
+    report = _check_roots(path, cfg, decode_images)
+    report.warnings = split_warnings(report)
+    if val is not None:
+        report.val = _check_roots(val, cfg, decode_images)
+        report.warnings += val_warnings(report, report.val)
     return report

@@ -4,6 +4,7 @@ throughput``, which also times the training step, is :mod:`efficientfuser.train.
 from __future__ import annotations
 
 import json as _json
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -12,7 +13,7 @@ import numpy as np
 from efficientfuser.config import Config, load_config
 from efficientfuser.errors import CommandError
 
-from .check import check_dataset
+from .check import CheckReport, check_dataset
 from .dataset import DrivingDataset
 from .features import COMMAND_NAMES
 
@@ -23,29 +24,46 @@ def command_config(config: Optional[str], set: Optional[list[str]]) -> Config:
     return load_config(config or "paper", set or [])
 
 
+def _print_report(report: CheckReport, label: str = "") -> None:
+    print(
+        f"{label}{report.path}: {report.kind}, {report.routes} routes, {report.frames} frames, {report.samples} samples"
+    )
+    for town in report.sorted_towns():
+        print(f"  {town}: {report.town_routes[town]} routes, {report.town_frames[town]} frames")
+    splits = report.splits()
+    if splits:
+        print("  splits: " + ", ".join(f"{split} {frames} frames" for split, frames in splits.items()))
+    for problem in report.problems:
+        print(f"  [{problem.kind}] {problem}")
+    summary = ", ".join(f"{k}: {n}" for k, n in report.counts.items()) or "none"
+    print(f"problems: {len(report.problems)} ({summary})")
+
+
 def check_command(
     path: list[Path],
     json: bool = False,
     decode_images: bool = True,
     config: Optional[str] = None,
     set: Optional[list[str]] = None,
+    val: Optional[list[Path]] = None,
 ) -> int:
     """Scan a dataset (route folders or packed_data.npy; several, or .txt lists of them, as one)
-    and report every problem, and the routes and frames of each town.
+    and report every problem, and the routes and frames of each town and split.
 
-    Exit status 1 when any problem is found, 0 when the dataset is clean.
+    --val V...: validation data, checked too; a route folder or a town in both is a warning, as
+    are episodes of a val or test split among the training data (stderr lines "warning: ...",
+    JSON "warnings"). Exit status 1 when any problem is found, 0 when the dataset is clean
+    (warnings or none).
     """
-    report = check_dataset(path, command_config(config, set), decode_images=decode_images)
+    report = check_dataset(path, command_config(config, set), decode_images=decode_images, val=val)
     if json:
         print(_json.dumps(report.as_dict(), indent=1))
     else:
-        print(f"{report.path}: {report.kind}, {report.routes} routes, {report.frames} frames, {report.samples} samples")
-        for town, n in report.sorted_towns().items():
-            print(f"  {town}: {n['routes']} routes, {n['frames']} frames")
-        for problem in report.problems:
-            print(f"  [{problem.kind}] {problem}")
-        summary = ", ".join(f"{k}: {n}" for k, n in report.counts.items()) or "none"
-        print(f"problems: {len(report.problems)} ({summary})")
+        _print_report(report)
+        if report.val is not None:
+            _print_report(report.val, "--val ")
+        for line in report.warnings:
+            print(f"warning: {line}", file=sys.stderr)
     return 0 if report.ok else 1
 
 

@@ -3,7 +3,9 @@
 Frames go into ``<root>/.partial-<route_name>/`` (hidden: never read as a route) and the folder
 is renamed to ``<root>/<route_name>`` by :meth:`EpisodeWriter.close`. An exception inside a
 ``with EpisodeWriter(...)`` block removes the partial folder; a hard crash leaves it hidden.
-Supervision is written as ``.npz`` (no pickle); measurements as TCP's JSON.
+Supervision is written as ``.npz`` (no pickle); measurements as TCP's JSON. An episode's
+description (its town, split, route and traffic seed) is ``episode.json`` in the route folder,
+written into the partial folder with the frames, so it is published with them.
 """
 
 from __future__ import annotations
@@ -17,11 +19,15 @@ from typing import Any, Optional
 
 import numpy as np
 
+from efficientfuser.atomic import write_text
+
 from .errors import BAD_VALUE, MISSING_KEY, NON_FINITE, DataError
 from .images import write_png
-from .tcp import FOCUS_DIR, MEAS_DIR, RGB_DIR, SUP_DIR, image_path, measurement_path, parse_measurement
+from .tcp import FOCUS_DIR, MEAS_DIR, RGB_DIR, SUP_DIR, image_path, measurement_path, parse_measurement, read_json
 
 PARTIAL_PREFIX = ".partial-"
+EPISODE_META = "episode.json"  # in the route folder: the episode's town, split, route, traffic seed
+SPLITS = ("train", "val", "test")
 
 
 def _plain(value: Any) -> Any:
@@ -43,12 +49,60 @@ def _check_rgb(rgb: np.ndarray, field: str) -> None:
         raise DataError(None, field, f"must be an (H, W, 3) uint8 array, got {type(rgb).__name__} {shape}")
 
 
-class EpisodeWriter:
-    """``add`` frames (0000, 0001, ...) of one route, then ``close`` to publish it."""
+def parse_episode_meta(d: Any, where: str | Path) -> dict[str, Any]:
+    """An episode description, checked: a JSON object whose ``town`` (non-empty text),
+    ``split`` (one of :data:`SPLITS`), ``route_id`` (text) and ``traffic_seed`` (an integer) are
+    each optional; other keys are kept as they are."""
+    where = str(where)
+    if not isinstance(d, Mapping):
+        raise DataError(where, None, f"must be a JSON object, got {type(d).__name__}", kind=BAD_VALUE)
+    for key in ("town", "route_id"):
+        value = d.get(key)
+        if key in d and (not isinstance(value, str) or (key == "town" and not value.strip())):
+            raise DataError(where, key, f"must be non-empty text, got {value!r}", kind=BAD_VALUE)
+    if "split" in d and d["split"] not in SPLITS:
+        raise DataError(where, "split", f"must be one of {', '.join(SPLITS)}, got {d['split']!r}", kind=BAD_VALUE)
+    seed = d.get("traffic_seed")
+    if "traffic_seed" in d and (isinstance(seed, bool) or not isinstance(seed, int)):
+        raise DataError(where, "traffic_seed", f"must be an integer, got {seed!r}", kind=BAD_VALUE)
+    return {str(k): v for k, v in d.items()}
 
-    def __init__(self, root: Path, route_name: str) -> None:
+
+def read_episode_meta(route: Path) -> Optional[dict[str, Any]]:
+    """The description in a route folder's ``episode.json``; None when the route has none (a
+    route CARLA's collector wrote)."""
+    path = Path(route) / EPISODE_META
+    if not path.exists():
+        return None
+    return parse_episode_meta(read_json(path), path)
+
+
+def episodes_of_split(roots, split: str) -> list[tuple[Path, str]]:
+    """(route folder, town) of every episode under the folders ``roots`` whose
+    ``episode.json`` names ``split`` (other roots, a .txt list or a packed index, are not read)."""
+    found = []
+    for root in roots:
+        root = Path(root)
+        if root.is_dir():
+            for path in sorted(root.rglob(EPISODE_META)):
+                meta = read_episode_meta(path.parent) or {}
+                if meta.get("split") == split:
+                    found.append((path.parent, str(meta.get("town"))))
+    return found
+
+
+class EpisodeWriter:
+    """``add`` frames (0000, 0001, ...) of one route, then ``close`` to publish it. ``meta``
+    (town, split, route_id, traffic_seed) is written as the route's ``episode.json``."""
+
+    def __init__(self, root: Path, route_name: str, meta: Optional[dict] = None) -> None:
         if not route_name or "/" in route_name or route_name.startswith("."):
             raise DataError(None, "route_name", f"must be a plain, non-hidden folder name, got {route_name!r}")
+        self.meta = None if meta is None else parse_episode_meta(_plain(meta), "meta")
+        try:
+            meta_text = None if self.meta is None else json.dumps(self.meta, indent=1, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise DataError(None, "meta", f"must hold JSON values only ({exc})", kind=BAD_VALUE) from None
         self.root = Path(root)
         self.route_name = route_name
         self.final = self.root / route_name
@@ -59,6 +113,8 @@ class EpisodeWriter:
             shutil.rmtree(self.partial)  # left over from a crashed run of the same route
         for sub in (RGB_DIR, MEAS_DIR, SUP_DIR):
             (self.partial / sub).mkdir(parents=True)
+        if meta_text is not None:
+            write_text(self.partial / EPISODE_META, meta_text)
         self.count = 0
         self.closed = False
         self._size: Optional[tuple[int, ...]] = None

@@ -235,6 +235,19 @@ def format_calibration(result: Calibration) -> str:
     return "\n".join(lines)
 
 
+def refuse_test_data(roots, flag: str, what: str) -> None:
+    """The protocol: nothing that chooses reads a test town's drives (their ``episode.json``)."""
+    from efficientfuser.data.writer import episodes_of_split
+
+    found = episodes_of_split(roots, "test")
+    if found:
+        route, town = found[0]
+        raise ConfigError(
+            f"{flag}: {route} is a drive in the test town {town} ({len(found)} such episodes); "
+            f"nothing {what} on test drives: use training or validation drives"
+        )
+
+
 def calibrate_mixing_command(
     *,
     checkpoint: Path,
@@ -259,6 +272,7 @@ def calibrate_mixing_command(
 
     if objective not in OBJECTIVES:
         raise ConfigError(f"--objective: one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    refuse_test_data(data, "--data", "calibrates")
     model, cfg = load_checkpoint(checkpoint)
     dataset = DrivingDataset(data, cfg, train=False)
     result = calibrate(branch_frames(model, cfg, dataset, batch_size, progress), cfg, objective)

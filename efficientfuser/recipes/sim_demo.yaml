@@ -56,7 +56,8 @@ train:
 sim:
   blocked_s: 30.0        # longer than the creep's wait (control.creep_after_s): a stall creeps first
   views: camera          # the rig above, drawn by sim/camera.py
-demo:                    # what `efficientfuser demo` runs (config/demo.py says what each does)
+demo:                    # what `efficientfuser demo` runs (config/demo.py says what each does):
+                         # data and takeovers in the training towns, choices in the validation town
   episodes: 32
   waiting_episodes: 16
   intervention_rounds: 3
@@ -64,8 +65,11 @@ demo:                    # what `efficientfuser demo` runs (config/demo.py says 
   intervention_waiting: 8
   finetune_epochs: 1
   last_finetune_epochs: 2
-  calibration_episodes: 8   # held-out expert drives where eq. 4's k_c, k_w are chosen
+  calibration_episodes: 8   # expert drives in the validation town where eq. 4's k_c, k_w are chosen
   calibration_waiting: 4
+  calibration_objective: val  # each objective in turn; the one that drives val-short best is kept
+  suite: test-short         # reported: the test town, never trained or chosen on
+  val_suite: val-short
   intervention_weight: 3.0
   expert_weight: 0.5
   repetitions: 4

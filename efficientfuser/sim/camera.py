@@ -15,9 +15,10 @@ markings blend into the road instead of flickering from frame to frame.
 
 On the ground: the sky (a gradient) above the horizon, the haze beyond
 ``sim.camera.max_range_m`` and a fog towards it over ``sim.camera.fog_m``; then every box in view,
-farthest first (painter's order), each drawn as its faces towards the camera (shaded by a fixed
-light): the other cars, the traffic lights' poles and heads. A head's face towards its approach
-is lit in the light's colour and ignores the fog.
+farthest first (painter's order), each drawn as its faces towards the camera (shaded by the
+town's sun): the other cars, the traffic lights' poles and heads, the roadside buildings and
+trees. A head's face towards its approach is lit in the light's colour and ignores the fog.
+The sky, the haze, the sun and the ground's colours are the town's (``RoadMap.look``).
 """
 
 from __future__ import annotations
@@ -31,17 +32,14 @@ from PIL import Image, ImageDraw
 from efficientfuser.config.sim import CameraParams
 from efficientfuser.rig import CameraSpec
 from efficientfuser.sim.topdown import get_raster
+from efficientfuser.sim.town_look import Scenery, TownLook
 
-SKY_TOP = np.array([92.0, 140.0, 210.0])
-SKY_HORIZON = np.array([196.0, 212.0, 228.0])
-HAZE = np.array([178.0, 190.0, 200.0])
 CAR = np.array([200.0, 170.0, 40.0])
 CAR_CRASHED = np.array([210.0, 50.0, 40.0])
 POLE = np.array([70.0, 70.0, 74.0])
 HOUSING = np.array([30.0, 30.0, 32.0])
 LAMP = {"red": (255, 40, 30), "yellow": (255, 200, 20), "green": (40, 235, 90)}
-SUN = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])  # world x, y, up
-AMBIENT, DIFFUSE = 0.55, 0.45
+DIFFUSE = 0.45  # the sun's share of a face's light (the rest: the look's ambient)
 VISOR_DEG = 50.0
 
 # corners 0-3 the bottom (front-left, front-right, back-right, back-left), 4-7 the top
@@ -76,7 +74,7 @@ class GroundPyramid:
     """The road raster (``sim.topdown.RoadRaster``) at ``ppm`` and its 2 x 2 averaged halvings."""
 
     def __init__(self, raster, levels: int) -> None:
-        self.x0, self.y0, self.ppm = raster.x0, raster.y0, raster.ppm
+        self.x0, self.y0, self.ppm, self.look = raster.x0, raster.y0, raster.ppm, raster.look
         self.levels = [raster.image]
         for _ in range(levels - 1):
             im = self.levels[-1].astype(np.float32)
@@ -86,7 +84,7 @@ class GroundPyramid:
             self.levels.append(np.round(half).astype(np.uint8))
 
 
-@lru_cache(maxsize=8)
+@lru_cache(maxsize=16)  # every map of the towns (data collection drives them all in turn)
 def get_pyramid(map_name: str, ppm: float, levels: int) -> GroundPyramid:
     return GroundPyramid(get_raster(map_name, ppm, details=True), levels)
 
@@ -98,11 +96,9 @@ class CameraView:
         self.spec, self.params = spec, params
         h, w, f, z = spec.height, spec.width, spec.focal_px, spec.z
         self.h, self.w, self.f = h, w, f
+        self._backgrounds: dict[TownLook, np.ndarray] = {}
         rows = np.arange(h) + 0.5 - h / 2  # (H,) below horizon > 0
         cols = np.arange(w) + 0.5 - w / 2  # (W,)
-        t = np.clip((np.arange(h) + 0.5) / (h / 2), 0.0, 1.0)[:, None]  # 0 top .. 1 horizon
-        self.background = np.broadcast_to((SKY_TOP * (1 - t) + SKY_HORIZON * t)[:, None, :], (h, w, 3)).copy()
-        self.background[rows > 0] = HAZE
         rr, cc = np.meshgrid(rows, cols, indexing="ij")
         with np.errstate(divide="ignore"):
             depth = np.where(rr > 0, z * f / rr, np.inf)  # (H, W) metres ahead
@@ -116,6 +112,17 @@ class CameraView:
         level = np.ceil(np.log2(np.maximum(footprint * params.ground_ppm, 1.0)))
         level = np.clip(level, 0, params.ground_levels - 1).astype(int)
         self.by_level = [np.nonzero(level == k)[0] for k in range(params.ground_levels)]  # into pix
+
+    def background(self, look: TownLook) -> np.ndarray:
+        """(H, W, 3) float: the look's sky gradient above the horizon, its haze below."""
+        if look not in self._backgrounds:
+            h, w = self.h, self.w
+            t = np.clip((np.arange(h) + 0.5) / (h / 2), 0.0, 1.0)[:, None]  # 0 top .. 1 horizon
+            sky = np.asarray(look.sky_top, float) * (1 - t) + np.asarray(look.sky_horizon, float) * t
+            image = np.broadcast_to(sky[:, None, :], (h, w, 3)).copy()
+            image[np.arange(h) + 0.5 - h / 2 > 0] = look.haze
+            self._backgrounds[look] = image
+        return self._backgrounds[look]
 
     # -- projection
     def to_camera(self, pts: np.ndarray, ego_xy, heading: float) -> np.ndarray:
@@ -134,9 +141,11 @@ class CameraView:
 
     # -- drawing
     def render(self, pyramid: GroundPyramid, ego_xy, heading: float, boxes: list[Box]) -> np.ndarray:
-        img = self.background.copy()
+        look = pyramid.look
+        haze = np.asarray(look.haze, dtype=float)
+        img = self.background(look).copy()
         flat = img.reshape(-1, 3)
-        flat[self.pix] = self._ground(pyramid, ego_xy, heading) * (1 - self.fog) + HAZE * self.fog
+        flat[self.pix] = self._ground(pyramid, ego_xy, heading) * (1 - self.fog) + haze * self.fog
         img = np.clip(img, 0, 255).astype(np.uint8)
         if not boxes:
             return img
@@ -151,7 +160,7 @@ class CameraView:
         draw = ImageDraw.Draw(canvas)
         eye = self.eye(ego_xy, heading)
         for dist, box in sorted(visible, key=lambda item: -item[0]):
-            self._draw_box(draw, box, dist, ego_xy, heading, eye)
+            self._draw_box(draw, box, dist, ego_xy, heading, eye, look)
         return np.asarray(canvas).copy()
 
     def _ground(self, pyramid: GroundPyramid, ego_xy, heading: float) -> np.ndarray:
@@ -176,7 +185,7 @@ class CameraView:
         )
 
     def _draw_box(
-        self, draw: ImageDraw.ImageDraw, box: Box, dist: float, ego_xy, heading: float, eye: np.ndarray
+        self, draw: ImageDraw.ImageDraw, box: Box, dist: float, ego_xy, heading: float, eye: np.ndarray, look: TownLook
     ) -> None:
         world = box.corners()  # (8, 3)
         cam = self.to_camera(world, ego_xy, heading)  # (8, 3)
@@ -192,7 +201,8 @@ class CameraView:
         normals, centres = box_faces(box)  # (6, 3) each
         facing = ((eye - centres) * normals).sum(1) > 0
         fog = 1.0 - np.exp(-dist / self.params.fog_m)
-        shade = AMBIENT + DIFFUSE * np.maximum(normals @ SUN, 0.0)
+        shade = look.ambient + DIFFUSE * np.maximum(normals @ look.sun_direction, 0.0)
+        haze = np.asarray(look.haze, dtype=float)
         for k in np.nonzero(facing)[0]:
             idx = list(FACES[k])
             if ahead[idx].all():
@@ -205,7 +215,7 @@ class CameraView:
             if box.lit is not None and box.lit[0] == k and _in_visor(normals[k], eye - centres[k]):
                 color = tuple(int(v) for v in box.lit[1])
             else:
-                color = tuple(int(v) for v in np.clip(box.color * shade[k] * (1 - fog) + HAZE * fog, 0, 255))
+                color = tuple(int(v) for v in np.clip(box.color * shade[k] * (1 - fog) + haze * fog, 0, 255))
             draw.polygon([(float(x), float(y)) for x, y in poly], fill=color)
 
 
@@ -257,6 +267,14 @@ def vehicle_box(vehicle, params: CameraParams) -> Box:
 
 
 POLE_WIDTH_M, HEAD_DEPTH_M = 0.25, 0.4
+
+
+def scenery_boxes(scenery: list[Scenery]) -> list[Box]:
+    """The town's roadside objects as boxes."""
+    return [
+        Box(np.asarray(s.center, dtype=float), s.heading, s.length, s.width, s.z0, s.z1, np.asarray(s.color, float))
+        for s in scenery
+    ]
 
 
 def light_boxes(stop, state: str, lights) -> list[Box]:

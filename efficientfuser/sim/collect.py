@@ -128,6 +128,13 @@ class ExpertRecorder:
         self.steps += 1
 
 
+def episode_meta(route) -> dict:
+    """What an episode records of its drive (``data.writer.EPISODE_META``): its town and the
+    town's split, the route and its traffic seed."""
+    town = route.town
+    return {"town": town.name, "split": town.split, "route_id": route.route_id, "traffic_seed": int(route.seed)}
+
+
 def collect(
     routes: Iterable,
     out_dir,
@@ -168,7 +175,7 @@ def collect(
             if (out_dir / name).exists():
                 continue
             stats.episodes += 1
-            writer = EpisodeWriter(out_dir, name)
+            writer = EpisodeWriter(out_dir, name, meta=episode_meta(route))
             driver = NoisyExpert(expert, rng, noisy, noise_std)
             recorder = ExpertRecorder(writer, driver, save_every, include_focus)
             try:
@@ -308,15 +315,16 @@ class TakeoverRecorder:
         stats: InterventionStats,
         min_frames: int,
         include_focus: bool,
+        meta: Optional[dict] = None,
     ) -> None:
         self.out_dir, self.route_id, self.driver, self.stats = out_dir, route_id, driver, stats
-        self.min_frames, self.include_focus = min_frames, include_focus
+        self.min_frames, self.include_focus, self.meta = min_frames, include_focus, meta
         self.writer: Optional[EpisodeWriter] = None
 
     def __call__(self, obs: Observation, control, world: SimWorld) -> None:
         d = self.driver
         if d.started is not None:
-            self.writer = EpisodeWriter(self.out_dir, f"{self.route_id}_take{d.taken - 1:02d}")
+            self.writer = EpisodeWriter(self.out_dir, f"{self.route_id}_take{d.taken - 1:02d}", meta=self.meta)
             self.stats.takeovers += 1
             self.stats.reasons[d.started] += 1
         if d.driving:
@@ -371,7 +379,9 @@ def collect_interventions(
                 shutil.rmtree(stale)
             stats.routes += 1
             driver = Takeover(agent, expert, rule)
-            recorder = TakeoverRecorder(out_dir, route.route_id, driver, stats, min_frames, include_focus)
+            recorder = TakeoverRecorder(
+                out_dir, route.route_id, driver, stats, min_frames, include_focus, episode_meta(route)
+            )
             try:
                 run_episode(route, driver, world=world, views=True, on_step=recorder)
             except BaseException:

@@ -122,12 +122,14 @@ def collect_expert_drives(
     seed: int = 0,
     workers: int = 2,
     progress: bool = True,
+    town: Optional[str] = None,
 ) -> CollectStats:
     """The expert's drives of ``use``'s training routes
-    (:func:`~efficientfuser.sim.suites.data_routes`) into ``out``, each recorded on past the
+    (:func:`~efficientfuser.sim.suites.data_routes`; ``town``: that town's, never a test
+    town's) into ``out``, each recorded on past the
     route's end for the frames its last samples' waypoints need (the route's last 1.6 s were
     never samples, and a network trained without them stopped short of the end)."""
-    routes = data_routes(use, episodes, waiting_episodes)
+    routes = data_routes(use, episodes, waiting_episodes, town=town)
     return collect_routes(routes, out, cfg, noise_fraction, seed, workers, progress, run_on=needed_future(cfg))
 
 
@@ -162,8 +164,10 @@ def intervention_block(
     block: int = 0,
     workers: int = 2,
     backend: Optional[str] = None,
+    town: Optional[str] = None,
 ) -> InterventionStats:
     """The takeovers of the model of ``checkpoint`` on block ``block`` of the interventions'
-    training routes (:func:`~efficientfuser.sim.suites.data_routes`), into ``out``."""
-    routes = data_routes("interventions", episodes, waiting_episodes, block)
+    training routes (:func:`~efficientfuser.sim.suites.data_routes`; ``town``: that town's,
+    never a test town's), into ``out``."""
+    routes = data_routes("interventions", episodes, waiting_episodes, block, town=town)
     return intervention_routes(routes, out, checkpoint, workers, backend=backend)

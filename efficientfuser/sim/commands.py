@@ -29,8 +29,10 @@ def evaluate_command(
     json: bool = False,
     limit: int = 0,
     config: str = "sim_demo",
+    compare: Optional[list[Path]] = None,
 ) -> int:
-    """Drive a route suite (sim-short, sim-long) closed loop and score it like the leaderboard.
+    """Drive a route suite (test-short, test-long, val-short, sim-short, sim-long: `sim suites`)
+    closed loop and score it like the leaderboard.
 
     --driver model (needs --checkpoint), expert, baseline (constant throttle, zero steer: it
     drives blind) or tracker (the expert's plan as waypoints through the waypoint tracker of
@@ -38,7 +40,15 @@ def evaluate_command(
     Writes the results file (leaderboard format) and, with --report, a Markdown report beside
     it with the score table, the infraction chart and a GIF of one route. --limit N drives only
     the suite's first N routes (a quick check; the score is not the suite's).
+    --compare A.json B.json drives nothing: it pairs the two results files' drives (route,
+    repetition, traffic seed) and prints DS A - DS B with its 95 % interval (--json: as JSON).
     """
+    if compare is not None:
+        from efficientfuser.eval.paired import compare_files, format_difference
+
+        difference = compare_files(compare)
+        print(jsonlib.dumps(difference.to_json(), indent=2) if json else format_difference(difference))
+        return 0
     cfg = load_config(config) if driver == "tracker" else None
     summary = evaluate(driver, suite, out, checkpoint, workers, repetitions, backend, cfg=cfg, limit=limit)
     if report:
@@ -69,16 +79,21 @@ def collect_command(
     seed: int = 0,
     workers: int = 2,
     set: Optional[list[str]] = None,
+    town: Optional[str] = None,
 ) -> int:
     """Collect expert drives in TCP layout (training seeds, disjoint from the suites), in the
-    simulator of --config (with --set overrides, e.g. --set sim.trail_s=0).
+    simulator of --config (with --set overrides, e.g. --set sim.trail_s=0), on the training
+    towns' routes in turn (--town T: T's only; a test town is refused). Each episode records
+    its town and split in its episode.json.
 
     --waiting-episodes adds drives in dense traffic with a timed challenger at the junction,
     where the expert has to yield. --workers spreads the routes over processes; the data does
     not depend on it (each episode's noise is seeded by --seed and its route)."""
     t0 = time.time()
     cfg = load_config(config, set or [])
-    stats = collect_expert_drives("expert", cfg, out, episodes, waiting_episodes, noise_fraction, seed, workers)
+    stats = collect_expert_drives(
+        "expert", cfg, out, episodes, waiting_episodes, noise_fraction, seed, workers, town=town
+    )
     print(
         f"{stats.kept}/{stats.episodes} episodes kept ({stats.crashed} crashed, dropped), "
         f"{stats.frames} frames, {stats.waiting_frames} of them yielding; in {out} "
@@ -96,8 +111,10 @@ def interventions_command(
     workers: int = 2,
     backend: Optional[str] = None,
     route_block: int = 0,
+    town: Optional[str] = None,
 ) -> int:
-    """Collect the expert's takeovers of a model's drives (HG-DAgger) in TCP layout.
+    """Collect the expert's takeovers of a model's drives (HG-DAgger) in TCP layout, on the
+    training towns' routes (--town T: T's only; a test town is refused).
 
     The model of --checkpoint drives other training routes than the expert drives, and each
     stretch where the expert had to take over becomes an episode labelled with the expert's
@@ -109,6 +126,6 @@ def interventions_command(
     if route_block < 0:
         raise ConfigError(f"--route-block: must be >= 0, got {route_block}")
     t0 = time.time()
-    stats = intervention_block(checkpoint, out, episodes, waiting_episodes, route_block, workers, backend)
+    stats = intervention_block(checkpoint, out, episodes, waiting_episodes, route_block, workers, backend, town)
     print(f"{describe(stats)}; in {out} ({time.time() - t0:.1f} s)")
     return 0

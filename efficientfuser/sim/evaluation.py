@@ -37,7 +37,15 @@ def _init_worker(spec: DriverSpec) -> None:
 
 def _run_route(route: Route) -> dict:
     result = run_episode(route, _worker_state["driver"], world=_worker_state["world"])
-    return result.to_record()
+    record = result.to_record()
+    record["meta"].update(drive_meta(route))
+    return record
+
+
+def drive_meta(route: Route) -> dict:
+    """What a record says of its drive beyond the leaderboard's fields: the town, the
+    repetition and the traffic seed (the keys of a paired comparison, ``eval.paired``)."""
+    return {"town": route.town.name, "repetition": int(route.repetition), "traffic_seed": int(route.seed)}
 
 
 def _run_numbered(item: tuple[int, Route]) -> tuple[int, dict]:

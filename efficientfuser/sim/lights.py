@@ -55,8 +55,9 @@ class SignalTiming:
         return RED
 
 
-def draw_timing(params: LightParams, rng: np.random.Generator) -> SignalTiming:
-    green = (float(rng.uniform(*params.green_s)), float(rng.uniform(*params.green_s)))
+def draw_timing(params: LightParams, rng: np.random.Generator, green_scale: float = 1.0) -> SignalTiming:
+    """A junction's cycle from ``params``' ranges, its green times x ``green_scale`` (the town's)."""
+    green = tuple(float(rng.uniform(*params.green_s)) * green_scale for _ in range(2))
     yellow, all_red = float(params.yellow_s), float(rng.uniform(*params.all_red_s))
     cycle = green[0] + green[1] + 2 * (yellow + all_red)
     return SignalTiming(green, yellow, all_red, float(rng.uniform(0.0, cycle)))
@@ -64,12 +65,13 @@ def draw_timing(params: LightParams, rng: np.random.Generator) -> SignalTiming:
 
 class Signals:
     """The lights of one route: a timing per signalised junction of ``road_map``, drawn from
-    ``params`` with a generator seeded by (``seed``, the junction's name)."""
+    ``params`` with a generator seeded by (``seed``, the junction's name), the greens scaled by
+    the map's ``green_scale``."""
 
     def __init__(self, road_map: RoadMap, params: LightParams, seed: int) -> None:
         self.road_map, self.params = road_map, params
         self.timing = {
-            j: draw_timing(params, np.random.default_rng([int(seed), zlib.crc32(j.encode())]))
+            j: draw_timing(params, np.random.default_rng([int(seed), zlib.crc32(j.encode())]), road_map.green_scale)
             for j in road_map.signalised
         }
 

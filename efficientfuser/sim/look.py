@@ -12,7 +12,9 @@ from efficientfuser.config.sim_checks import checked_sim_config
 from efficientfuser.rig import camera_rig
 from efficientfuser.sim.driver_factory import DriverSpec, check_driver, checkpoint_config
 from efficientfuser.sim.route_gif import recorded_drive, side_by_side, write_gif, write_png
-from efficientfuser.sim.suites import get_suite
+from efficientfuser.sim.suites import get_suite, route_pool
+from efficientfuser.sim.town_commands import write_town_picture
+from efficientfuser.sim.towns import get_town
 
 
 def render_command(
@@ -24,8 +26,10 @@ def render_command(
     checkpoint: Optional[Path] = None,
     every: int = 1,
     set: Optional[list[str]] = None,
+    town: Optional[str] = None,
 ) -> int:
-    """Drive route --route of --suite and write its camera frames: front/NNNN.png and (with a
+    """Drive route --route of --suite (with --town T: route --route of that town's data routes,
+    and T's overview from above as town.png) and write its camera frames: front/NNNN.png and (with a
     focus camera) focus/NNNN.png every --every steps, drive.gif (front | focus), and
     camera.json (each camera's size, field of view, intrinsics K and mount) under --out.
 
@@ -37,12 +41,15 @@ def render_command(
     if every < 1:
         raise ConfigError(f"--every: must be >= 1, got {every}")
     cfg = checkpoint_config(checkpoint) if driver == "model" else load_config(config, set or [])
-    routes = get_suite(suite)
+    routes = list(route_pool("train", get_town(town).name)) if town else get_suite(suite)
+    where = f"town {town}" if town else suite
     if not 0 <= route < len(routes):
-        raise ConfigError(f"--route: {suite} has routes 0..{len(routes) - 1}, got {route}")
+        raise ConfigError(f"--route: {where} has routes 0..{len(routes) - 1}, got {route}")
     checked_sim_config(cfg)
     result = recorded_drive(DriverSpec(driver, cfg, str(checkpoint) if checkpoint else None), routes[route])
     out = Path(out)
+    if town:
+        write_town_picture(get_town(town), out / "town.png")
     frames = result.frames[::every]
     for name, k in (("front", 0), ("focus", 1)):
         if frames and frames[0][k] is not None:

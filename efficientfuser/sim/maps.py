@@ -18,12 +18,13 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from functools import cache
 from typing import Optional
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, StraightLane
 from highway_env.road.road import RoadNetwork
+
+from efficientfuser.sim.town_look import Scenery, TownLook
 
 LaneIndex = tuple[str, str, int]
 LANE_WIDTH = 4.0
@@ -141,6 +142,14 @@ class RoadMap:
     signalised: list[str] = field(default_factory=list)  # junctions with traffic lights
     stop_lines: list[StopLine] = field(default_factory=list)
     stop_by_lane: dict[tuple[str, str], StopLine] = field(default_factory=dict)
+    # junction -> {arm: angle}: arm k points along _outward_at(angle) (default k x 90 degrees)
+    arm_angles: dict[str, dict[int, float]] = field(default_factory=dict)
+    junction_half: dict[str, float] = field(default_factory=dict)  # centre to the arms' ports, m
+    phase_of: dict[tuple[str, int], int] = field(default_factory=dict)  # (junction, arm) -> light group
+    junction_kind: dict[str, str] = field(default_factory=dict)  # intersection, signal, roundabout, merge
+    look: TownLook = field(default_factory=TownLook)
+    scenery: list[Scenery] = field(default_factory=list)
+    green_scale: float = 1.0  # the lights' green times x this (sim.lights' ranges)
 
     def stop_line_of(self, lane_index) -> Optional[StopLine]:
         """The stop line at the end of the lane ``lane_index`` (None: not a signalised approach)."""
@@ -217,7 +226,12 @@ def _rot(angle: float) -> np.ndarray:
 
 def _outward(k: int) -> np.ndarray:
     """Unit vector from a junction's centre along arm k (0 south=+y, 1 west, 2 north, 3 east)."""
-    return _rot(k * np.pi / 2) @ np.array([0.0, 1.0])
+    return _outward_at(k * np.pi / 2)
+
+
+def _outward_at(angle: float) -> np.ndarray:
+    """Unit vector along an arm at ``angle`` (0: south, +y; pi / 2: west; ...)."""
+    return _rot(angle) @ np.array([0.0, 1.0])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -269,14 +283,18 @@ def add_intersection(m: RoadMap, name: str, center, priorities=(1, 3, 1, 3)) -> 
         exit_pt = c + _rot((k + 1) * np.pi / 2) @ np.array([h, w / 2])
         ports[k] = (entry, exit_pt)
     box = np.array([[-h, -h], [h, -h], [h, h], [-h, h]]) + c
+    m.junction_kind.setdefault(name, "intersection")
     m.junction_boxes.append((name, box))
     m.junction_centers[name] = c
     return ports
 
 
-def add_roundabout(m: RoadMap, name: str, center, radius: float = 16.0, rho: float = 10.0) -> dict:
+def add_roundabout(
+    m: RoadMap, name: str, center, radius: float = 16.0, rho: float = 10.0, rotation: float = 0.0
+) -> dict:
     """4-arm roundabout, one ring lane driven counter-clockwise on screen (right-hand traffic);
-    entries and exits are arcs of radius ``rho`` tangent to the arm and to the ring."""
+    entries and exits are arcs of radius ``rho`` tangent to the arm and to the ring; arm k
+    points along k x 90 degrees + ``rotation``."""
     w = LANE_WIDTH
     c = np.asarray(center, dtype=float)
     net = m.network
@@ -286,7 +304,7 @@ def add_roundabout(m: RoadMap, name: str, center, radius: float = 16.0, rho: flo
     th_x = np.pi - th_e  # ... and of its exit tangent point
     ports = {}
     for k in range(4):
-        a = k * np.pi / 2
+        a = k * np.pi / 2 + rotation
         rot = _rot(a)
         # entry arc: turns right (clockwise on screen) from the arm onto the ring
         ec = c + rot @ np.array([off, yc])
@@ -348,6 +366,7 @@ def add_roundabout(m: RoadMap, name: str, center, radius: float = 16.0, rho: flo
         ports[k] = (c + rot @ np.array([w / 2, yc]), c + rot @ np.array([-w / 2, yc]))
     m.junction_discs.append((c, radius - w / 2 - 0.3, radius + w / 2))
     m.junction_centers[name] = c
+    m.junction_kind[name] = "roundabout"
     return ports
 
 
@@ -378,6 +397,7 @@ def _junction(m: RoadMap, kind: str, name: str, center) -> dict:
     if kind in ("intersection", "signal"):
         if kind == "signal":
             m.signalised.append(name)
+            m.junction_kind[name] = "signal"
         return add_intersection(m, name, center)
     if kind == "roundabout":
         return add_roundabout(m, name, center)
@@ -405,68 +425,95 @@ def build_grid(name: str, kinds: list[list[str]], spacing: float = 110.0, spur: 
     return m
 
 
-# where a signal's pole stands, in the frame of the approach it controls (x to its right, y
-# against its travel, metres from the junction's centre): beyond the kerb of the road that
-# leaves the junction straight ahead, past the junction's far edge, so that a car stopped at
-# the line sees its light ahead
-POLE_SIDE_M, POLE_BEYOND_M, JUNCTION_HALF_M = 1.5, 1.5, 11.0
 STOP_LINE_SPAN = 0.8  # share of the lane's width a stop line spans (CARLA's stop waypoints)
+JUNCTION_HALF_M = 11.0  # an intersection's centre to its arms' ports (add_intersection's box)
 
 
 def add_stop_lines(m: RoadMap) -> None:
     """A stop line at every approach of the signalised junctions: the end of the lane into
-    each arm's entry node."""
+    each arm's entry node. Its light's pole stands (in the frame of the approach: x to its
+    right, y against its travel) beyond the kerb of the road that leaves the junction straight
+    ahead, past the junction's far edge (``RoadMap.look``'s ``pole_side_m``, ``pole_beyond_m``),
+    so that a car stopped at the line sees its light ahead; at a T junction's stem, where no
+    road goes on, at the same place across the junction."""
     for junction in m.signalised:
-        c = m.junction_centers[junction]
-        for k in range(4):
+        angles = m.arm_angles.get(junction, {k: k * np.pi / 2 for k in range(4)})
+        for k in angles:
             entry = f"{junction}:i{k}"
             lane_key = next((a, b) for a, to in m.network.graph.items() for b in to if b == entry)
             lane = m.lane((*lane_key, 0))
-            pole = c + _rot(k * np.pi / 2) @ np.array([LANE_WIDTH + POLE_SIDE_M, -JUNCTION_HALF_M - POLE_BEYOND_M])
             stop = StopLine(
                 junction,
                 k,
-                k % 2,
+                m.phase_of.get((junction, k), k % 2),
                 (*lane_key, 0),
                 np.asarray(lane.position(lane.length, 0.0)),
                 float(lane.heading_at(lane.length)),
                 float(lane.width_at(lane.length)),
-                pole,
+                _pole(m, junction, k, angles),
             )
             m.stop_lines.append(stop)
             m.stop_by_lane[lane_key] = stop
 
 
-def build_merge(name: str = "merge") -> RoadMap:
-    """A main road (eastbound, priority) joined from the south-west by a single-lane ramp that
-    ends tangentially into it at node ``M:b``; the ego merges or drives the main road."""
-    m = RoadMap(name=name, network=FastRoadNetwork())
+def _pole(m: RoadMap, junction: str, k: int, angles: dict[int, float]) -> np.ndarray:
+    """Where the light of arm ``k``'s approach stands (see :func:`add_stop_lines`)."""
+    ahead = -_outward_at(angles[k])
+    opposite = [j for j in angles if j != k and float(_outward_at(angles[j]) @ ahead) > np.cos(np.radians(30))]
+    if opposite:
+        ahead = _outward_at(angles[max(opposite, key=lambda j: float(_outward_at(angles[j]) @ ahead))])
+    right = np.array([-ahead[1], ahead[0]])  # right of travel along ahead (screen clockwise)
+    look, half = m.look, m.junction_half.get(junction, JUNCTION_HALF_M)
+    return m.junction_centers[junction] + ahead * (half + look.pole_beyond_m) + right * (LANE_WIDTH + look.pole_side_m)
+
+
+def _right_of(heading: float) -> np.ndarray:
+    """Unit vector to the right of travel along ``heading`` (highway-env's lateral +)."""
+    return np.array([-np.sin(heading), np.cos(heading)])
+
+
+def add_ramp(
+    m: RoadMap, origin, angle: float, beta: float, rho: float, ramp_m: float, before_m: float, after_m: float
+) -> None:
+    """A main road along ``angle`` (a heading) through ``origin`` (node ``M:b``), joined there
+    from its right by a single-lane ramp: ``ramp_m`` straight at ``beta`` to it, then an arc of
+    radius ``rho`` ending tangent to it. The ego merges from ``M:r`` or drives the main road
+    from ``M:a``; the main road has priority."""
+    o, d = np.asarray(origin, dtype=float), np.array([np.cos(angle), np.sin(angle)])
     net = m.network
-    y = 0.0
-    _road(m, "M:a", "M:b", (-130.0, y), (0.0, y), priority=3)
-    net.add_lane(
-        "M:b", "M:c", StraightLane((0.0, y), (120.0, y), line_types=[C, C], priority=3, speed_limit=ROAD_SPEED)
-    )
-    beta, rho, ramp_len = 0.2, 60.0, 90.0
-    center = np.array([0.0, y + rho])
-    start_phase = -beta - np.pi / 2
+    _road(m, "M:a", "M:b", o - before_m * d, o, priority=3)
+    net.add_lane("M:b", "M:c", StraightLane(o, o + after_m * d, line_types=[C, C], priority=3, speed_limit=ROAD_SPEED))
+    center = o + rho * _right_of(angle)
+    start_phase = angle - beta - np.pi / 2
     arc_start = center + rho * np.array([np.cos(start_phase), np.sin(start_phase)])
-    ramp_start = arc_start - ramp_len * np.array([np.cos(-beta), np.sin(-beta)])
+    ramp_start = arc_start - ramp_m * np.array([np.cos(angle - beta), np.sin(angle - beta)])
     net.add_lane(
         "M:r", "M:q", StraightLane(ramp_start, arc_start, line_types=[C, C], priority=0, speed_limit=ROAD_SPEED)
     )
-    net.add_lane(
-        "M:q",
-        "M:b",
-        CircularLane(
-            center, rho, start_phase, -np.pi / 2, clockwise=True, line_types=[N, C], priority=0, speed_limit=ROAD_SPEED
-        ),
+    arc = CircularLane(
+        center,
+        rho,
+        start_phase,
+        angle - np.pi / 2,
+        clockwise=True,
+        line_types=[N, C],
+        priority=0,
+        speed_limit=ROAD_SPEED,
     )
-    m.junction_centers["M"] = np.array([0.0, y])
+    net.add_lane("M:q", "M:b", arc)
+    m.junction_centers["M"] = o
+    m.junction_kind["M"] = "merge"
     m.entry_nodes += ["M:a", "M:r"]
     m.exit_nodes += ["M:c"]
     m.entries_of["M"] = {"M:b", "M:q"}
     m.challenger_lane["M:r"] = ("M:a", "M:b", 0)
+
+
+def build_merge(name: str = "merge") -> RoadMap:
+    """A main road (eastbound, priority) joined from the south-west by a ramp that ends
+    tangentially into it at node ``M:b``."""
+    m = RoadMap(name=name, network=FastRoadNetwork())
+    add_ramp(m, (0.0, 0.0), 0.0, beta=0.2, rho=60.0, ramp_m=90.0, before_m=130.0, after_m=120.0)
     return m
 
 
@@ -482,15 +529,3 @@ MAP_LAYOUTS: dict[str, object] = {
         "grid", [["intersection", "roundabout", "signal"], ["roundabout", "signal", "roundabout"]]
     ),
 }
-
-
-@cache
-def _cached(name: str) -> RoadMap:
-    return MAP_LAYOUTS[name]()
-
-
-def get_map(name: str) -> RoadMap:
-    """The map named ``name`` (built once per process; the network holds no vehicles)."""
-    if name not in MAP_LAYOUTS:
-        raise ValueError(f"unknown map {name!r} (known: {', '.join(MAP_LAYOUTS)})")
-    return _cached(name)

@@ -1,7 +1,8 @@
 """Ego-centred, heading-up top-down views (RGB uint8), drawn without highway-env's viewer.
 
-The static road is rasterised once per (map, pixels-per-metre) with pygame (off-road green,
-lanes grey, white lane markings); each frame samples that raster along the ego's axes with
+The static road is rasterised once per (map, pixels-per-metre) with pygame in the map's look
+(``RoadMap.look``: the verge, the road, its markings; the classic look is green, grey and
+white); each frame samples that raster along the ego's axes with
 numpy (nearest neighbour) and fills the vehicles' rectangles on top. Rows run from ahead (top)
 to behind (bottom), columns from the ego's left to its right, so the ego drives "up".
 """
@@ -19,16 +20,15 @@ if os.environ.get("SDL_VIDEODRIVER") == "dummy":  # "dummy" renders black frames
 import pygame  # noqa: E402
 from highway_env.road.lane import LineType  # noqa: E402
 
-from efficientfuser.sim.maps import RoadMap, get_map  # noqa: E402
+from efficientfuser.sim.maps import RoadMap  # noqa: E402
+from efficientfuser.sim.town_look import TownLook  # noqa: E402
+from efficientfuser.sim.towns import get_map  # noqa: E402
 
-OFFROAD = (64, 120, 56)
-ROAD = (110, 110, 110)
-MARKING = (235, 235, 235)
+OFFROAD, ROAD, MARKING = TownLook().verge, TownLook().road, TownLook().marking  # the classic look
 EGO = (40, 90, 230)
 OTHER = (235, 190, 40)
 TRAIL = (150, 125, 45)  # where the other vehicles were (SimConfig.trail_s)
 CRASHED = (220, 40, 40)
-KERB = (190, 185, 175)  # the cameras' ground only (RoadRaster details)
 KERB_M = 0.4
 STOP_LINE_M = 0.5  # width of a stop line's white band
 
@@ -44,33 +44,27 @@ class RoadRaster:
         x0, y0, x1, y1 = road_map.bounds(margin=60.0)
         self.x0, self.y0 = x0, y0
         w, h = int(np.ceil((x1 - x0) * ppm)), int(np.ceil((y1 - y0) * ppm))
+        look = self.look = road_map.look
         surf = pygame.Surface((w, h))
-        surf.fill(OFFROAD)
+        surf.fill(look.verge)
         lanes = road_map.network.lanes_list()
         if details:  # under the road, so that where lanes meet the road covers them
-            self._draw_kerbs(surf, lanes)
+            self._draw_kerbs(surf, lanes, look.kerb)
         for lane in lanes:
             ss = np.linspace(0.0, lane.length, max(2, int(lane.length / 0.5) + 2))
             half = lane.width_at(0) / 2
             left = [self._px(lane.position(s, -half)) for s in ss]
             right = [self._px(lane.position(s, half)) for s in ss]
-            pygame.draw.polygon(surf, ROAD, left + right[::-1])
+            pygame.draw.polygon(surf, look.road, left + right[::-1])
         for c, r_in, _ in road_map.junction_discs:  # keep roundabout islands off-road
-            pygame.draw.circle(surf, OFFROAD, self._px(c), r_in * ppm)
+            pygame.draw.circle(surf, look.verge, self._px(c), r_in * ppm)
             if details:
-                pygame.draw.circle(surf, KERB, self._px(c), r_in * ppm, max(1, int(round(KERB_M * ppm))))
+                pygame.draw.circle(surf, look.kerb, self._px(c), r_in * ppm, max(1, int(round(KERB_M * ppm))))
         lw = max(1, int(round(0.15 * ppm)))
         for lane in lanes:
             half = lane.width_at(0) / 2
             for side, kind in zip((-half, half), lane.line_types):
-                if kind == LineType.CONTINUOUS:
-                    ss = np.linspace(0.0, lane.length, max(2, int(lane.length) + 2))
-                    pygame.draw.lines(surf, MARKING, False, [self._px(lane.position(s, side)) for s in ss], lw)
-                elif kind == LineType.STRIPED:
-                    for s in np.arange(0.0, lane.length - 1.0, 6.0):
-                        a = self._px(lane.position(s, side))
-                        b = self._px(lane.position(min(s + 3.0, lane.length), side))
-                        pygame.draw.line(surf, MARKING, a, b, lw)
+                self._draw_line(surf, lane, side, kind, look, lw)
         if details:
             for stop in road_map.stop_lines:
                 half = stop.half_span
@@ -78,7 +72,7 @@ class RoadRaster:
                 back = stop.point - stop.direction * STOP_LINE_M / 2
                 pygame.draw.line(
                     surf,
-                    MARKING,
+                    look.marking,
                     self._px(back - side * half),
                     self._px(back + side * half),
                     max(1, int(round(STOP_LINE_M * ppm))),
@@ -86,7 +80,20 @@ class RoadRaster:
         self.image = np.ascontiguousarray(pygame.surfarray.array3d(surf).swapaxes(0, 1))
         self.height, self.width = self.image.shape[:2]
 
-    def _draw_kerbs(self, surf, lanes) -> None:
+    def _draw_line(self, surf, lane, side: float, kind, look: TownLook, lw: int) -> None:
+        """One side line of ``lane``: continuous (an edge), or striped (the centre line: dashes
+        of the look, continuous where its gap is 0)."""
+        if kind == LineType.CONTINUOUS or (kind == LineType.STRIPED and look.gap_m <= 0):
+            color = look.marking if kind == LineType.CONTINUOUS else look.centre_marking
+            ss = np.linspace(0.0, lane.length, max(2, int(lane.length) + 2))
+            pygame.draw.lines(surf, color, False, [self._px(lane.position(s, side)) for s in ss], lw)
+        elif kind == LineType.STRIPED:
+            for s in np.arange(0.0, lane.length - 1.0, look.dash_m + look.gap_m):
+                a = self._px(lane.position(s, side))
+                b = self._px(lane.position(min(s + look.dash_m, lane.length), side))
+                pygame.draw.line(surf, look.centre_marking, a, b, lw)
+
+    def _draw_kerbs(self, surf, lanes, color) -> None:
         """A kerb band just outside both edges of every lane (the road drawn afterwards covers
         it where lanes meet)."""
         width = max(1, int(round(KERB_M * self.ppm)))
@@ -94,7 +101,7 @@ class RoadRaster:
             half = lane.width_at(0) / 2 + KERB_M / 2
             ss = np.linspace(0.0, lane.length, max(2, int(lane.length) + 2))
             for side in (-half, half):
-                pygame.draw.lines(surf, KERB, False, [self._px(lane.position(s, side)) for s in ss], width)
+                pygame.draw.lines(surf, color, False, [self._px(lane.position(s, side)) for s in ss], width)
 
     def _px(self, p) -> tuple[float, float]:
         return ((float(p[0]) - self.x0) * self.ppm, (float(p[1]) - self.y0) * self.ppm)

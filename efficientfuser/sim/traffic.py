@@ -27,8 +27,9 @@ from highway_env.vehicle.objects import Landmark
 
 from efficientfuser.config import SimConfig
 from efficientfuser.sim.lights import GREEN, Signals
-from efficientfuser.sim.maps import RoadMap, get_map
+from efficientfuser.sim.maps import RoadMap
 from efficientfuser.sim.suites import Route, get_suite
+from efficientfuser.sim.towns import get_map
 
 
 class EgoVehicle(Vehicle):

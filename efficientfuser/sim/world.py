@@ -144,6 +144,7 @@ class SimWorld:
         self.steps = 0
         self._wall0 = time.perf_counter()
         self._trail = {}
+        self._scenery = camera.scenery_boxes(self.env.road_map.scenery) if self.cfg.views == "camera" else []
         self.monitor.update(self.ego, self.env.road, self.t)
         return self.observe()
 
@@ -200,6 +201,7 @@ class SimWorld:
         signals = self.env.signals
         for stop in signals.stop_lines:
             boxes += camera.light_boxes(stop, signals.state(stop, self.t), self.cfg.lights)
+        boxes += self._scenery
         pyramid = camera.get_pyramid(self.route.map_name, p.ground_ppm, p.ground_levels)
         images = [view.render(pyramid, ego.position, ego.heading, boxes) for view in self.cameras]
         return images[0], (images[1] if len(images) > 1 else None)
