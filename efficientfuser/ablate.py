@@ -142,7 +142,7 @@ def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
     t0 = time.time()
     checkpoint = train_and_tune(cfg, demo_tunes(cfg), folder)
     d = cfg.demo
-    calibration, _, _ = choose_calibration(cfg, checkpoint, sweep.out / "heldout", folder / "val")
+    calibration, _, _ = choose_calibration(cfg, checkpoint, sweep.out / "heldout", folder / "val", drive_val=False)
     summary = evaluate(
         "model",
         d.suite,

@@ -193,6 +193,8 @@ FLAGS: dict[str, dict[str, Check]] = {
         "limit": AtLeast(0, "0: the whole suite"),
     },
     "sim render": {"suite": OneOf(_suites), "route": AtLeast(0), "every": AtLeast(1)},
+    "sim towns": {},
+    "sim suites": {},
     "demo": {},
 }
 

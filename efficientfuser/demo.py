@@ -141,17 +141,21 @@ def check_suites(cfg: Config) -> None:
         )
 
 
-def choose_calibration(cfg: Config, checkpoint: Path, heldout: Path, out: Path) -> tuple[Optional[dict], dict, dict]:
+def choose_calibration(
+    cfg: Config, checkpoint: Path, heldout: Path, out: Path, drive_val: bool = True
+) -> tuple[Optional[dict], Optional[dict], dict]:
     """eq. 4's k_c, k_w chosen on ``heldout`` (the validation town's expert drives) by the
     recipe's objective, or with ``demo.calibration_objective: val`` by each objective in turn,
     keeping the one whose model drives ``demo.val_suite`` best (the first on a tie); returns the
     calibration, the model's summary on the validation suite under it, and each objective's DS
-    there."""
+    there. ``drive_val`` False with a fixed objective: only the calibration (None, {})."""
     from efficientfuser.config.demo import CHOOSE_ON_VAL, OBJECTIVES
     from efficientfuser.sim.evaluation import evaluate
 
     d = cfg.demo
     objectives = OBJECTIVES if d.calibration_objective == CHOOSE_ON_VAL else (d.calibration_objective,)
+    if not drive_val and len(objectives) == 1:
+        return calibrate_checkpoint(checkpoint, heldout, objectives[0]), None, {}
     tried = {}
     for objective in objectives:
         calibration = calibrate_checkpoint(checkpoint, heldout, objective)

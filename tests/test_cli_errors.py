@@ -32,7 +32,10 @@ CASES = [
     (["evaluate", "--repetitions", "-1"], "--repetitions: must be >= 1, got -1"),
     (["evaluate", "--workers", "-1"], "--workers: must be >= 1, got -1"),
     (["evaluate", "--limit", "-1"], "--limit: must be >= 0"),
-    (["evaluate", "--suite", "bogus"], "--suite: must be one of sim-short, sim-long, got 'bogus'"),
+    (
+        ["evaluate", "--suite", "bogus"],
+        "--suite: must be one of sim-short, sim-long, val-short, test-short, test-long, got 'bogus'",
+    ),
     (["evaluate", "--backend", "tensorrt"], "--backend: must be one of torch, onnx, got 'tensorrt'"),
     (["collect", "--episodes", "-1"], "--episodes: must be >= 0, got -1"),
     (["collect", "--episodes", "0", "--waiting-episodes", "0"], "--episodes + --waiting-episodes: must be >= 1"),

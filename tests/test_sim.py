@@ -21,7 +21,7 @@ from efficientfuser.road_option import LANEFOLLOW, LEFT, RIGHT, STRAIGHT
 from efficientfuser.sim import topdown
 from efficientfuser.sim.collect import collect
 from efficientfuser.sim.drivers import BaselineDriver, Expert
-from efficientfuser.sim.suites import Route, Traffic, get_suite, training_routes
+from efficientfuser.sim.suites import Route, Traffic, get_suite, route_pool, training_routes
 from efficientfuser.sim.world import SimWorld, run_episode
 from tests.sim_drivers import ScriptedDriver
 
@@ -49,18 +49,18 @@ def test_suites_are_fixed_and_complete():
         assert 250 < r.path().length < 800
 
 
-def test_training_routes_mix_traffic_like_the_suite():
-    from collections import Counter
-
-    pairs = lambda routes: Counter((r.scenario, r.density) for r in routes)  # noqa: E731
-    train = training_routes(64)
-    assert pairs(train[:32]) == pairs(SHORT)  # sim-short's route x density mix
+def test_training_routes_take_the_training_towns_in_turn():
+    pool = route_pool("train")
+    train = training_routes(3 * len(pool))
+    assert [r.town.name for r in train[:5]] == ["classic", "meadow", "hillside", "riverside", "orchard"]
+    assert [(r.map_name, r.nodes) for r in train[: len(pool)]] == [(r.map_name, r.nodes) for r in pool]
     assert not {r.seed for r in train} & {r.seed for r in SHORT}
-    three_laps = training_routes(96)  # each route in each density once
-    assert len(set(pairs(three_laps))) == len(set((r.scenario, d) for r in SHORT for d in ("low", "medium", "high")))
-    assert Counter(r.density for r in three_laps) == {"low": 32, "medium": 32, "high": 32}
-    lap2 = [(a.density, b.density) for a, b in zip(train[:32], train[32:])]
-    assert all(a != b for a, b in lap2)  # the second lap moves each route on
+    densities = {}  # each lap moves every route to the next density: three laps drive each in all three
+    for i, r in enumerate(train):
+        densities.setdefault(i % len(pool), set()).add(r.density)
+    assert all(d == {"low", "medium", "high"} for d in densities.values())
+    n = len(pool)
+    assert all(a.density != b.density for a, b in zip(train[:n], train[n : 2 * n]))  # the second lap moves each on
     assert {r.density for r in training_routes(8, waiting=True)} == {"high"}
 
 

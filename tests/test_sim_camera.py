@@ -13,8 +13,9 @@ from efficientfuser.rig import CameraSpec, camera_rig
 from efficientfuser.sim.camera import Box, CameraView, light_boxes
 from efficientfuser.sim.drivers import Expert
 from efficientfuser.sim.lights import GREEN, RED, YELLOW, SignalTiming
-from efficientfuser.sim.towns import get_map
 from efficientfuser.sim.suites import get_suite
+from efficientfuser.sim.town_look import TownLook
+from efficientfuser.sim.towns import get_map
 from efficientfuser.sim.traffic import TrafficVehicle
 from efficientfuser.sim.world import SimWorld, run_episode
 from tests.sim_drivers import ScriptedDriver
@@ -28,6 +29,7 @@ class FlatGround:
 
     x0 = y0 = -1000.0
     ppm = 0.01
+    look = TownLook()
 
     def __init__(self, levels: int = PARAMS.ground_levels) -> None:
         self.levels = [np.full((32, 32, 3), 90, np.uint8)] * levels
@@ -69,7 +71,8 @@ def test_the_horizon_is_the_middle_row_with_pitch_zero():
     cam = v.to_camera(np.array([[5000.0, 0.0, 2.0]]), (0.0, 0.0), 0.0)  # far, at camera height
     assert v.project(cam)[0] == pytest.approx([64.0, 48.0], abs=0.1)
     assert (v.pix // v.w).min() >= 48  # only rows below it see the ground
-    assert np.all(v.background[:48, :, 2] > v.background[:48, :, 0])  # sky above it
+    sky = v.background(TownLook())[:48]
+    assert np.all(sky[:, :, 2] > sky[:, :, 0])  # sky above it
 
 
 def test_a_nearer_box_hides_a_farther_one_whatever_the_order():

@@ -14,7 +14,7 @@ from efficientfuser.config.sim_checks import checked_sim_config
 from efficientfuser.sim.collect_routes import collect_routes, episode_seed
 from efficientfuser.sim.driver_factory import DriverSpec
 from efficientfuser.sim.evaluation import evaluate, evaluate_routes
-from efficientfuser.sim.suites import TRAFFIC_SEED0, data_routes, get_suite, repeated, training_routes
+from efficientfuser.sim.suites import TRAFFIC_SEED0, data_routes, get_suite, repeated, route_pool, training_routes
 
 WALL_CLOCK = ("duration_system",)
 
@@ -267,9 +267,8 @@ def test_intervention_rounds_can_drive_the_next_block_of_training_routes(tmp_pat
     with pytest.raises(ConfigError, match="--route-block: must be >= 0, got -1$"):
         commands.interventions_command(checkpoint=tmp_path, out=tmp_path / "i", route_block=-1)
     assert not (tmp_path / "i").exists()
-    scenarios = lambda start: {r.scenario for r in training_routes(24, start=start)}  # noqa: E731
-    assert not any(s.startswith("merge") for s in scenarios(0))
-    assert scenarios(0) | scenarios(24) | scenarios(48) == {r.scenario for r in get_suite("sim-short")}
+    drives = lambda routes: [(r.map_name, r.nodes) for r in routes]  # noqa: E731
+    assert drives(training_routes(24, start=24)) == drives(route_pool("train")[24:48])  # the pool's next routes
 
     calls = []
     monkeypatch.setattr(
@@ -296,6 +295,9 @@ def test_the_traffic_seed_blocks_keep_their_values_and_do_not_overlap():
     assert TRAFFIC_SEED0 == {
         "sim-short": 1000,
         "sim-long": 2000,
+        "val-short": 3000,
+        "test-short": 4000,
+        "test-long": 5000,
         "expert": 50_000,
         "expert-waiting": 90_000,
         "interventions": 60_000,

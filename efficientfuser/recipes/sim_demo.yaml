@@ -67,10 +67,11 @@ demo:                    # what `efficientfuser demo` runs (config/demo.py says 
   last_finetune_epochs: 2
   calibration_episodes: 8   # expert drives in the validation town where eq. 4's k_c, k_w are chosen
   calibration_waiting: 4
-  calibration_objective: val  # each objective in turn; the one that drives val-short best is kept
+  calibration_objective: branch_choice  # chosen on val-short (demo.calibration_objective: val
+                            # drives it with each objective); docs/experiments.md has the figures
   suite: test-short         # reported: the test town, never trained or chosen on
   val_suite: val-short
   intervention_weight: 3.0
   expert_weight: 0.5
-  repetitions: 4
+  repetitions: 3            # test-short's 32 routes x 3: 96 drives
   backend: onnx
