@@ -167,3 +167,11 @@ def test_towns_and_suites_commands(capsys):
     assert cli.main(["sim", "suites", "--json"]) == 0
     suites = json.loads(capsys.readouterr().out)
     assert suites["test-short"]["split"] == "test" and suites["val-short"]["towns"] == ["lakeside"]
+
+
+def test_render_a_town_writes_its_picture_and_frames(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert cli.main(["sim", "render", "--town", "meadow", "--route", "0", "--every", "40", "--out", str(out)]) == 0
+    assert (out / "town.png").stat().st_size > 5000
+    assert sorted(p.name for p in (out / "front").iterdir())[0] == "0000.png"
+    assert "meadow_000" in capsys.readouterr().out

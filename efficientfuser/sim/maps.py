@@ -1,15 +1,19 @@
-"""Road maps of the embedded simulator, built with highway-env's road-network API.
+"""Road maps of the embedded simulator, built with highway-env's road-network API: the
+``RoadMap``, its junction builders (4-way intersections at right angles, 4-arm roundabouts,
+the ramp merge), spurs, roads and stop lines. ``classic_maps.py`` builds the first maps from
+them and ``town_builder.py`` the generated towns, with junctions at any angle and curved roads.
 
-Every map is made of *junctions* (4-way intersections, 4-arm roundabouts, or a ramp merge)
-joined by straight two-way roads, one lane each way, right-hand traffic. Coordinates are
+Every map is made of *junctions* joined by two-way roads, one lane each way, right-hand
+traffic. Coordinates are
 highway-env's world frame (x to the right of the screen, y down the screen, metres; a heading
 of 0 points along +x and headings grow clockwise on screen). ``world.py`` maps them to the
 north/east frame the driving policy sees.
 
 Node names: ``J:i{k}`` is where arm k's incoming lane enters junction J, ``J:x{k}`` where its
 outgoing lane leaves it (arms: 0 south, 1 west, 2 north, 3 east, i.e. screen down, left, up,
-right). An arm that is not joined to another junction ends in a spur: ``J:s{k}`` (spur start,
-traffic enters there) -> ``J:i{k}`` and ``J:x{k}`` -> ``J:t{k}`` (spur end, traffic leaves).
+right; a generated junction's arm k points near that way, at ``RoadMap.arm_angles``). An
+arm that is not joined to another junction ends in a spur: ``J:s{k}`` (spur start, traffic
+enters there) -> ``J:i{k}`` and ``J:x{k}`` -> ``J:t{k}`` (spur end, traffic leaves).
 Lanes inside a junction are tagged in ``RoadMap.junction_of`` so that commands
 (LEFT/RIGHT/STRAIGHT) can be derived from the route's heading change across the junction.
 """
@@ -22,74 +26,13 @@ from typing import Optional
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, StraightLane
-from highway_env.road.road import RoadNetwork
 
+from efficientfuser.sim.road_network import FastRoadNetwork, LaneIndex
 from efficientfuser.sim.town_look import Scenery, TownLook
 
-LaneIndex = tuple[str, str, int]
 LANE_WIDTH = 4.0
 ROAD_SPEED = 9.0  # m/s, speed limit of every lane (traffic's target speed)
 N, C, S = LineType.NONE, LineType.CONTINUOUS, LineType.STRIPED
-
-
-class FastRoadNetwork(RoadNetwork):
-    """``RoadNetwork`` with a bounding box per lane (its centre line), for two exact shortcuts:
-
-    * the closest-lane query keeps only the lanes whose box, inflated by ``MARGIN``, holds the
-      position (a lane outside it is farther, in highway-env's lane distance, which is at least
-      the Euclidean distance, than the margin);
-    * :meth:`near_lane` says whether a position can be on a lane in ``AbstractLane.on_lane``'s
-      sense with its margin of 1 m (within half the width + 1 m of the centre line, at most a
-      vehicle length past either end): what ``TrafficRoad.neighbour_vehicles`` tests first."""
-
-    MARGIN = 6.0
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._index = None
-
-    def add_lane(self, _from: str, _to: str, lane: AbstractLane) -> None:
-        super().add_lane(_from, _to, lane)
-        self._index = None
-
-    def _build_index(self) -> None:
-        indexes, lanes, boxes, near = [], [], [], {}
-        for _from, to_dict in self.graph.items():
-            for _to, lane_list in to_dict.items():
-                for _id, lane in enumerate(lane_list):
-                    s = np.linspace(0.0, lane.length, max(2, int(lane.length) + 2))
-                    pts = np.array([lane.position(v, 0.0) for v in s])
-                    lo, hi = pts.min(0), pts.max(0)
-                    indexes.append((_from, _to, _id))
-                    lanes.append(lane)
-                    boxes.append((lo[0], lo[1], hi[0], hi[1]))
-                    # on_lane: |lateral| <= width / 2 + 1 and a vehicle length past the ends;
-                    # + 1 m for the samples' chords
-                    pad = lane.width_at(0) / 2 + 2.0 + lane.VEHICLE_LENGTH
-                    near[(_from, _to, _id)] = (lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad)
-        boxes = np.array(boxes, dtype=float).reshape(-1, 4) + np.array([-1, -1, 1, 1]) * self.MARGIN
-        self._index = (indexes, lanes, boxes, near)
-
-    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
-        if self._index is None:
-            self._build_index()
-        indexes, lanes, boxes, _ = self._index
-        x, y = float(position[0]), float(position[1])
-        inside = np.nonzero((boxes[:, 0] <= x) & (x <= boxes[:, 2]) & (boxes[:, 1] <= y) & (y <= boxes[:, 3]))[0]
-        best, best_d = None, np.inf
-        for i in inside:
-            d = lanes[i].distance_with_heading(position, heading)
-            if d < best_d:
-                best, best_d = i, d
-        if best is None or best_d > self.MARGIN:
-            return super().get_closest_lane_index(position, heading)
-        return indexes[best]
-
-    def near_lane(self, lane_index: LaneIndex) -> tuple[float, float, float, float]:
-        """(x0, y0, x1, y1): a position outside this box is on no part of the lane."""
-        if self._index is None:
-            self._build_index()
-        return self._index[3][tuple(lane_index)]
 
 
 @dataclass(frozen=True)
@@ -389,42 +332,6 @@ def connect(m: RoadMap, a: str, ka: int, ports_a: dict, b: str, kb: int, ports_b
     _road(m, f"{b}:x{kb}", f"{a}:i{ka}", ports_b[kb][1], ports_a[ka][0])
 
 
-# ----------------------------------------------------------------------------------------------
-# maps
-
-
-def _junction(m: RoadMap, kind: str, name: str, center) -> dict:
-    if kind in ("intersection", "signal"):
-        if kind == "signal":
-            m.signalised.append(name)
-            m.junction_kind[name] = "signal"
-        return add_intersection(m, name, center)
-    if kind == "roundabout":
-        return add_roundabout(m, name, center)
-    raise ValueError(f"unknown junction kind {kind!r}")
-
-
-def build_grid(name: str, kinds: list[list[str]], spacing: float = 110.0, spur: float = 70.0) -> RoadMap:
-    """Junctions on a grid (``kinds[row][col]``), neighbours joined, free arms ending in spurs.
-    Junction names are ``J{row}{col}``; rows go down the screen (south), columns east."""
-    m = RoadMap(name=name, network=FastRoadNetwork())
-    ports = {}
-    for r, row in enumerate(kinds):
-        for col, kind in enumerate(row):
-            ports[(r, col)] = _junction(m, kind, f"J{r}{col}", (col * spacing, r * spacing))
-    for (r, col), p in ports.items():
-        jn = f"J{r}{col}"
-        for k in range(4):
-            nb = {0: (r + 1, col), 1: (r, col - 1), 2: (r - 1, col), 3: (r, col + 1)}[k]
-            if nb in ports:
-                if k in (0, 3):  # connect each pair once, from its west/north member
-                    connect(m, jn, k, p, f"J{nb[0]}{nb[1]}", (k + 2) % 4, ports[nb])
-            else:
-                add_spur(m, jn, k, p, spur)
-    add_stop_lines(m)
-    return m
-
-
 STOP_LINE_SPAN = 0.8  # share of the lane's width a stop line spans (CARLA's stop waypoints)
 JUNCTION_HALF_M = 11.0  # an intersection's centre to its arms' ports (add_intersection's box)
 
@@ -507,25 +414,3 @@ def add_ramp(
     m.exit_nodes += ["M:c"]
     m.entries_of["M"] = {"M:b", "M:q"}
     m.challenger_lane["M:r"] = ("M:a", "M:b", 0)
-
-
-def build_merge(name: str = "merge") -> RoadMap:
-    """A main road (eastbound, priority) joined from the south-west by a ramp that ends
-    tangentially into it at node ``M:b``."""
-    m = RoadMap(name=name, network=FastRoadNetwork())
-    add_ramp(m, (0.0, 0.0), 0.0, beta=0.2, rho=60.0, ramp_m=90.0, before_m=130.0, after_m=120.0)
-    return m
-
-
-MAP_LAYOUTS: dict[str, object] = {
-    "intersection": lambda: build_grid("intersection", [["intersection"]], spur=90.0),
-    "roundabout": lambda: build_grid("roundabout", [["roundabout"]], spur=90.0),
-    # the intersection with traffic lights at its four approaches
-    "signal": lambda: build_grid("signal", [["signal"]], spur=90.0),
-    "merge": build_merge,
-    # sim-long: several junctions in a row, and a 2x3 grid mixing both junction kinds
-    "chain": lambda: build_grid("chain", [["signal", "roundabout", "intersection", "roundabout", "signal"]]),
-    "grid": lambda: build_grid(
-        "grid", [["intersection", "roundabout", "signal"], ["roundabout", "signal", "roundabout"]]
-    ),
-}

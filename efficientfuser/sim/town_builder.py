@@ -26,7 +26,6 @@ from efficientfuser.sim.maps import (
     LANE_WIDTH,
     ROAD_SPEED,
     C,
-    FastRoadNetwork,
     RoadMap,
     S,
     _outward_at,
@@ -36,6 +35,7 @@ from efficientfuser.sim.maps import (
     add_roundabout,
     add_stop_lines,
 )
+from efficientfuser.sim.road_network import FastRoadNetwork
 from efficientfuser.sim.routes import wrap
 from efficientfuser.sim.town_look import draw_look, draw_scenery
 

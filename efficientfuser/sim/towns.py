@@ -17,7 +17,8 @@ from functools import cache
 from typing import Optional
 
 from efficientfuser.config import ConfigError
-from efficientfuser.sim.maps import MAP_LAYOUTS, RoadMap
+from efficientfuser.sim.classic_maps import MAP_LAYOUTS
+from efficientfuser.sim.maps import RoadMap
 from efficientfuser.sim.town_builder import TownPlan, build_town
 
 SPLITS = ("train", "val", "test")
