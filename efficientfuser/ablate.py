@@ -2,8 +2,9 @@
 
 Each variant of the network is trained the way ``efficientfuser demo`` trains its model (the
 same expert drives, collected once and shared; its own rounds of takeovers and fine-tuning;
-its mixing calibrated on the same held-out drives), on several seeds, and driven on
-``sim-short``. On one trained model (the first seed of ``--mixing-variant``) the mixing modes
+its mixing calibrated on the same drives in the validation town), on several seeds, and driven
+on the recipe's ``demo.suite`` (``test-short``; records from before the towns were driven on
+``sim-short``). On one trained model (the first seed of ``--mixing-variant``) the mixing modes
 are driven too: the same weights, only ``control.mixing`` and eq. 4's k changed.
 
 Layout: ``--out`` holds the heavy part (data, checkpoints: ``data/``, ``heldout/``,
@@ -290,7 +291,7 @@ def markdown_tables(rows: list[dict], mixing: dict[str, dict], meta: dict) -> st
     return "\n".join(lines) + "\n"
 
 
-def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path) -> Path:
+def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path, suite: str = "sim-short") -> Path:
     """DS per variant (bar: mean, whisker: standard error, dots: seeds) and per mixing mode."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -303,7 +304,7 @@ def plot_rows(rows: list[dict], mixing: dict[str, dict], out_png: Path) -> Path:
         ax.plot([i] * len(r["seed_scores"]), r["seed_scores"], "o", color="#dd8452", markersize=4)
     ax.set_xticks(range(len(rows)))
     ax.set_xticklabels([r["variant"] for r in rows], fontsize=8, rotation=15)
-    ax.set_ylabel("driving score (sim-short)")
+    ax.set_ylabel(f"driving score ({suite})")
     ax.set_title("variants: mean ± s.e. across seeds", fontsize=9)
     bx = fig.add_subplot(1, 2, 2)
     modes = list(mixing)
@@ -374,7 +375,7 @@ def write_tables(sweep: Sweep) -> None:
         sweep.results / "ablation.json", json.dumps({"meta": meta, "variants": rows, "mixing": mixing}, indent=2)
     )
     write_text(sweep.results / "ablation.md", markdown_tables(rows, mixing, meta))
-    plot_rows(rows, mixing, sweep.results / "ablation.png")
+    plot_rows(rows, mixing, sweep.results / "ablation.png", meta["suite"])
 
 
 def ablate_command(
@@ -391,7 +392,7 @@ def ablate_command(
     """Train and drive the paper's ablations on the embedded simulator, as `demo` trains its model.
 
     --variants (default: full no_focus no_cross_attention no_tokens; also depth1 depth4
-    tcp_gru), each on --seeds seeds (train.seed 0..N-1), driven on sim-short --repetitions
+    tcp_gru), each on --seeds seeds (train.seed 0..N-1), driven on the recipe's demo.suite --repetitions
     times (0: the recipe's demo.repetitions); with --mixing, the first seed of
     --mixing-variant is also driven with each mixing mode. Seeds run in the outer loop, so a
     sweep cut short has every variant's first seeds. Resumable: records in --results are kept

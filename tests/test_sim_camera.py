@@ -263,7 +263,11 @@ def test_sim_render_writes_the_frames_a_gif_and_the_rig(tmp_path):
 
     assert (
         render_command(
-            route=SIGNAL_ROUTES[0].index, out=tmp_path, every=10, set=["sim.timeout_base_s=4", "sim.timeout_per_m_s=0"]
+            suite="sim-short",
+            route=SIGNAL_ROUTES[0].index,
+            out=tmp_path,
+            every=10,
+            set=["sim.timeout_base_s=4", "sim.timeout_per_m_s=0"],
         )
         == 0
     )

@@ -18,7 +18,7 @@ from efficientfuser.sim.report import write_report
 
 
 def evaluate_command(
-    suite: str = "sim-short",
+    suite: str = "test-short",
     out: Path = Path("outputs/eval/results.json"),
     checkpoint: Optional[Path] = None,
     driver: str = "model",
@@ -121,8 +121,8 @@ def interventions_command(
     actions (the simulator's settings come from the checkpoint's config); --backend onnx drives
     it with the checkpoint folder's model.onnx. --route-block K drives the K-th block of
     training routes instead of the first (routes K x --episodes onwards, and K x
-    --waiting-episodes onwards of the waiting ones): other traffic, and over the blocks every
-    scenario of sim-short."""
+    --waiting-episodes onwards of the waiting ones): other traffic, other routes of the
+    training towns."""
     if route_block < 0:
         raise ConfigError(f"--route-block: must be >= 0, got {route_block}")
     t0 = time.time()

@@ -18,7 +18,7 @@ from efficientfuser.sim.towns import get_town
 
 
 def render_command(
-    suite: str = "sim-short",
+    suite: str = "test-short",
     route: int = 0,
     out: Path = Path("outputs/render"),
     config: str = "sim_demo",
