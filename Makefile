@@ -4,6 +4,8 @@
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
+# the cluster extra (Ray): the tests need it, the demo does not
+CLUSTER := $(VENV)/.cluster
 
 .PHONY: venv lint test test-fast demo profile bench clean
 
@@ -16,14 +18,18 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m efficientfuser.warm_bytecode
 	touch $(STAMP)
 
+$(CLUSTER): $(STAMP)
+	$(VENV)/bin/pip install --quiet --no-compile -e '.[test,cluster]'
+	touch $(CLUSTER)
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-test: lint
+test: lint $(CLUSTER)
 	$(VENV)/bin/python -m pytest -q
 
-test-fast: $(STAMP)
+test-fast: $(CLUSTER)
 	$(VENV)/bin/python -m pytest -q -m "not slow"
 
 demo: $(STAMP)

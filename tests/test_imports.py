@@ -12,7 +12,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "efficientfuser"
 # module's layer is its top-level module's or subpackage's (efficientfuser.deploy.bench: deploy);
 # the package's own __init__ sits with the lowest.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("", "errors", "atomic", "run_lock", "road_option", "interface", "machine", "safe_json"),
+    ("", "errors", "atomic", "run_lock", "road_option", "interface", "machine", "safe_json", "cluster"),
     ("weights",),
     ("config",),
     ("model", "rig"),

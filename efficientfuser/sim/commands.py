@@ -30,6 +30,7 @@ def evaluate_command(
     limit: int = 0,
     config: str = "sim_demo",
     compare: Optional[list[Path]] = None,
+    ray: Optional[str] = None,
 ) -> int:
     """Drive a route suite (test-short, test-long, val-short, sim-short, sim-long: `sim suites`)
     closed loop and score it like the leaderboard.
@@ -42,6 +43,9 @@ def evaluate_command(
     the suite's first N routes (a quick check; the score is not the suite's).
     --compare A.json B.json drives nothing: it pairs the two results files' drives (route,
     repetition, traffic seed) and prints DS A - DS B with its 95 % interval (--json: as JSON).
+    --ray ADDRESS drives the routes as tasks of a Ray cluster instead of --workers processes:
+    auto or host:port joins a running one, local starts one here (docs/cluster.md); the
+    checkpoint travels to the workers with the tasks, and each record names its node.
     """
     if compare is not None:
         from efficientfuser.eval.paired import compare_files, format_difference
@@ -50,7 +54,7 @@ def evaluate_command(
         print(jsonlib.dumps(difference.to_json(), indent=2) if json else format_difference(difference))
         return 0
     cfg = load_config(config) if driver == "tracker" else None
-    summary = evaluate(driver, suite, out, checkpoint, workers, repetitions, backend, cfg=cfg, limit=limit)
+    summary = evaluate(driver, suite, out, checkpoint, workers, repetitions, backend, cfg=cfg, limit=limit, ray=ray)
     if report:
         # the GIF's driver in the world it was evaluated in (a model on its config's backend)
         world = checkpoint_config(checkpoint) if driver == "model" else cfg or Config()

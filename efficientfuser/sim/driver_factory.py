@@ -3,7 +3,7 @@ makes of that; for the model, its checkpoint's configuration and a check that it
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -26,6 +26,11 @@ class DriverSpec:
     cfg: Config
     checkpoint: Optional[str] = None  # the model's
     backend: Optional[str] = None  # the model's ("torch" / "onnx"; default: its config's)
+
+
+def with_checkpoint(spec: DriverSpec, folder: str) -> DriverSpec:
+    """``spec`` driving the checkpoint copied into ``folder`` (a cluster worker's copy)."""
+    return replace(spec, checkpoint=folder)
 
 
 def check_driver(name: str) -> None:

@@ -14,12 +14,20 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Optional
 
+from efficientfuser.cluster import Shipment, node_name
 from efficientfuser.config import Config, ConfigError
 from efficientfuser.config.sim_checks import checked_sim_config
 from efficientfuser.eval.results import write_results
 from efficientfuser.eval.scoring import summarize
 from efficientfuser.rig import camera_rig
-from efficientfuser.sim.driver_factory import DriverSpec, check_driver, check_model, checkpoint_config, make_driver
+from efficientfuser.sim.driver_factory import (
+    DriverSpec,
+    check_driver,
+    check_model,
+    checkpoint_config,
+    make_driver,
+    with_checkpoint,
+)
 from efficientfuser.sim.drives import DriveLog
 from efficientfuser.sim.pool import map_routes
 from efficientfuser.sim.suites import Route, get_suite, repeated
@@ -44,8 +52,14 @@ def _run_route(route: Route) -> dict:
 
 def drive_meta(route: Route) -> dict:
     """What a record says of its drive beyond the leaderboard's fields: the town, the
-    repetition and the traffic seed (the keys of a paired comparison, ``eval.paired``)."""
-    return {"town": route.town.name, "repetition": int(route.repetition), "traffic_seed": int(route.seed)}
+    repetition and the traffic seed (the keys of a paired comparison, ``eval.paired``), and the
+    node that drove it."""
+    return {
+        "town": route.town.name,
+        "repetition": int(route.repetition),
+        "traffic_seed": int(route.seed),
+        "node": node_name(),
+    }
 
 
 def _run_numbered(item: tuple[int, Route]) -> tuple[int, dict]:
@@ -60,15 +74,20 @@ def evaluate_routes(
     progress: bool = True,
     done: Optional[dict[int, dict]] = None,
     keep: Optional[Callable[[int, dict], None]] = None,
+    ray: Optional[str] = None,
 ) -> list[dict]:
-    """Leaderboard records of ``routes`` in route order, driven on ``workers`` processes;
-    ``done``: the records of routes driven before, by position (not driven again); ``keep``:
-    called with the position and the record of each drive as it finishes."""
+    """Leaderboard records of ``routes`` in route order, driven on ``workers`` processes (or,
+    with ``ray``, as tasks of that Ray cluster, the checkpoint sent along); ``done``: the
+    records of routes driven before, by position (not driven again); ``keep``: called with the
+    position and the record of each drive as it finishes."""
     records = dict(done or {})
     todo = [(i, route) for i, route in enumerate(routes) if i not in records]
     if todo:
         desc = f"evaluate {spec.name}"
-        for position, record in map_routes(_run_numbered, todo, _init_worker, spec, workers, desc, progress, False):
+        shipment = Shipment.of_folder(spec.checkpoint, with_checkpoint) if ray and spec.checkpoint else None
+        for position, record in map_routes(
+            _run_numbered, todo, _init_worker, spec, workers, desc, progress, False, ray, shipment
+        ):
             if keep is not None:
                 keep(position, record)
             records[position] = record
@@ -102,6 +121,7 @@ def evaluate(
     cfg: Optional[Config] = None,
     progress: bool = True,
     limit: int = 0,
+    ray: Optional[str] = None,
 ) -> dict:
     """Drive ``suite`` (its first ``limit`` routes when > 0) ``repetitions`` times with ``driver``
     (:func:`driving_spec`: the model in its checkpoint's world, the others in ``cfg``'s); writes
@@ -114,7 +134,7 @@ def evaluate(
     routes = repeated(get_suite(suite)[: limit or None], repetitions)
     t0 = time.time()
     drives = DriveLog(Path(out), spec, routes)
-    records = evaluate_routes(spec, routes, workers, progress, drives.open(), drives.keep)
+    records = evaluate_routes(spec, routes, workers, progress, drives.open(), drives.keep, ray)
     write_results(out, records, total_routes=len(routes))
     drives.close()
     summary = summarize(records)

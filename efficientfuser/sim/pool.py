@@ -19,9 +19,11 @@ import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Optional
 
 from tqdm import tqdm
+
+from efficientfuser.cluster import Shipment
 
 if TYPE_CHECKING:  # the simulator's modules are not imported by a worker that needs none
     from efficientfuser.sim.suites import Route
@@ -80,12 +82,22 @@ def map_routes(
     desc: str,
     progress: bool,
     ordered: bool = True,
+    ray: Optional[str] = None,
+    shipment: Optional[Shipment] = None,
 ) -> Iterator:
     """``fn(route)`` for each route, on ``workers`` spawned processes (each set up by
-    ``init(job)``) or here; yields the results, in route order when ``ordered``."""
+    ``init(job)``) or here, or with ``ray`` (an address, ``efficientfuser.cluster.connect``) as
+    tasks of that Ray cluster, the files of ``shipment`` sent along; yields the results, in route
+    order when ``ordered``."""
     bar = tqdm(total=len(routes), desc=desc, disable=not progress)
     try:
         with stop_on_sigterm():
+            if ray is not None:
+                from efficientfuser.cluster import connect, ray_map
+
+                connect(ray)
+                yield from ray_map(fn, routes, init, job, shipment, ordered, on_done=bar.update)
+                return
             if workers <= 1 or len(routes) <= 1:
                 init(job)
                 for route in routes:

@@ -1,0 +1,178 @@
+"""Work spread over a Ray cluster: the same units of work the local process pool runs
+(``sim.pool.map_routes``), each a Ray task that asks for one CPU.
+
+``connect(address)`` joins a running cluster (``auto``, or ``host:port``) or starts one on this
+machine (``local``, every Ray process on the loopback address). ``ray_map`` runs ``fn(item)``
+for every item as a task: a worker process sets itself up once per job (``init(job)``) and keeps
+that state for the job's later tasks, as a pool worker does. Files the job needs (a checkpoint)
+travel through Ray's object store (:class:`Shipment`), so a worker needs no shared file system:
+it writes them into a folder of its own and runs the job on that copy. A task whose worker or
+node is lost runs again elsewhere (Ray's task retries); the caller receives each item's result
+once. Ray is an optional dependency (``pip install 'efficientfuser[cluster]'``), imported only
+here and only when a command is given ``--ray``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import socket
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from efficientfuser.errors import UserError
+
+LOCAL = "local"
+TASK_RETRIES = 3  # a task lost with its worker or node runs again, this many times at most
+# Ray takes the machine's interface address unless told; a cluster started here stays on the
+# loopback address (Ray reads this before it starts its processes, which inherit it)
+LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+
+
+class ClusterError(UserError):
+    """--ray: no cluster there, or Ray is not installed."""
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError:
+        raise ClusterError("--ray: Ray is not installed; pip install 'efficientfuser[cluster]'") from None
+    return ray
+
+
+def connect(address: str) -> None:
+    """Join the cluster at ``address`` (``auto``, ``host:port``) or start one here (``local``);
+    a process already connected stays on its cluster."""
+    if not address:
+        raise ClusterError("--ray: give auto, host:port, or local")
+    if address == LOCAL:
+        for key, value in LOOPBACK_ENV.items():
+            os.environ.setdefault(key, value)
+    ray = _ray()
+    if ray.is_initialized():
+        return
+    if address not in (LOCAL, "auto"):
+        _probe(address)
+    try:
+        if address == LOCAL:
+            ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+        else:
+            ray.init(address=address, log_to_driver=False, configure_logging=False)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise ClusterError(f"--ray: no Ray cluster at {address!r} ({str(exc).splitlines()[0]})") from None
+
+
+PROBE_S = 5.0  # how long --ray host:port may take to answer before it is called unreachable
+
+
+def _probe(address: str) -> None:
+    """Refuse an address nothing answers at (Ray itself retries for minutes)."""
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ClusterError(f"--ray: give auto, host:port, or local; got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=PROBE_S).close()
+    except OSError as exc:
+        raise ClusterError(f"--ray: no Ray cluster at {address!r} ({exc.strerror or exc})") from None
+
+
+def node_name() -> str:
+    """The node this process runs on: the host, and under Ray the node's id (two nodes may
+    share a host)."""
+    host = socket.gethostname()
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        return f"{host}:{ray.get_runtime_context().get_node_id()[:12]}"
+    return host
+
+
+@dataclass(frozen=True)
+class Shipment:
+    """Files a job needs on the workers: ``files`` (name -> bytes) of one folder, sent through the
+    object store; ``relocate(job, folder)`` gives the job with that folder in place of
+    ``source``."""
+
+    source: str
+    files: dict[str, bytes]
+    relocate: Callable[[Any, str], Any]
+    key: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        digest = hashlib.sha256()
+        for name in sorted(self.files):
+            digest.update(name.encode() + b"\0" + hashlib.sha256(self.files[name]).digest())
+        object.__setattr__(self, "key", digest.hexdigest()[:16])
+
+    @classmethod
+    def of_folder(cls, folder: str | Path, relocate: Callable[[Any, str], Any]) -> Shipment:
+        folder = Path(folder)
+        return cls(str(folder), {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}, relocate)
+
+    def unpack(self) -> str:
+        """The files written into this worker's own folder for them (once per worker)."""
+        target = Path(tempfile.gettempdir()) / "efficientfuser-shipments" / self.key
+        if not (target / ".complete").exists():
+            target.mkdir(parents=True, exist_ok=True)
+            for name, data in self.files.items():
+                part = target / f".{name}.part"
+                part.write_bytes(data)
+                os.replace(part, target / name)
+            (target / ".complete").write_text("")
+        return str(target)
+
+
+_worker: dict[str, Any] = {}  # a Ray worker's state: the job it was set up for
+
+
+def _run_task(init: Callable, job_ref, shipment: Optional[Shipment], fn: Callable, position: int, item) -> tuple:
+    job = job_ref
+    key = (id(init), shipment.key if shipment else None, hashlib.sha256(repr(job).encode()).hexdigest())
+    if _worker.get("key") != key:
+        if shipment is not None:
+            job = shipment.relocate(job, shipment.unpack())
+        init(job)
+        _worker["key"] = key
+    return position, fn(item)
+
+
+def ray_map(
+    fn: Callable,
+    items: list,
+    init: Callable,
+    job,
+    shipment: Optional[Shipment] = None,
+    ordered: bool = True,
+    on_done: Optional[Callable[[], None]] = None,
+) -> Iterator:
+    """``fn(item)`` for each item as a Ray task (one CPU each), on workers set up by
+    ``init(job)``; yields the results, in item order when ``ordered``, else as they finish.
+    ``on_done`` is called after each finished task (a progress bar)."""
+    ray = _ray()
+    task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False)(_run_task)
+    job_ref = ray.put(job)
+    ship_ref = ray.put(shipment) if shipment is not None else None
+    pending = {task.remote(init, job_ref, ship_ref, fn, i, item): i for i, item in enumerate(items)}
+    done: dict[int, Any] = {}
+    following = 0
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            position, result = ray.get(ready[0])
+            del pending[ready[0]]
+            if on_done is not None:
+                on_done()
+            if not ordered:
+                yield result
+                continue
+            done[position] = result
+            while following in done:
+                yield done.pop(following)
+                following += 1
+    finally:
+        for ref in pending:  # stopped or failed: nothing left running for this call
+            ray.cancel(ref, force=True)

@@ -1,0 +1,135 @@
+"""Closed-loop work on a Ray cluster: two one-CPU nodes on this machine, every Ray process on the
+loopback address. The records equal the local pool's (but for timings and the node), every
+drive lands once when a node is lost mid-run, and a stopped run goes on from its records."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from efficientfuser import cluster
+
+ray = pytest.importorskip("ray", reason="the cluster extra: pip install 'efficientfuser[cluster]'")
+from ray.cluster_utils import Cluster  # noqa: E402
+
+from efficientfuser.checkpoint import save_checkpoint  # noqa: E402
+from efficientfuser.config import load_config  # noqa: E402
+from efficientfuser.model import build_model  # noqa: E402
+from efficientfuser.sim.driver_factory import DriverSpec  # noqa: E402
+from efficientfuser.sim.evaluation import evaluate, evaluate_routes  # noqa: E402
+from efficientfuser.sim.suites import get_suite, repeated  # noqa: E402
+
+ROUTES = 6  # test-short's first routes: the baseline drives each in well under a second
+TIMING = ("duration_system", "node")
+
+
+@pytest.fixture(scope="module")
+def two_nodes():
+    for key, value in cluster.LOOPBACK_ENV.items():
+        os.environ.setdefault(key, value)
+    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    nodes.add_node(num_cpus=1)
+    nodes.wait_for_nodes()
+    yield nodes
+    ray.shutdown()
+    nodes.shutdown()
+
+
+def _records(path):
+    return json.loads(path.read_text())["_checkpoint"]["records"]
+
+
+def _without_timing(records):
+    return [{**r, "meta": {k: v for k, v in r["meta"].items() if k not in TIMING}} for r in records]
+
+
+@pytest.fixture(scope="module")
+def local_baseline(tmp_path_factory):
+    out = tmp_path_factory.mktemp("local") / "results.json"
+    evaluate("baseline", "test-short", out, workers=1, progress=False, limit=ROUTES)
+    return _records(out)
+
+
+def test_an_evaluation_on_two_nodes_equals_the_local_one_and_names_both(two_nodes, local_baseline, tmp_path):
+    out = tmp_path / "results.json"
+    evaluate("baseline", "test-short", out, progress=False, limit=ROUTES, ray=two_nodes.address)
+    records = _records(out)
+    assert _without_timing(records) == _without_timing(local_baseline)
+    assert len({r["meta"]["node"] for r in records}) == 2  # both nodes drove
+    assert all(":" in r["meta"]["node"] for r in records) and all(":" not in r["meta"]["node"] for r in local_baseline)
+
+
+def test_the_checkpoint_travels_with_the_tasks(two_nodes, tmp_path):
+    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=3", "sim.timeout_per_m_s=0.02"])
+    ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
+    local, remote = tmp_path / "local.json", tmp_path / "ray.json"
+    evaluate("model", "test-short", local, checkpoint=ckpt, backend="torch", progress=False, limit=2)
+    evaluate(
+        "model", "test-short", remote, checkpoint=ckpt, backend="torch", progress=False, limit=2, ray=two_nodes.address
+    )
+    assert _without_timing(_records(remote)) == _without_timing(_records(local))
+    shipment = cluster.Shipment.of_folder(ckpt, lambda job, folder: folder)
+    copy = shipment.unpack()
+    assert (
+        copy != str(ckpt)
+        and (ckpt / "model.safetensors").read_bytes() == open(f"{copy}/model.safetensors", "rb").read()
+    )
+
+
+def test_a_stopped_evaluation_goes_on_from_its_records(two_nodes, local_baseline, tmp_path, monkeypatch):
+    from efficientfuser.sim import drives
+
+    out, kept = tmp_path / "results.json", []
+    keep = drives.DriveLog.keep
+
+    def stop_after_two(self, position, record):
+        keep(self, position, record)
+        kept.append(position)
+        if len(kept) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(drives.DriveLog, "keep", stop_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate("baseline", "test-short", out, progress=False, limit=ROUTES, ray=two_nodes.address)
+    assert not out.exists() and len(list(drives.drives_folder(out).glob("0*.json"))) == 2
+    evaluate("baseline", "test-short", out, progress=False, limit=ROUTES, ray=two_nodes.address)
+    assert len(kept) == ROUTES  # the rerun drove only the four without a record
+    assert _without_timing(_records(out)) == _without_timing(local_baseline)
+
+
+def test_a_node_lost_mid_run_loses_no_drive_and_repeats_none(local_baseline, tmp_path):
+    for key, value in cluster.LOOPBACK_ENV.items():
+        os.environ.setdefault(key, value)
+    ray.shutdown()
+    # a head without CPUs and two workers: the driver attaches to one raylet, the other one goes
+    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+    workers = [nodes.add_node(num_cpus=1), nodes.add_node(num_cpus=1)]
+    nodes.wait_for_nodes()
+    try:
+        seen = []
+
+        def keep(position, record):  # the first finished drive: a node the driver is not on goes
+            seen.append(position)
+            if len(seen) == 1:
+                mine = ray._private.worker.global_worker.node._raylet_socket_name
+                doomed = next(n for n in workers if n._raylet_socket_name != mine)
+                nodes.remove_node(doomed, allow_graceful=False)
+
+        routes = repeated(get_suite("test-short")[:ROUTES], 1)
+        spec = DriverSpec("baseline", load_config("sim_demo"), None)
+        records = evaluate_routes(spec, routes, progress=False, keep=keep, ray=nodes.address)
+        assert sorted(seen) == list(range(ROUTES))  # each drive kept once
+        assert len(records) == ROUTES
+    finally:
+        ray.shutdown()
+        nodes.shutdown()
+    assert [r["route_id"] for r in records] == [r["route_id"] for r in local_baseline]
+    assert [r["scores"] for r in records] == [r["scores"] for r in local_baseline]
+
+
+def test_an_unreachable_cluster_is_one_line(monkeypatch):
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    with pytest.raises(cluster.ClusterError, match="--ray: no Ray cluster at '127.0.0.1:1'"):
+        cluster.connect("127.0.0.1:1")
