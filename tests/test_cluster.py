@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 
 import pytest
 
@@ -23,6 +24,15 @@ from efficientfuser.sim.suites import get_suite, repeated  # noqa: E402
 
 ROUTES = 6  # test-short's first routes: the baseline drives each in well under a second
 TIMING = ("duration_system", "node")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def signal_handlers():
+    """Ray's driver installs its own SIGTERM and SIGINT handlers: the later tests get theirs back."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    yield
+    for sig, handler in saved.items():
+        signal.signal(sig, handler)
 
 
 @pytest.fixture(scope="module")
