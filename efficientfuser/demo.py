@@ -43,7 +43,34 @@ def demo_command(out: Path = Path("outputs/demo"), config: str = "sim_demo", set
     is there; one job at a time may use an --out (a second is refused, naming the first)."""
     cfg = load_config(config, set or [])
     with folder_lock(out):
+        claim_demo_folder(cfg, Path(out))
         return run_demo(cfg, Path(out))
+
+
+DEMO_RECIPE = "demo_config.yaml"  # under --out: the recipe its demo runs
+
+
+def claim_demo_folder(cfg: Config, out: Path) -> None:
+    """A demo goes on in ``out`` only with the recipe it started with (a rerun skips what is
+    there, so another recipe would build on its data and weights): its first run writes
+    :data:`DEMO_RECIPE`; a folder with other files and none is refused too."""
+    from efficientfuser.run_lock import LOCK_FILE
+    from efficientfuser.train.run_folder import flatten
+
+    path = out / DEMO_RECIPE
+    if path.exists():
+        theirs, ours = flatten(load_config(path).to_dict()), flatten(cfg.to_dict())
+        changed = [k for k in sorted(set(theirs) | set(ours)) if theirs.get(k) != ours.get(k)]
+        if changed:
+            shown = ", ".join(f"{k} (there: {theirs.get(k)!r}, given: {ours.get(k)!r})" for k in changed[:3])
+            raise ConfigError(f"--out: {out} holds a demo of another recipe ({shown}); give another --out or delete it")
+        return
+    if any(p.name != LOCK_FILE for p in out.iterdir()):
+        raise ConfigError(
+            f"--out: {out} holds files but no {DEMO_RECIPE} (another job's, or an earlier version's "
+            "demo); give another --out or delete it"
+        )
+    cfg.save(path)
 
 
 def run_demo(cfg: Config, out: Path) -> int:

@@ -175,3 +175,20 @@ def test_render_a_town_writes_its_picture_and_frames(tmp_path, capsys):
     assert (out / "town.png").stat().st_size > 5000
     assert sorted(p.name for p in (out / "front").iterdir())[0] == "0000.png"
     assert "meadow_000" in capsys.readouterr().out
+
+
+def test_a_demo_folder_goes_on_only_with_its_own_recipe(tmp_path, capsys):
+    from efficientfuser.demo import DEMO_RECIPE, claim_demo_folder
+
+    out = tmp_path / "demo"
+    out.mkdir()
+    claim_demo_folder(load_config("sim_demo"), out)
+    assert (out / DEMO_RECIPE).exists()
+    claim_demo_folder(load_config("sim_demo"), out)  # the same recipe: goes on
+    with pytest.raises(ConfigError, match=r"demo.repetitions \(there: 3, given: 2\)"):
+        claim_demo_folder(load_config("sim_demo", ["demo.repetitions=2"]), out)
+    old = tmp_path / "old"
+    (old / "data").mkdir(parents=True)  # an earlier version's demo: no recipe file
+    assert cli.main(["demo", "--out", str(old)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"holds files but no {DEMO_RECIPE}" in err[0]

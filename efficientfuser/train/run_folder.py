@@ -61,12 +61,12 @@ def claim_folder(out: Path, resume: Optional[Path], overwrite: bool) -> None:
         shutil.rmtree(path) if path.is_dir() else path.unlink()
 
 
-def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """A nested mapping as ``{dotted.key: value}``."""
     out: dict[str, Any] = {}
     for key, value in data.items():
         if isinstance(value, dict) and value:
-            out.update(_flat(value, f"{prefix}{key}."))
+            out.update(flatten(value, f"{prefix}{key}."))
         else:
             out[f"{prefix}{key}"] = value
     return out
@@ -88,7 +88,7 @@ def resumed_config(cfg: Config, out: Path, resume: Optional[Path]) -> Config:
     if path is None:
         return cfg
     run, given = load_config(path).to_dict(), cfg.to_dict()
-    theirs, ours = _flat(run), _flat(given)
+    theirs, ours = flatten(run), flatten(given)
     changed = [
         k
         for k in sorted(set(theirs) | set(ours))
