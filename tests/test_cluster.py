@@ -143,3 +143,18 @@ def test_an_unreachable_cluster_is_one_line(monkeypatch):
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
     with pytest.raises(cluster.ClusterError, match="--ray: no Ray cluster at '127.0.0.1:1'"):
         cluster.connect("127.0.0.1:1")
+
+
+def test_collected_episodes_come_back_equal_to_the_local_ones(two_nodes, tmp_path):
+    from efficientfuser.sim.collect_routes import collect_routes
+    from efficientfuser.sim.suites import data_routes
+
+    cfg = load_config("sim_demo", ["sim.timeout_base_s=6", "sim.timeout_per_m_s=0"])
+    routes = data_routes("expert", 2, 0)
+    local, remote = tmp_path / "local", tmp_path / "ray"
+    collect_routes(routes, local, cfg, workers=1, progress=False)
+    stats = collect_routes(routes, remote, cfg, progress=False, ray=two_nodes.address)
+    files = lambda root: {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}  # noqa: E731
+    assert stats.episodes == 2 and files(remote) == files(local) and len(files(local)) > 20
+    again = collect_routes(routes, remote, cfg, progress=False, ray=two_nodes.address)
+    assert again.episodes == 0  # the episodes there are not driven again

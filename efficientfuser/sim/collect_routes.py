@@ -6,8 +6,11 @@ Each episode is seeded by its route alone, so the data is the same for any numbe
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -16,6 +19,7 @@ import numpy as np
 from efficientfuser.config import Config
 from efficientfuser.config.sim_checks import checked_sim_config
 from efficientfuser.data.sources import needed_future
+from efficientfuser.data.writer import PARTIAL_PREFIX
 from efficientfuser.rig import camera_rig
 from efficientfuser.sim.collect import CollectStats, InterventionStats, collect, collect_interventions
 from efficientfuser.sim.driver_factory import check_model, checkpoint_config
@@ -72,6 +76,38 @@ def _collect_route(route: Route) -> dict:
     return asdict(stats)
 
 
+def _collect_route_packed(route: Route) -> tuple[dict, dict[str, bytes]]:
+    """One route's expert episode on a cluster worker, which need not see the driver's folder:
+    written into a folder of the worker's own, then sent back as its files (path -> bytes)."""
+    job: CollectJob = _collect_job["job"]
+    with tempfile.TemporaryDirectory() as tmp:
+        _collect_job["job"] = replace(job, out=tmp)
+        try:
+            stats = _collect_route(route)
+        finally:
+            _collect_job["job"] = job
+        files = {str(p.relative_to(tmp)): p.read_bytes() for p in sorted(Path(tmp).rglob("*")) if p.is_file()}
+    return stats, files
+
+
+def _unpack_episodes(out: Path, files: dict[str, bytes]) -> None:
+    """Episodes sent back by a cluster worker, each published whole under ``out`` as the
+    writer publishes one (a hidden partial folder, then renamed)."""
+    by_episode: dict[str, dict[str, bytes]] = {}
+    for name, data in files.items():
+        episode, _, rest = name.partition("/")
+        by_episode.setdefault(episode, {})[rest] = data
+    for episode, contents in by_episode.items():
+        final, partial = out / episode, out / f"{PARTIAL_PREFIX}{episode}"
+        if final.exists():
+            continue
+        shutil.rmtree(partial, ignore_errors=True)
+        for rest, data in contents.items():
+            (partial / rest).parent.mkdir(parents=True, exist_ok=True)
+            (partial / rest).write_bytes(data)
+        os.replace(partial, final)
+
+
 def _intervene_route(route: Route) -> InterventionStats:
     """One route driven by the model with the expert's takeovers (on a worker)."""
     job: CollectJob = _collect_job["job"]
@@ -96,17 +132,31 @@ def collect_routes(
     workers: int = 2,
     progress: bool = True,
     run_on: int = 0,
+    ray: Optional[str] = None,
 ) -> CollectStats:
     """Expert episodes of ``routes`` (in ``cfg``'s simulator, with its route planner) written
     under ``out`` by ``workers`` processes; the summed
     :class:`~efficientfuser.sim.collect.CollectStats`. Each episode's noise is seeded by
     :func:`episode_seed`, so the data is the same for any number of workers. ``run_on``: see
-    :func:`~efficientfuser.sim.collect.collect`."""
+    :func:`~efficientfuser.sim.collect.collect`. ``ray``: the routes as tasks of that Ray
+    cluster instead, each episode sent back and written here (a route with an episode here
+    already is not driven again)."""
     checked_sim_config(cfg)
     job = CollectJob(str(out), cfg, float(noise_fraction), int(seed), run_on=int(run_on))
     total = CollectStats()
     Path(out).mkdir(parents=True, exist_ok=True)
-    for d in map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress, ordered=False):
+    if ray is not None:
+        todo = [r for r in routes if not any((Path(out) / f"{r.route_id}{s}").exists() for s in ("", "_noise"))]
+        results = map_routes(
+            _collect_route_packed, todo, _init_collector, job, workers, "collect", progress, False, ray
+        )
+    else:
+        results = map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress, ordered=False)
+    for result in results:
+        d = result
+        if ray is not None:
+            d, files = result
+            _unpack_episodes(Path(out), files)
         for k, v in d.items():
             setattr(total, k, getattr(total, k) + v)
     return total
@@ -123,6 +173,7 @@ def collect_expert_drives(
     workers: int = 2,
     progress: bool = True,
     town: Optional[str] = None,
+    ray: Optional[str] = None,
 ) -> CollectStats:
     """The expert's drives of ``use``'s training routes
     (:func:`~efficientfuser.sim.suites.data_routes`; ``town``: that town's, never a test
@@ -130,7 +181,7 @@ def collect_expert_drives(
     route's end for the frames its last samples' waypoints need (the route's last 1.6 s were
     never samples, and a network trained without them stopped short of the end)."""
     routes = data_routes(use, episodes, waiting_episodes, town=town)
-    return collect_routes(routes, out, cfg, noise_fraction, seed, workers, progress, run_on=needed_future(cfg))
+    return collect_routes(routes, out, cfg, noise_fraction, seed, workers, progress, needed_future(cfg), ray)
 
 
 def intervention_routes(

@@ -84,11 +84,13 @@ def collect_command(
     workers: int = 2,
     set: Optional[list[str]] = None,
     town: Optional[str] = None,
+    ray: Optional[str] = None,
 ) -> int:
     """Collect expert drives in TCP layout (training seeds, disjoint from the suites), in the
     simulator of --config (with --set overrides, e.g. --set sim.trail_s=0), on the training
     towns' routes in turn (--town T: T's only; a test town is refused). Each episode records
-    its town and split in its episode.json.
+    its town and split in its episode.json. --ray ADDRESS drives the routes as tasks of a Ray
+    cluster (docs/cluster.md); each episode comes back and is written under --out.
 
     --waiting-episodes adds drives in dense traffic with a timed challenger at the junction,
     where the expert has to yield. --workers spreads the routes over processes; the data does
@@ -96,7 +98,7 @@ def collect_command(
     t0 = time.time()
     cfg = load_config(config, set or [])
     stats = collect_expert_drives(
-        "expert", cfg, out, episodes, waiting_episodes, noise_fraction, seed, workers, town=town
+        "expert", cfg, out, episodes, waiting_episodes, noise_fraction, seed, workers, town=town, ray=ray
     )
     print(
         f"{stats.kept}/{stats.episodes} episodes kept ({stats.crashed} crashed, dropped), "
