@@ -15,19 +15,11 @@ import torch
 import yaml
 
 from efficientfuser.cli import main
-from efficientfuser.data.synthetic import make_synthetic_dataset
 from efficientfuser.run_lock import LOCK_FILE, folder_lock
-from tests.test_faults import CFG, refused, train_args
+from tests.test_faults import data, refused, train_args  # noqa: F401 (data: the fixture, shared)
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_STEP = ["train.epochs=1", "train.batch_size=8"]  # 8 samples: one step an epoch
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("data")
-    make_synthetic_dataset(root, routes=2, frames=8, cfg=CFG, seed=3)  # 2 x 4 = 8 samples
-    return root
 
 
 @pytest.fixture(scope="module")
