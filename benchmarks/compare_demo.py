@@ -10,16 +10,14 @@ import json
 import sys
 from pathlib import Path
 
+from efficientfuser.eval.records import without_fields
+
 A, B = Path(sys.argv[1]), Path(sys.argv[2])
 SKIP = {"duration_system", "wall_s", "checkpoint"}
 
 
 def strip(x):
-    if isinstance(x, dict):
-        return {k: strip(v) for k, v in x.items() if k not in SKIP}
-    if isinstance(x, list):
-        return [strip(v) for v in x]
-    return x
+    return without_fields(x, SKIP)
 
 
 def digest(p):

@@ -17,6 +17,7 @@ from ray.cluster_utils import Cluster  # noqa: E402
 
 from efficientfuser.checkpoint import save_checkpoint  # noqa: E402
 from efficientfuser.config import load_config  # noqa: E402
+from efficientfuser.eval.records import without_fields  # noqa: E402
 from efficientfuser.model import build_model  # noqa: E402
 from efficientfuser.sim.driver_factory import DriverSpec  # noqa: E402
 from efficientfuser.sim.evaluation import evaluate, evaluate_routes  # noqa: E402
@@ -52,7 +53,7 @@ def _records(path):
 
 
 def _without_timing(records):
-    return [{**r, "meta": {k: v for k, v in r["meta"].items() if k not in TIMING}} for r in records]
+    return without_fields(records, TIMING)
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 import efficientfuser.sim.evaluation as evaluation
+from efficientfuser.eval.records import without_fields
 from efficientfuser.sim.drives import DriveLog, drives_folder
 from efficientfuser.sim.evaluation import evaluate
 
@@ -27,11 +28,7 @@ RUN_ROUTE = evaluation._run_route
 
 
 def _strip(value):
-    if isinstance(value, dict):
-        return {k: _strip(v) for k, v in value.items() if k not in WALL_CLOCK}
-    if isinstance(value, list):
-        return [_strip(v) for v in value]
-    return value
+    return without_fields(value, WALL_CLOCK)
 
 
 def _results(path: Path) -> dict:

@@ -11,6 +11,7 @@ import pytest
 
 from efficientfuser.config import Config, ConfigError, load_config
 from efficientfuser.config.sim_checks import checked_sim_config
+from efficientfuser.eval.records import without_fields
 from efficientfuser.sim.collect_routes import collect_routes, episode_seed
 from efficientfuser.sim.driver_factory import DriverSpec
 from efficientfuser.sim.evaluation import evaluate, evaluate_routes
@@ -21,11 +22,7 @@ WALL_CLOCK = ("duration_system",)
 
 def _strip(record):
     """A record without its wall-clock fields."""
-    if isinstance(record, dict):
-        return {k: _strip(v) for k, v in record.items() if k not in WALL_CLOCK}
-    if isinstance(record, list):
-        return [_strip(v) for v in record]
-    return record
+    return without_fields(record, WALL_CLOCK)
 
 
 def _tree(folder: Path) -> dict[str, bytes]:

@@ -357,3 +357,14 @@ def _checked_meta(meta: Any, fail: Callable[[str, str], ResultsError]) -> dict:
     if clean_meta["route_length"] < 0:
         raise fail("meta.route_length", f"must be >= 0, got {clean_meta['route_length']}")
     return clean_meta
+
+
+def without_fields(value: Any, names) -> Any:
+    """``value`` (records, a results file, any JSON) with every mapping's keys in ``names``
+    left out, at any depth: what two runs that differ only in those fields share (wall-clock
+    times, the node that drove)."""
+    if isinstance(value, dict):
+        return {k: without_fields(v, names) for k, v in value.items() if k not in names}
+    if isinstance(value, list):
+        return [without_fields(v, names) for v in value]
+    return value
