@@ -129,9 +129,10 @@ class Shipment:
 _worker: dict[str, Any] = {}  # a Ray worker's state: the job it was set up for
 
 
-def _run_task(init: Callable, job_ref, shipment: Optional[Shipment], fn: Callable, position: int, item) -> tuple:
-    job = job_ref
-    key = (id(init), shipment.key if shipment else None, hashlib.sha256(repr(job).encode()).hexdigest())
+def _run_task(
+    init: Callable, job, job_key: str, shipment: Optional[Shipment], fn: Callable, position: int, item
+) -> tuple:
+    key = (id(init), job_key)
     if _worker.get("key") != key:
         if shipment is not None:
             job = shipment.relocate(job, shipment.unpack())
@@ -156,7 +157,9 @@ def ray_map(
     task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False)(_run_task)
     job_ref = ray.put(job)
     ship_ref = ray.put(shipment) if shipment is not None else None
-    pending = {task.remote(init, job_ref, ship_ref, fn, i, item): i for i, item in enumerate(items)}
+    # the job's identity, worked out once here: a worker set up for it is not set up again
+    job_key = hashlib.sha256(repr((job, shipment.key if shipment else None)).encode()).hexdigest()
+    pending = {task.remote(init, job_ref, job_key, ship_ref, fn, i, item): i for i, item in enumerate(items)}
     done: dict[int, Any] = {}
     following = 0
     try:
