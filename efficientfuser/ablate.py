@@ -18,207 +18,39 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+from efficientfuser.ablate_runs import (
+    DEFAULT_VARIANTS,
+    MIXING_MODES,
+    VARIANTS,
+    MixingMode,
+    Sweep,
+    Variant,
+    mixing_checkpoint,
+    run_mixing,
+    run_variant,
+    spread_runs,
+)
 from efficientfuser.atomic import atomic_path, write_text
-from efficientfuser.config import Config, ConfigError, load_config, recipe_names, recipe_overrides, recipe_summary
+from efficientfuser.config import Config, ConfigError, load_config
 from efficientfuser.run_lock import folder_lock
 from efficientfuser.sweep_records import RUN_NAME, bad_record, check_record, read_record
 
-
-@dataclass(frozen=True)
-class Variant:
-    what: str
-    overrides: tuple[str, ...]
-
-
-ABLATION_RECIPE = "ablation_"  # variant X is the recipe ablation_X
-DEFAULT_VARIANTS = ("full", "no_focus", "no_cross_attention", "no_tokens")
-
-
-def ablation_variants() -> dict[str, Variant]:
-    """One variant a recipe ``ablation_X``: its summary, and what it states beside its base (the
-    paper's recipe) as overrides, applied over the sweep's recipe. The default variants first
-    (the tables' order), then the others by name."""
-    names = [n.removeprefix(ABLATION_RECIPE) for n in recipe_names() if n.startswith(ABLATION_RECIPE)]
-    order = [*(n for n in DEFAULT_VARIANTS if n in names), *sorted(set(names) - set(DEFAULT_VARIANTS))]
-    return {
-        n: Variant(recipe_summary(ABLATION_RECIPE + n), tuple(recipe_overrides(ABLATION_RECIPE + n))) for n in order
-    }
-
-
-VARIANTS: dict[str, Variant] = ablation_variants()
-
-
-@dataclass(frozen=True)
-class MixingMode:
-    what: str
-    changes: dict[str, object]  # to the checkpoint's config
-    objective: Optional[str] = None  # calibrate the copy's k by this (calibrate-mixing)
-
-
-# "dynamic_calibrated" is the run itself (calibrated by the recipe's demo.calibration_objective)
-MIXING_MODES: dict[str, MixingMode] = {
-    "dynamic_calibrated": MixingMode("Prefer (eq. 4), k calibrated (branch_choice)", {}),
-    "dynamic_mix_error": MixingMode("Prefer (eq. 4), k calibrated (mix_error)", {}, "mix_error"),
-    "dynamic_k1": MixingMode("Prefer (eq. 4), k_c = k_w = 1", {"model.k_c": 1.0, "model.k_w": 1.0}),
-    "tcp": MixingMode("TCP's fixed mix (alpha, turning status)", {"control.mixing": "tcp"}),
-    "control": MixingMode("control branch only", {"control.mixing": "control"}),
-    "trajectory": MixingMode("trajectory branch only", {"control.mixing": "trajectory"}),
-}
-RECORD_KEYS = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes", "statuses")
-
-
-@dataclass
-class Sweep:
-    """Where a sweep reads and writes, and what it runs."""
-
-    recipe: str
-    overrides: list[str]
-    out: Path
-    results: Path
-    repetitions: int
-
-    def config(self, variant: str, seed: int) -> Config:
-        return load_config(self.recipe, [*self.overrides, *VARIANTS[variant].overrides, f"train.seed={seed}"])
-
-    def run_record(self, variant: str, seed: int) -> Path:
-        return self.results / "runs" / f"{variant}_seed{seed}.json"
-
-    def run_records(self) -> list[Path]:
-        """Every run record written so far (named as :meth:`run_record` names them)."""
-        return sorted((self.results / "runs").glob("*_seed*.json"))
-
-    def mixing_record(self, mode: str) -> Path:
-        return self.results / "mixing" / f"{mode}.json"
-
-    def run_folder(self, variant: str, seed: int) -> Path:
-        return self.out / "runs" / variant / f"seed{seed}"
-
-
-def drive_record(summary: dict) -> dict:
-    """What a record keeps of an evaluation summary."""
-    per_km = summary.get("infractions_per_km_pooled", {})
-    return {
-        **{k: summary[k] for k in RECORD_KEYS},
-        "collisions_vehicle_per_km": per_km.get("collisions_vehicle", 0.0),
-        "red_light_per_km": per_km.get("red_light", 0.0),
-    }
-
-
-def link_shared(link: Path, target: Path) -> None:
-    """``link`` -> ``target`` (the shared expert drives inside a run's data folder); a real folder
-    there (a run of ``efficientfuser demo`` adopted as a sweep's run) is left as it is."""
-    link.parent.mkdir(parents=True, exist_ok=True)
-    if link.exists() and not link.is_symlink():
-        return
-    if link.is_symlink() and Path(os.readlink(link)) == target.resolve():
-        return
-    if link.is_symlink():
-        link.unlink()
-    link.symlink_to(target.resolve(), target_is_directory=True)
-
-
-def run_variant(sweep: Sweep, variant: str, seed: int) -> dict:
-    """Train, calibrate and drive one (variant, seed), unless its record exists; its record."""
-    from efficientfuser.demo import check_suites, choose_calibration, demo_tunes, train_and_tune
-    from efficientfuser.deploy.profile import profile_config
-    from efficientfuser.machine import machine_name
-    from efficientfuser.sim.evaluation import evaluate
-
-    path = sweep.run_record(variant, seed)
-    if (done := read_record(path)) is not None:
-        return check_record(path, done, (variant, seed), VARIANTS)
-    cfg = sweep.config(variant, seed)
-    folder = sweep.run_folder(variant, seed)
-    print(f"== ablate: {variant} ({VARIANTS[variant].what}), seed {seed} -> {folder}")
-    check_suites(cfg)
-    link_shared(folder / "data" / "expert", sweep.out / "data" / "expert")
-    t0 = time.time()
-    checkpoint = train_and_tune(cfg, demo_tunes(cfg), folder)
-    d = cfg.demo
-    calibration, _, _ = choose_calibration(cfg, checkpoint, sweep.out / "heldout", folder / "val", drive_val=False)
-    summary = evaluate(
-        "model",
-        d.suite,
-        folder / "model" / "results.json",
-        checkpoint,
-        d.workers,
-        sweep.repetitions,
-        backend=d.backend,
-    )
-    size = profile_config(cfg)
-    record = {
-        "variant": variant,
-        "seed": seed,
-        "overrides": list(VARIANTS[variant].overrides),
-        **drive_record(summary),
-        "params_m": round(size.params_m, 4),
-        "gmacs": round(size.gmacs, 4),
-        "calibration": calibration,
-        "checkpoint": str(checkpoint),
-        "wall_s": round(time.time() - t0, 1),
-        "machine": machine_name(),
-    }
-    write_text(path, json.dumps(record, indent=2))
-    return record
-
-
-def mixing_checkpoint(checkpoint: Path, folder: Path, changes: dict[str, object]) -> Path:
-    """A checkpoint folder with ``checkpoint``'s weights (and graph), hard-linked, and its config
-    with ``changes`` (dotted keys) applied."""
-    folder.mkdir(parents=True, exist_ok=True)
-    for name in ("model.safetensors", "model.onnx"):
-        source, target = checkpoint / name, folder / name
-        if source.exists() and not target.exists():
-            try:
-                os.link(source, target)
-            except OSError:  # another file system
-                shutil.copy2(source, target)
-    load_config(checkpoint / "config.yaml", [f"{k}={v}" for k, v in changes.items()]).save(folder / "config.yaml")
-    return folder
-
-
-def run_mixing(sweep: Sweep, variant: str, base: dict) -> None:
-    """Each mixing mode without a record driven with the checkpoint of ``base`` (a run record)."""
-    from efficientfuser.demo import calibrate_checkpoint
-    from efficientfuser.sim.evaluation import evaluate
-
-    for mode, m in MIXING_MODES.items():
-        path = sweep.mixing_record(mode)
-        what = m.what
-        if path.exists():
-            continue
-        if not m.changes and m.objective is None:  # the run's own drive
-            record = {k: base[k] for k in base if k not in ("calibration", "wall_s", "checkpoint")}
-        else:
-            checkpoint = Path(base["checkpoint"])
-            if not (checkpoint / "model.safetensors").exists():
-                raise ConfigError(
-                    f"mixing modes: {checkpoint} is gone; delete {sweep.run_record(variant, 0)} to train it again"
-                )
-            cfg = sweep.config(variant, 0)
-            folder = mixing_checkpoint(checkpoint, sweep.out / "mixing" / mode, m.changes)
-            print(f"== ablate: mixing {mode} ({what}) with {checkpoint}")
-            calibration = calibrate_checkpoint(folder, sweep.out / "heldout", m.objective) if m.objective else None
-            summary = evaluate(
-                "model",
-                cfg.demo.suite,
-                folder / "results.json",
-                folder,
-                cfg.demo.workers,
-                sweep.repetitions,
-                backend=cfg.demo.backend,
-            )
-            record = {**drive_record(summary), **({"calibration": calibration} if calibration else {})}
-        record = {"mode": mode, "what": what, "variant": variant, **record}
-        write_text(path, json.dumps(record, indent=2))
+__all__ = [
+    "DEFAULT_VARIANTS",
+    "MIXING_MODES",
+    "VARIANTS",
+    "MixingMode",
+    "Sweep",
+    "Variant",
+    "ablate_command",
+    "mixing_checkpoint",
+    "read_record",
+]
 
 
 def mean_and_stderr(values: list[float]) -> tuple[float, Optional[float]]:
@@ -388,6 +220,8 @@ def ablate_command(
     mixing: bool = True,
     mixing_variant: str = "full",
     set: Optional[list[str]] = None,
+    ray: Optional[str] = None,
+    run_cpus: float = 1.0,
 ) -> int:
     """Train and drive the paper's ablations on the embedded simulator, as `demo` trains its model.
 
@@ -398,7 +232,10 @@ def ablate_command(
     sweep cut short has every variant's first seeds. Resumable: records in --results are kept
     and skipped; the tables there are rewritten after every record, from every record there
     (so a call with fewer variants or seeds adds rows and drops none). One sweep at a time
-    may use an --out or --results (a second is refused, naming the first)."""
+    may use an --out or --results (a second is refused, naming the first). --ray ADDRESS runs
+    each (variant, seed) as a task of a Ray cluster asking --run-cpus CPUs (its training's
+    threads), its drives spread over the cluster; the records, checkpoints and tables are
+    written here."""
     names = list(variants or DEFAULT_VARIANTS)
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
@@ -411,22 +248,34 @@ def ablate_command(
     sweep = Sweep(recipe, list(set or []), Path(out), Path(results), repetitions or base.demo.repetitions)
     # one sweep at a time in --out and --results (a rerun goes on from them)
     with folder_lock(sweep.out), folder_lock(sweep.results):
-        return run_sweep(sweep, base, names, seeds, mixing, mixing_variant)
+        return run_sweep(sweep, base, names, seeds, mixing, mixing_variant, ray, run_cpus)
 
 
-def run_sweep(sweep: Sweep, base: Config, names: list[str], seeds: int, mixing: bool, mixing_variant: str) -> int:
+def run_sweep(
+    sweep: Sweep,
+    base: Config,
+    names: list[str],
+    seeds: int,
+    mixing: bool,
+    mixing_variant: str,
+    ray: Optional[str] = None,
+    run_cpus: float = 1.0,
+) -> int:
     """:func:`ablate_command`'s work, in its folders (held by the caller)."""
     from efficientfuser.demo import HELDOUT, collect_expert, collect_heldout
 
     t0 = time.time()
-    collect_expert(base, sweep.out / "data" / "expert")
-    collect_heldout(base, sweep.out / HELDOUT)
-    for seed in range(seeds):
-        for name in names:
-            record = run_variant(sweep, name, seed)
-            if mixing and name == mixing_variant and seed == 0:
-                run_mixing(sweep, name, record)
-            write_tables(sweep)
+    collect_expert(base, sweep.out / "data" / "expert", ray)
+    collect_heldout(base, sweep.out / HELDOUT, ray)
+    runs = [(name, seed) for seed in range(seeds) for name in names]
+    if ray is None:
+        records = (run_variant(sweep, name, seed) for name, seed in runs)
+    else:
+        records = spread_runs(sweep, runs, ray, run_cpus)
+    for record in records:
+        if mixing and record["variant"] == mixing_variant and record["seed"] == 0:
+            run_mixing(sweep, mixing_variant, record, ray)
+        write_tables(sweep)
     print((sweep.results / "ablation.md").read_text())
     print(f"ablation tables in {sweep.results} ({time.time() - t0:.0f} s this call)")
     return 0

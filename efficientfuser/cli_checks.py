@@ -158,7 +158,11 @@ FLAGS: dict[str, dict[str, Check]] = {
         "device": _device,
     },
     "calibrate-mixing": {"batch_size": AtLeast(1), "objective": OneOf(_objectives)},
-    "ablate": {"seeds": AtLeast(1), "repetitions": AtLeast(0, "0: the recipe's demo.repetitions")},
+    "ablate": {
+        "seeds": AtLeast(1),
+        "repetitions": AtLeast(0, "0: the recipe's demo.repetitions"),
+        "run_cpus": Above(0),
+    },
     "carla-eval": {
         "servers": AtLeast(1),
         "base_port": PORT,

@@ -109,19 +109,30 @@ class Shipment:
         object.__setattr__(self, "key", digest.hexdigest()[:16])
 
     @classmethod
-    def of_folder(cls, folder: str | Path, relocate: Callable[[Any, str], Any]) -> Shipment:
+    def of_folder(cls, folder: str | Path, relocate: Callable[[Any, str], Any], only: tuple[str, ...] = ()) -> Shipment:
+        """The files of ``folder`` (its subfolders' too, named by their path inside it), or of
+        its subfolders ``only``."""
         folder = Path(folder)
-        return cls(str(folder), {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}, relocate)
+        roots = [folder / part for part in only] if only else [folder]
+        files = {
+            path.relative_to(folder).as_posix(): path.read_bytes()
+            for root in roots
+            for path in sorted(root.rglob("*"))
+            if path.is_file()
+        }
+        return cls(str(folder), files, relocate)
 
     def unpack(self) -> str:
-        """The files written into this worker's own folder for them (once per worker)."""
+        """The files written into this node's own folder for them (once per node: the folder is
+        named by their content)."""
         target = Path(tempfile.gettempdir()) / "efficientfuser-shipments" / self.key
         if not (target / ".complete").exists():
-            target.mkdir(parents=True, exist_ok=True)
             for name, data in self.files.items():
-                part = target / f".{name}.part"
+                final = target / name
+                final.parent.mkdir(parents=True, exist_ok=True)
+                part = final.with_name(f".{final.name}.{os.getpid()}.part")
                 part.write_bytes(data)
-                os.replace(part, target / name)
+                os.replace(part, final)
             (target / ".complete").write_text("")
         return str(target)
 
@@ -141,6 +152,38 @@ def _run_task(
     return position, fn(item)
 
 
+@dataclass(frozen=True)
+class TaskNeeds:
+    """What one task asks of its node: CPUs, GPUs, and custom resources (``{"carla": 1}``: a
+    node offers one per CARLA server it can run, ``ray start --resources '{"carla": 2}'``)."""
+
+    cpus: float = 1.0
+    gpus: float = 0.0
+    resources: tuple[tuple[str, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.cpus < 0 or self.gpus < 0 or any(v <= 0 for _, v in self.resources):
+            raise ClusterError(f"a task's needs must be positive: {self}")
+
+    def options(self) -> dict:
+        return {"num_cpus": self.cpus, "num_gpus": self.gpus, "resources": dict(self.resources)}
+
+
+ONE_CPU = TaskNeeds()
+
+
+def task_cpus() -> Optional[int]:
+    """The CPUs Ray gave the task this process runs (None outside a Ray task): what its torch
+    threads may use on a node that runs other tasks beside it."""
+    ray = sys.modules.get("ray")
+    if ray is None or not ray.is_initialized():
+        return None
+    context = ray.get_runtime_context()
+    if context.get_task_id() is None:  # the driver
+        return None
+    return max(1, int(context.get_assigned_resources().get("CPU", 1)))
+
+
 def ray_map(
     fn: Callable,
     items: list,
@@ -149,12 +192,15 @@ def ray_map(
     shipment: Optional[Shipment] = None,
     ordered: bool = True,
     on_done: Optional[Callable[[], None]] = None,
+    needs: TaskNeeds = ONE_CPU,
 ) -> Iterator:
-    """``fn(item)`` for each item as a Ray task (one CPU each), on workers set up by
-    ``init(job)``; yields the results, in item order when ``ordered``, else as they finish.
-    ``on_done`` is called after each finished task (a progress bar)."""
+    """``fn(item)`` for each item as a Ray task (asking ``needs`` of its node: one CPU by
+    default), on workers set up by ``init(job)``; yields the results, in item order when
+    ``ordered``, else as they finish. ``on_done`` is called after each finished task (a
+    progress bar). A task may itself call ``ray_map`` (an ablation run spreads its drives):
+    Ray lends its CPUs to the tasks it waits for."""
     ray = _ray()
-    task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False)(_run_task)
+    task = ray.remote(max_retries=TASK_RETRIES, retry_exceptions=False)(_run_task).options(**needs.options())
     job_ref = ray.put(job)
     ship_ref = ray.put(shipment) if shipment is not None else None
     # the job's identity, worked out once here: a worker set up for it is not set up again

@@ -95,7 +95,14 @@ def run_demo(cfg: Config, out: Path) -> int:
     validation = {"model": val_model}
     for driver in ("expert", "baseline"):
         validation[driver] = evaluate(
-            driver, d.val_suite, out / "val" / driver / "results.json", None, d.workers, d.val_repetitions, cfg=cfg
+            driver,
+            d.val_suite,
+            out / "val" / driver / "results.json",
+            None,
+            d.workers,
+            d.val_repetitions,
+            cfg=cfg,
+            limit=d.route_limit,
         )
     summaries = {}
     for driver in ("model", "expert", "baseline"):
@@ -108,6 +115,7 @@ def run_demo(cfg: Config, out: Path) -> int:
             d.repetitions,
             backend=d.backend,
             cfg=cfg,
+            limit=d.route_limit,
         )
     summary = {"suite": d.suite, **brief(summaries)}
     summary["model"]["checkpoint"] = str(checkpoint)
@@ -169,13 +177,14 @@ def check_suites(cfg: Config) -> None:
 
 
 def choose_calibration(
-    cfg: Config, checkpoint: Path, heldout: Path, out: Path, drive_val: bool = True
+    cfg: Config, checkpoint: Path, heldout: Path, out: Path, drive_val: bool = True, ray: Optional[str] = None
 ) -> tuple[Optional[dict], Optional[dict], dict]:
     """eq. 4's k_c, k_w chosen on ``heldout`` (the validation town's expert drives) by the
     recipe's objective, or with ``demo.calibration_objective: val`` by each objective in turn,
     keeping the one whose model drives ``demo.val_suite`` best (the first on a tie); returns the
     calibration, the model's summary on the validation suite under it, and each objective's DS
-    there. ``drive_val`` False with a fixed objective: only the calibration (None, {})."""
+    there. ``drive_val`` False with a fixed objective: only the calibration (None, {}). ``ray``:
+    the validation drives as tasks of that Ray cluster."""
     from efficientfuser.config.demo import CHOOSE_ON_VAL, OBJECTIVES
     from efficientfuser.sim.evaluation import evaluate
 
@@ -187,7 +196,17 @@ def choose_calibration(
     for objective in objectives:
         calibration = calibrate_checkpoint(checkpoint, heldout, objective)
         results = out / (f"model_{objective}" if calibration else "model") / "results.json"
-        summary = evaluate("model", d.val_suite, results, checkpoint, d.workers, d.val_repetitions, backend=d.backend)
+        summary = evaluate(
+            "model",
+            d.val_suite,
+            results,
+            checkpoint,
+            d.workers,
+            d.val_repetitions,
+            backend=d.backend,
+            limit=d.route_limit,
+            ray=ray,
+        )
         tried[objective] = (calibration, summary)
         if calibration is None:
             break
@@ -200,16 +219,16 @@ def choose_calibration(
 HELDOUT = "heldout"  # under --out: the calibration drives, outside data/
 
 
-def collect_expert(cfg: Config, out: Path) -> None:
+def collect_expert(cfg: Config, out: Path, ray: Optional[str] = None) -> None:
     """The recipe's expert drives (``demo.episodes`` + ``demo.waiting_episodes``) into ``out``,
-    unless a finished collection is there."""
+    unless a finished collection is there (``ray``: as tasks of that Ray cluster)."""
     from efficientfuser.sim.collect_routes import collect_expert_drives
 
     if (out / DONE).exists():
         print(f"  {out}: collected before")
         return
     d = cfg.demo
-    stats = collect_expert_drives("expert", cfg, out, d.episodes, d.waiting_episodes, workers=d.workers)
+    stats = collect_expert_drives("expert", cfg, out, d.episodes, d.waiting_episodes, workers=d.workers, ray=ray)
     print(
         f"  expert drives: {stats.kept}/{stats.episodes} kept ({stats.crashed} crashed, dropped), "
         f"{stats.frames} frames, {stats.waiting_frames} of them yielding, in {out}"
@@ -217,15 +236,18 @@ def collect_expert(cfg: Config, out: Path) -> None:
     write_text(out / DONE, "")
 
 
-def collect_heldout(cfg: Config, out: Path) -> None:
+def collect_heldout(cfg: Config, out: Path, ray: Optional[str] = None) -> None:
     """Expert drives of training routes on seeds no training run uses (``demo.calibration_episodes``
-    and ``demo.calibration_waiting``), for :func:`calibrate_checkpoint`."""
+    and ``demo.calibration_waiting``), for :func:`calibrate_checkpoint` (``ray``: as tasks of that
+    Ray cluster)."""
     from efficientfuser.sim.collect_routes import collect_expert_drives
 
     d = cfg.demo
     if d.calibration_episodes + d.calibration_waiting == 0 or (out / DONE).exists():
         return
-    stats = collect_expert_drives("heldout", cfg, out, d.calibration_episodes, d.calibration_waiting, workers=d.workers)
+    stats = collect_expert_drives(
+        "heldout", cfg, out, d.calibration_episodes, d.calibration_waiting, workers=d.workers, ray=ray
+    )
     print(f"  held-out drives: {stats.kept}/{stats.episodes} kept, {stats.frames} frames in {out}")
     write_text(out / DONE, "")
 
@@ -249,10 +271,11 @@ def demo_tunes(cfg: Config) -> list[Config]:
     return round_configs(cfg, rounds, d.finetune_epochs, d.last_finetune_epochs, weights, d.finetune_freeze)
 
 
-def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
+def train_and_tune(cfg: Config, tunes: list[Config], out: Path, ray: Optional[str] = None) -> Path:
     """Train ``cfg`` on ``out/data/expert``, then one intervention round per entry of ``tunes``,
     all driving the same training routes (round r the r-th block: ``demo.rotate_routes``),
-    each fine-tuning with its config on all of ``out/data``; the checkpoint to drive."""
+    each fine-tuning with its config on all of ``out/data``; the checkpoint to drive. ``ray``:
+    the takeover drives as tasks of that Ray cluster."""
     from efficientfuser.sim.collect import describe
     from efficientfuser.sim.collect_routes import intervention_block
     from efficientfuser.train.run import fit
@@ -282,6 +305,7 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path) -> Path:
                 block=r - 1 if d.rotate_routes else 0,
                 workers=d.workers,
                 backend=d.backend,
+                ray=ray,
             )
             print(f"  {describe(stats)}; in {data / f'interventions{suffix}'}")
             fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint, overwrite=True)

@@ -43,7 +43,7 @@ def fake_summary(ds: float) -> dict:
 def fakes(monkeypatch, tmp_path):
     calls = {"train": [], "evaluate": [], "collect": 0, "calibrate": []}
 
-    def train_and_tune(cfg, tunes, folder):
+    def train_and_tune(cfg, tunes, folder, ray=None):
         calls["train"].append((folder.parent.name, cfg.train.seed, cfg.model.focus_view, len(tunes)))
         best = folder / "model_tuned_3" / "best"
         best.mkdir(parents=True, exist_ok=True)

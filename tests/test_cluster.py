@@ -159,3 +159,58 @@ def test_collected_episodes_come_back_equal_to_the_local_ones(two_nodes, tmp_pat
     assert stats.episodes == 2 and files(remote) == files(local) and len(files(local)) > 20
     again = collect_routes(routes, remote, cfg, progress=False, ray=two_nodes.address)
     assert again.episodes == 0  # the episodes there are not driven again
+
+
+def test_takeovers_come_back_equal_to_the_local_ones(two_nodes, tmp_path):
+    from efficientfuser.sim.collect_routes import intervention_routes
+    from efficientfuser.sim.suites import TRAFFIC_SEED0, training_routes
+
+    cfg = load_config("sim_demo", ["model.decoder_depth=1", "sim.timeout_base_s=10", "sim.timeout_per_m_s=0.02"])
+    ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
+    routes = training_routes(2, seed0=TRAFFIC_SEED0["interventions"])
+    local, remote = tmp_path / "local", tmp_path / "ray"
+    one = intervention_routes(routes, local, ckpt, workers=1, progress=False)
+    (remote / f"{routes[0].route_id}_take07").mkdir(parents=True)  # left by a stopped local run
+    two = intervention_routes(routes, remote, ckpt, progress=False, ray=two_nodes.address)
+    files = lambda root: {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}  # noqa: E731
+    assert (one.routes, one.takeovers) == (two.routes, two.takeovers) and one.takeovers >= 1
+    assert files(remote) == files(local) and sorted(p.name for p in remote.iterdir()) == sorted(
+        p.name for p in local.iterdir()
+    )  # the stale takeover cleared, every route's .done marker written
+    again = intervention_routes(routes, remote, ckpt, progress=False, ray=two_nodes.address)
+    assert again.routes == 0
+
+
+TINY_SWEEP = [  # a sweep that trains for seconds: two expert drives, one epoch, two test routes
+    "demo.episodes=2",
+    "demo.waiting_episodes=0",
+    "demo.finetune_epochs=0",
+    "demo.calibration_episodes=0",
+    "demo.calibration_waiting=0",
+    "demo.route_limit=2",
+    "demo.repetitions=1",
+    "demo.workers=1",
+    "demo.backend=torch",
+    "train.epochs=1",
+    "model.decoder_depth=1",
+]
+
+
+def test_an_ablation_runs_each_variant_as_a_task_and_brings_its_run_back(two_nodes, tmp_path, capsys):
+    from efficientfuser.ablate import ablate_command
+
+    out, results = tmp_path / "out", tmp_path / "results"
+    kw = dict(variants=["full", "no_focus"], seeds=1, out=out, results=results, mixing=False, set=TINY_SWEEP)
+    assert ablate_command(**kw, ray=two_nodes.address) == 0
+    for variant in ("full", "no_focus"):
+        record = json.loads((results / "runs" / f"{variant}_seed0.json").read_text())
+        checkpoint = out / "runs" / variant / "seed0" / "model" / "best"
+        assert record["checkpoint"] == str(checkpoint) and record["routes"] == 2
+        assert load_config(checkpoint / "config.yaml").model.focus_view == (variant == "full")
+        assert (checkpoint / "model.safetensors").stat().st_size > 1_000_000
+        drives = _records(out / "runs" / variant / "seed0" / "model" / "results.json")
+        assert len(drives) == 2 and all(":" in d["meta"]["node"] for d in drives)  # driven on the cluster
+    assert "== ablate: 2 runs as tasks of the Ray cluster" in capsys.readouterr().out
+    table = (results / "ablation.md").read_text()
+    assert ablate_command(**kw, ray=two_nodes.address) == 0  # every run recorded: nothing is sent
+    assert "runs as tasks" not in capsys.readouterr().out and (results / "ablation.md").read_text() == table

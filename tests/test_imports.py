@@ -24,6 +24,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("agents",),
     ("sim",),
     ("demo", "sweep_records"),
+    ("ablate_runs",),
     ("ablate",),
     ("cli", "cli_checks", "warm_bytecode"),
 )

@@ -50,6 +50,8 @@ class DemoConfig(ConfigSection):
     backend: str = "onnx"  # what drives: the checkpoints exported beside their weights
     # to onnxruntime (several times faster a step), or torch
     workers: int = 2  # simulator processes
+    route_limit: int = 0  # drive only each suite's first N routes (0: all): a quick check,
+    # never a reported figure
 
     def validate(self) -> None:
         s = self._section
@@ -63,6 +65,7 @@ class DemoConfig(ConfigSection):
             "last_finetune_epochs",
             "calibration_episodes",
             "calibration_waiting",
+            "route_limit",
         ):
             _check(getattr(self, name) >= 0, s, name, f"must be >= 0, got {getattr(self, name)}")
         for name in ("intervention_weight", "expert_weight"):

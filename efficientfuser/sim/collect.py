@@ -347,6 +347,11 @@ class TakeoverRecorder:
             self.writer.abort()
 
 
+def done_marker(out_dir: Path, route_id: str) -> Path:
+    """The file that says ``route_id``'s takeovers under ``out_dir`` are all written."""
+    return Path(out_dir) / f".{route_id}.done"
+
+
 def collect_interventions(
     routes: Iterable,
     out_dir,
@@ -372,7 +377,7 @@ def collect_interventions(
     stats = InterventionStats()
     try:
         for route in routes:
-            done = out_dir / f".{route.route_id}.done"
+            done = done_marker(out_dir, route.route_id)
             if done.exists():
                 continue
             for stale in out_dir.glob(f"{route.route_id}_take*"):  # from an interrupted run

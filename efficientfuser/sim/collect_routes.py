@@ -6,22 +6,32 @@ Each episode is seeded by its route alone, so the data is the same for any numbe
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import tempfile
 import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
+from efficientfuser.atomic import write_bytes
+from efficientfuser.cluster import Shipment
 from efficientfuser.config import Config
 from efficientfuser.config.sim_checks import checked_sim_config
 from efficientfuser.data.sources import needed_future
 from efficientfuser.data.writer import PARTIAL_PREFIX
 from efficientfuser.rig import camera_rig
-from efficientfuser.sim.collect import CollectStats, InterventionStats, collect, collect_interventions
+from efficientfuser.sim.collect import (
+    CollectStats,
+    InterventionStats,
+    collect,
+    collect_interventions,
+    done_marker,
+)
 from efficientfuser.sim.driver_factory import check_model, checkpoint_config
 from efficientfuser.sim.pool import map_routes
 from efficientfuser.sim.suites import Route, data_routes
@@ -76,27 +86,32 @@ def _collect_route(route: Route) -> dict:
     return asdict(stats)
 
 
-def _collect_route_packed(route: Route) -> tuple[dict, dict[str, bytes]]:
-    """One route's expert episode on a cluster worker, which need not see the driver's folder:
-    written into a folder of the worker's own, then sent back as its files (path -> bytes)."""
+def _packed(fn: Callable[[Route], object], route: Route) -> tuple[object, dict[str, bytes]]:
+    """``fn(route)`` on a cluster worker, which need not see the driver's folder: its episodes
+    written into a folder of the worker's own, then sent back as their files (path -> bytes)."""
     job: CollectJob = _collect_job["job"]
     with tempfile.TemporaryDirectory() as tmp:
         _collect_job["job"] = replace(job, out=tmp)
         try:
-            stats = _collect_route(route)
+            stats = fn(route)
         finally:
             _collect_job["job"] = job
-        files = {str(p.relative_to(tmp)): p.read_bytes() for p in sorted(Path(tmp).rglob("*")) if p.is_file()}
+        files = {p.relative_to(tmp).as_posix(): p.read_bytes() for p in sorted(Path(tmp).rglob("*")) if p.is_file()}
     return stats, files
 
 
 def _unpack_episodes(out: Path, files: dict[str, bytes]) -> None:
     """Episodes sent back by a cluster worker, each published whole under ``out`` as the
-    writer publishes one (a hidden partial folder, then renamed)."""
+    writer publishes one (a hidden partial folder, then renamed); then the files beside them
+    (a route's ``.done`` marker), so that a marker never stands without its episodes."""
     by_episode: dict[str, dict[str, bytes]] = {}
+    markers: dict[str, bytes] = {}
     for name, data in files.items():
         episode, _, rest = name.partition("/")
-        by_episode.setdefault(episode, {})[rest] = data
+        if rest:
+            by_episode.setdefault(episode, {})[rest] = data
+        else:
+            markers[name] = data
     for episode, contents in by_episode.items():
         final, partial = out / episode, out / f"{PARTIAL_PREFIX}{episode}"
         if final.exists():
@@ -106,6 +121,31 @@ def _unpack_episodes(out: Path, files: dict[str, bytes]) -> None:
             (partial / rest).parent.mkdir(parents=True, exist_ok=True)
             (partial / rest).write_bytes(data)
         os.replace(partial, final)
+    for name, data in markers.items():
+        write_bytes(out / name, data)
+
+
+def _spread(
+    fn: Callable[[Route], object],
+    routes: list[Route],
+    out: Path,
+    job: CollectJob,
+    workers: int,
+    desc: str,
+    progress: bool,
+    ray: Optional[str],
+    shipment: Optional[Shipment] = None,
+) -> Iterator:
+    """``fn(route)``'s results for ``routes``, as they finish: on ``workers`` processes writing
+    into ``out``, or with ``ray`` as tasks of that cluster whose episodes come back and are
+    written here."""
+    if ray is None:
+        yield from map_routes(fn, routes, _init_collector, job, workers, desc, progress, ordered=False)
+        return
+    packed = functools.partial(_packed, fn)
+    for stats, files in map_routes(packed, routes, _init_collector, job, workers, desc, progress, False, ray, shipment):
+        _unpack_episodes(out, files)
+        yield stats
 
 
 def _intervene_route(route: Route) -> InterventionStats:
@@ -145,18 +185,9 @@ def collect_routes(
     job = CollectJob(str(out), cfg, float(noise_fraction), int(seed), run_on=int(run_on))
     total = CollectStats()
     Path(out).mkdir(parents=True, exist_ok=True)
-    if ray is not None:
-        todo = [r for r in routes if not any((Path(out) / f"{r.route_id}{s}").exists() for s in ("", "_noise"))]
-        results = map_routes(
-            _collect_route_packed, todo, _init_collector, job, workers, "collect", progress, False, ray
-        )
-    else:
-        results = map_routes(_collect_route, routes, _init_collector, job, workers, "collect", progress, ordered=False)
-    for result in results:
-        d = result
-        if ray is not None:
-            d, files = result
-            _unpack_episodes(Path(out), files)
+    if ray is not None:  # a worker cannot see which episodes are here
+        routes = [r for r in routes if not any((Path(out) / f"{r.route_id}{s}").exists() for s in ("", "_noise"))]
+    for d in _spread(_collect_route, routes, Path(out), job, workers, "collect", progress, ray):
         for k, v in d.items():
             setattr(total, k, getattr(total, k) + v)
     return total
@@ -191,20 +222,33 @@ def intervention_routes(
     workers: int = 2,
     progress: bool = True,
     backend: Optional[str] = None,
+    ray: Optional[str] = None,
 ) -> InterventionStats:
     """The model of ``checkpoint`` drives ``routes`` and the expert's takeovers are written under
     ``out`` (:func:`efficientfuser.sim.collect.collect_interventions`); the summed InterventionStats. Every
-    route is seeded on its own, so the data does not depend on ``workers``."""
+    route is seeded on its own, so the data does not depend on ``workers``. ``ray``: the routes
+    as tasks of that Ray cluster, the checkpoint sent along and the takeovers sent back (a
+    route with its ``.done`` marker here is not driven again)."""
     cfg = checkpoint_config(checkpoint)
     job = CollectJob(str(out), cfg, 0.0, 0, str(checkpoint), backend)
     check_model(checkpoint, backend)
     total = InterventionStats()
-    Path(out).mkdir(parents=True, exist_ok=True)
-    for stats in map_routes(
-        _intervene_route, routes, _init_collector, job, workers, "interventions", progress, ordered=False
-    ):
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    shipment = None
+    if ray is not None:  # a worker cannot see which routes are done, nor clear what they left
+        routes = [r for r in routes if not done_marker(out, r.route_id).exists()]
+        for route in routes:
+            for stale in out.glob(f"{route.route_id}_take*"):
+                shutil.rmtree(stale)
+        shipment = Shipment.of_folder(checkpoint, _with_checkpoint)
+    for stats in _spread(_intervene_route, routes, out, job, workers, "interventions", progress, ray, shipment):
         total.add(stats)
     return total
+
+
+def _with_checkpoint(job: CollectJob, folder: str) -> CollectJob:
+    return replace(job, checkpoint=folder)
 
 
 def intervention_block(
@@ -216,9 +260,10 @@ def intervention_block(
     workers: int = 2,
     backend: Optional[str] = None,
     town: Optional[str] = None,
+    ray: Optional[str] = None,
 ) -> InterventionStats:
     """The takeovers of the model of ``checkpoint`` on block ``block`` of the interventions'
     training routes (:func:`~efficientfuser.sim.suites.data_routes`; ``town``: that town's,
-    never a test town's), into ``out``."""
+    never a test town's), into ``out`` (``ray``: :func:`intervention_routes`)."""
     routes = data_routes("interventions", episodes, waiting_episodes, block, town=town)
-    return intervention_routes(routes, out, checkpoint, workers, backend=backend)
+    return intervention_routes(routes, out, checkpoint, workers, backend=backend, ray=ray)

@@ -118,6 +118,7 @@ def interventions_command(
     backend: Optional[str] = None,
     route_block: int = 0,
     town: Optional[str] = None,
+    ray: Optional[str] = None,
 ) -> int:
     """Collect the expert's takeovers of a model's drives (HG-DAgger) in TCP layout, on the
     training towns' routes (--town T: T's only; a test town is refused).
@@ -128,10 +129,11 @@ def interventions_command(
     it with the checkpoint folder's model.onnx. --route-block K drives the K-th block of
     training routes instead of the first (routes K x --episodes onwards, and K x
     --waiting-episodes onwards of the waiting ones): other traffic, other routes of the
-    training towns."""
+    training towns. --ray ADDRESS drives the routes as tasks of a Ray cluster (auto, host:port,
+    or local), the checkpoint sent along and the takeovers written here."""
     if route_block < 0:
         raise ConfigError(f"--route-block: must be >= 0, got {route_block}")
     t0 = time.time()
-    stats = intervention_block(checkpoint, out, episodes, waiting_episodes, route_block, workers, backend, town)
+    stats = intervention_block(checkpoint, out, episodes, waiting_episodes, route_block, workers, backend, town, ray)
     print(f"{describe(stats)}; in {out} ({time.time() - t0:.1f} s)")
     return 0

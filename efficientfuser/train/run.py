@@ -32,6 +32,7 @@ import lightning as L
 import torch
 
 from efficientfuser.checkpoint import load_weights, save_checkpoint
+from efficientfuser.cluster import task_cpus
 from efficientfuser.config import Config, ConfigError, load_config
 from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.data.roots import DataSpec
@@ -216,7 +217,8 @@ def fit(
     if accelerator == "cpu" or not torch.cuda.is_available():
         # Leave a core to each loader worker: oversubscribed OpenMP threads spin and slow the
         # step several times over (measured: 2 threads on 2 busy cores ran 4x slower than 1).
-        cores = os.cpu_count() or 1
+        # A Ray task (an ablation run on a cluster) has the CPUs it was given.
+        cores = task_cpus() or os.cpu_count() or 1
         torch.set_num_threads(max(1, cores // devices - cfg.train.num_workers))
     per_device, accumulate = batch_plan(cfg, devices * num_nodes)
     # everything that can be refused is checked before anything is written to `out`
