@@ -171,9 +171,13 @@ FLAGS: dict[str, dict[str, Check]] = {
         "repetitions": AtLeast(1),
         "gpus": AtLeast(0),
         "server_wait": Above(0),
+        "settle": AtLeast(0),
+        "poll_interval": Above(0),
         "stall_timeout": Above(0),
         "max_restarts": AtLeast(0),
         "client_timeout": Above(0),
+        "server_cpus": AtLeast(0),
+        "server_gpus": AtLeast(0),
     },
     "collect": {
         "episodes": AtLeast(0),

@@ -40,8 +40,10 @@ def signal_handlers():
 def two_nodes():
     for key, value in cluster.LOOPBACK_ENV.items():
         os.environ.setdefault(key, value)
-    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    nodes.add_node(num_cpus=1)
+    # each node offers one CARLA server (the carla-eval test's fake one)
+    head = {"num_cpus": 1, "resources": {"carla": 1}, "include_dashboard": False}
+    nodes = Cluster(initialize_head=True, head_node_args=head)
+    nodes.add_node(num_cpus=1, resources={"carla": 1})
     nodes.wait_for_nodes()
     yield nodes
     ray.shutdown()
@@ -214,3 +216,106 @@ def test_an_ablation_runs_each_variant_as_a_task_and_brings_its_run_back(two_nod
     table = (results / "ablation.md").read_text()
     assert ablate_command(**kw, ray=two_nodes.address) == 0  # every run recorded: nothing is sent
     assert "runs as tasks" not in capsys.readouterr().out and (results / "ablation.md").read_text() == table
+
+
+FAKE_SERVER = """
+import socket, sys, time
+port = int(next(a for a in sys.argv if a.startswith("-carla-rpc-port=")).split("=")[1])
+server = socket.socket()
+server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+server.bind(("127.0.0.1", port))
+server.listen()
+while True:
+    time.sleep(1)
+"""
+
+FAKE_EVALUATOR = """
+import os, sys, xml.etree.ElementTree as ET
+from pathlib import Path
+from efficientfuser.eval.records import make_record
+from efficientfuser.eval.results import read_checkpoint, read_results, write_results
+flags = dict(a[2:].split("=", 1) for a in sys.argv[1:] if a.startswith("--") and "=" in a)
+if not (Path(flags["agent-config"]) / "model.safetensors").exists():
+    sys.exit(5)  # the checkpoint did not travel
+results, reps = Path(flags["checkpoint"]), int(flags["repetitions"])
+ids = [r.get("id") for r in ET.parse(flags["routes"]).getroot().findall("route")]
+todo = [(rid, rep) for rid in ids for rep in range(reps)]
+records = []
+if "resume" in flags and results.exists():
+    records = read_results(results)[: read_checkpoint(results)["_checkpoint"]["progress"][0]]
+crash_once = Path(__file__).with_name("crash_once")
+for rid, rep in todo[len(records):]:
+    if rid == "99":
+        sys.exit(3)  # this route brings its evaluator down every time
+    records.append(make_record(f"RouteScenario_{rid}", len(records), {}, 100.0, 1000.0, 100.0, 50.0))
+    write_results(results, records, total_routes=len(todo))
+    try:  # the first route finished anywhere: that evaluator dies once
+        os.rename(crash_once, f"{crash_once}.taken")
+        sys.exit(4)
+    except FileNotFoundError:
+        pass
+"""
+
+
+def fake_carla(tmp_path):
+    """A CARLA server that only listens, a leaderboard whose evaluator writes a record a route
+    (its first finished route's evaluator dies once; route 99's every time), and a checkpoint."""
+    import sys
+
+    carla, board = tmp_path / "carla", tmp_path / "leaderboard"
+    (carla / "PythonAPI" / "carla" / "dist").mkdir(parents=True)
+    (carla / "PythonAPI" / "carla" / "dist" / "carla-0.9.10-py3.7-linux-x86_64.egg").write_bytes(b"")
+    (carla / "CarlaUE4.sh").write_text(f"#!{sys.executable}\n{FAKE_SERVER}")
+    (carla / "CarlaUE4.sh").chmod(0o755)
+    (board / "leaderboard").mkdir(parents=True)
+    (board / "leaderboard" / "leaderboard_evaluator.py").write_text(FAKE_EVALUATOR)
+    (board / "leaderboard" / "crash_once").write_text("")
+    (tmp_path / "scenario_runner" / "srunner").mkdir(parents=True)
+    (tmp_path / "scenarios.json").write_text("{}")
+    routes = "".join(f'<route id="{i}" town="Town05"/>' for i in ("1", "2", "3", "99", "4"))
+    (tmp_path / "routes.xml").write_text(f"<routes>{routes}</routes>")
+    cfg = load_config("sim_demo", ["model.decoder_depth=1"])
+    ckpt = save_checkpoint(tmp_path / "ckpt", build_model(cfg.model), cfg)
+    return dict(
+        checkpoint=ckpt,
+        carla_root=carla,
+        leaderboard_root=board,
+        routes=tmp_path / "routes.xml",
+        scenarios=tmp_path / "scenarios.json",
+        out=tmp_path / "out",
+    )
+
+
+def test_carla_shards_run_as_tasks_restart_crashes_and_record_a_route_that_always_fails(two_nodes, tmp_path, capsys):
+    from efficientfuser.agents import leaderboard_run as lr
+    from efficientfuser.eval.results import read_results
+
+    paths = fake_carla(tmp_path)
+    options = lr.CarlaEvalOptions(
+        servers=2,
+        max_restarts=1,
+        settle=0.0,
+        poll_interval=0.05,
+        server_wait=30.0,
+        server_cpus=1,
+        server_gpus=0,
+        ray=two_nodes.address,
+        base_port=23000,
+        base_tm_port=24000,
+    )
+    assert lr.carla_eval_command(**paths, options=options) == 0
+    out = capsys.readouterr().out
+    records = {r["route_id"]: r for r in read_results(paths["out"] / "merged_results.json")}
+    assert sorted(records) == [f"RouteScenario_{i}" for i in ("1", "2", "3", "4", "99")]
+    failed = records["RouteScenario_99"]
+    assert failed["status"] == "Failed - Simulation crashed" and failed["meta"]["tries"] == 2
+    assert "evaluator exited with 3" in failed["meta"]["failure"]
+    assert all(r["status"] == "Completed" for k, r in records.items() if k != "RouteScenario_99")
+    assert (tmp_path / "leaderboard" / "leaderboard" / "crash_once.taken").exists()  # one crash, resumed
+    assert "evaluator exited with 4" in out and "2 shards as tasks of the Ray cluster" in out
+    summary = json.loads((paths["out"] / "summary.json").read_text())
+    assert summary["complete"] and summary["driving_score"] == pytest.approx(80.0)
+    assert all((paths["out"] / "logs" / f"evaluator_{k}.log").exists() for k in (0, 1))
+    # run again: every shard finished, nothing is sent
+    assert lr.carla_eval_command(**paths, options=options) == 0
+    assert "already finished" in capsys.readouterr().out

@@ -333,14 +333,19 @@ def test_runner_skips_finished_shards_on_resume(tree):
     assert [st.status for st in states] == ["done", "done"] and again.launched == []
 
 
-def test_runner_gives_up_after_failures_without_progress(tree):
+def test_a_route_that_fails_every_try_is_recorded_as_failed_and_the_shard_goes_on(tree):
     plan = plan_of(tree, servers=1)
     world = World(evaluator_exit=255)
     states = world.runner(plan, max_restarts=2).run(resume=True)
-    assert states[0].status == "failed" and states[0].server_starts == 3
+    # each of the five routes tried three times (the first try and two restarts), then recorded
+    assert states[0].status == "done" and states[0].server_starts == 3 * N_ROUTES
     assert all("exited with 255" in m for m in states[0].messages)
-    with pytest.raises(lr.CarlaEvalError, match="no shard produced"):
-        lr.score_shards(plan, states)
+    records = read_results(plan.shards[0].results_file)
+    assert [r["route_id"] for r in records] == [f"RouteScenario_{i}" for i in range(16, 21)]
+    assert {r["status"] for r in records} == {"Failed - Simulation crashed"}
+    assert all(r["meta"]["tries"] == 3 and "exited with 255" in r["meta"]["failure"] for r in records)
+    summary = lr.score_shards(plan, states)
+    assert summary["driving_score"] == 0.0 and summary["complete"]
 
 
 def test_runner_restarts_a_stalled_evaluator(tree):
@@ -348,8 +353,18 @@ def test_runner_restarts_a_stalled_evaluator(tree):
     world = World(hang=True)
     runner = world.runner(plan, stall_timeout=60.0, poll_interval=10.0, max_restarts=1)
     states = runner.run(resume=True)
-    assert states[0].status == "failed" and states[0].evaluator_starts == 2
-    assert "nothing written" in states[0].messages[0]
+    assert states[0].evaluator_starts == 2 * N_ROUTES and "nothing written" in states[0].messages[0]
+    first = read_results(plan.shards[0].results_file)[0]
+    assert first["meta"]["tries"] == 2 and "nothing written" in first["meta"]["failure"]
+
+
+def test_a_crash_after_progress_is_retried_not_recorded(tree):
+    plan = plan_of(tree, servers=1)
+    world = World(crash_server={2000: 2})  # the server dies once, after two routes
+    states = world.runner(plan, max_restarts=1).run(resume=True)
+    records = read_results(plan.shards[0].results_file)
+    assert states[0].status == "done" and {r["status"] for r in records} == {"Completed"}
+    assert sorted(world.routes_run) == ["16", "17", "18", "19", "20"]
 
 
 def test_runner_server_that_never_opens_its_port(tree):

@@ -41,9 +41,15 @@ class CarlaEvalOptions:
     offscreen: str = "opengl"  # opengl (CARLA 0.9.10) | render-offscreen (0.9.12+) | none
     server_args: list[str] = field(default_factory=list)
     server_wait: float = 120.0  # s for a server's port to open
+    settle: float = 10.0  # s between the port opening and the evaluator's start (the world loads)
+    poll_interval: float = 5.0  # s between looks at the processes and the results files
     stall_timeout: float = 7200.0  # s without a results write: restart the shard
-    max_restarts: int = 3  # failures in a row without a finished route: give the shard up
+    max_restarts: int = 3  # restarts of a route that fails (a crash, a hang) before it is
+    # recorded as failed; a server that never comes up this often gives its shard up
     client_timeout: float = 200.0  # the evaluator's --timeout
+    ray: Optional[str] = None  # each shard a task of this Ray cluster (auto, host:port, local)
+    server_cpus: float = 2.0  # what a shard's task asks of its node on Ray, beside one of the
+    server_gpus: float = 1.0  # node's "carla" resources (0.5 GPU: two servers share one)
 
     def __post_init__(self) -> None:
         for flag, ok, what in (

@@ -13,8 +13,11 @@ gets its own CARLA server and its own ``leaderboard_evaluator.py``:
 A shard is finished when its results file says so (``_checkpoint.progress`` = [n, n]). When
 its server dies, its evaluator exits early, or nothing is written for ``stall_timeout``
 seconds, both processes are stopped, the server is started again and the evaluator resumes
-from the results file (``--resume``); after ``max_restarts`` failures in a row without a new
-route finished, the shard is given up. When every shard is finished or given up, the shard
+from the results file (``--resume``). A route that fails ``max_restarts`` + 1 times in a row is
+written to the results file as failed (``Failed - Simulation crashed``, scored 0, the last
+reason in ``meta.failure``) and the shard goes on with the next; a server that never comes up
+that often gives its shard up. With ``--ray`` each shard is a task of a Ray cluster
+(:mod:`.leaderboard_cluster`). When every shard is finished or given up, the shard
 results are merged and scored with :mod:`efficientfuser.eval.results`: ``OUT/summary.json``
 and a leaderboard-style ``OUT/merged_results.json``.
 
@@ -275,23 +278,51 @@ class Runner:
 
     def _failed(self, st: ShardState, reason: str) -> None:
         shard = st.shard
+        driving = st.status == "running"  # the evaluator was driving a route (not a server start)
         self._stop(st)
         progressed = done_count(shard) > st.done_at_start and st.evaluator_starts > 0
         st.failures = 1 if progressed else st.failures + 1
         st.messages.append(reason)
         if st.failures > self.max_restarts:
-            st.status = "failed"
+            if not driving:  # no server comes up: nothing a route did, and no route can run
+                st.status = "failed"
+                self.log(
+                    f"[shard {shard.index}] {reason}; giving up after {st.failures} failures in a "
+                    f"row without progress (see {shard.server_log} and {shard.evaluator_log})"
+                )
+                return
+            route = self._record_failed_route(st, reason)
+            self.log(f"[shard {shard.index}] {reason}; route {route} recorded as failed after {st.failures} tries")
+            st.failures = 0
+            if shard_finished(shard, self.plan.repetitions):
+                st.status = "done"
+                return
+        else:
             self.log(
-                f"[shard {shard.index}] {reason}; giving up after {st.failures} failures in a "
-                f"row without progress (see {shard.server_log} and {shard.evaluator_log})"
+                f"[shard {shard.index}] {reason}; restarting the server and resuming "
+                f"({st.failures}/{self.max_restarts})"
             )
-            return
-        self.log(
-            f"[shard {shard.index}] {reason}; restarting the server and resuming ({st.failures}/{self.max_restarts})"
-        )
         st.resume = shard.results_file.exists()
         st.done_at_start = done_count(shard)
         self._start_server(st)
+
+    def _record_failed_route(self, st: ShardState, reason: str) -> str:
+        """The shard's next route, the one that failed every try, written to its results file as
+        failed (scored 0, ``Failed - Simulation crashed``, the reason in ``meta.failure``), so
+        that the evaluator resumes after it; its id."""
+        from efficientfuser.eval.records import STATUS_SIMULATION_CRASHED, make_record
+        from efficientfuser.eval.results import read_results, write_results
+
+        shard, reps = st.shard, self.plan.repetitions
+        done = done_count(shard)
+        records = read_results(shard.results_file)[:done] if shard.results_file.exists() else []
+        route_id = shard.route_ids[done // reps]
+        record = make_record(
+            f"RouteScenario_{route_id}", done, {}, 0.0, 0.0, 0.0, 0.0, status=STATUS_SIMULATION_CRASHED
+        )
+        record["meta"].update(failure=reason, tries=st.failures, repetition=done % reps)
+        write_results(shard.results_file, [*records, record], total_routes=shard.expected * reps)
+        return route_id
 
     def _stop(self, st: ShardState) -> None:
         for name in ("evaluator", "server"):
@@ -397,13 +428,25 @@ def carla_eval_command(
     if o.dry_run:
         _print_commands(plan, o.resume, problems)
         return 0
-    if problems:
+    if problems and o.ray is None:
         raise CarlaEvalError("; ".join(problems))
+    for problem in problems:  # on a cluster the installations are the nodes' (checked there)
+        print(f"warning: not on this machine: {problem}")
     plan.out.mkdir(parents=True, exist_ok=True)
     _check_plan_file(plan, o.resume)
-    states = Runner(plan, server_wait=o.server_wait, stall_timeout=o.stall_timeout, max_restarts=o.max_restarts).run(
-        o.resume
-    )
+    if o.ray is not None:
+        from efficientfuser.agents.leaderboard_cluster import run_shards_on_ray
+
+        states = run_shards_on_ray(plan, o)
+    else:
+        states = Runner(
+            plan,
+            server_wait=o.server_wait,
+            settle=o.settle,
+            poll_interval=o.poll_interval,
+            stall_timeout=o.stall_timeout,
+            max_restarts=o.max_restarts,
+        ).run(o.resume)
     summary = score_shards(plan, states)
     _print_summary(summary)
     return 0 if summary["complete"] else 1
