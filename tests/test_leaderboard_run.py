@@ -11,6 +11,7 @@ from typing import Optional
 
 import pytest
 
+from efficientfuser.agents import carla_runner
 from efficientfuser.agents import leaderboard_run as lr
 from efficientfuser.eval.records import make_record
 from efficientfuser.eval.results import read_checkpoint, read_results, write_results
@@ -414,10 +415,10 @@ def test_carla_eval_command_end_to_end_with_crash_and_resume(tree, monkeypatch, 
     world = World(crash_server={2010: 1})
     FakePopen.world = world
     signals = []
-    monkeypatch.setattr(lr.subprocess, "Popen", FakePopen)
-    monkeypatch.setattr(lr.PopenProcess, "_signal", lambda self, sig: signals.append((self.pid, sig)))
-    monkeypatch.setattr(lr, "port_open", world.ready)
-    monkeypatch.setattr(lr, "_sleep", world.sleep)
+    monkeypatch.setattr(carla_runner.subprocess, "Popen", FakePopen)
+    monkeypatch.setattr(carla_runner.PopenProcess, "_signal", lambda self, sig: signals.append((self.pid, sig)))
+    monkeypatch.setattr(carla_runner, "port_open", world.ready)
+    monkeypatch.setattr(carla_runner, "_sleep", world.sleep)
     args = {k: v for k, v in tree.items() if k != "egg"}
     assert lr.carla_eval_command(**args, options=lr.CarlaEvalOptions(servers=2, server_wait=30.0)) == 0
     out = capsys.readouterr().out

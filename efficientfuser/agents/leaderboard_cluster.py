@@ -4,7 +4,7 @@ A shard's task asks its node for ``server_cpus`` CPUs, ``server_gpus`` GPUs (Ray
 device; 0.5 lets two servers share one) and one ``carla`` resource, which a node offers once per
 CARLA server it can run (``ray start --resources '{"carla": 2}'``). On the node it claims a free
 port slot (a lock file per slot, held while the task runs: two shards on one node never share
-a port), starts its server and evaluator with the same :class:`~.leaderboard_run.Runner` as the
+a port), starts its server and evaluator with the same :class:`~.carla_runner.Runner` as the
 local command (restarts, resumes, a route that fails every try recorded as failed with the
 reason), and sends back the shard's results file and logs, which the caller writes where the
 local command writes them. The checkpoint travels through Ray's object store; CARLA, the
@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Optional
 
 from efficientfuser.agents.carla_plan import CarlaEvalOptions, EvalPlan, missing_paths, read_progress, shard_finished
-from efficientfuser.agents.leaderboard_run import Runner, ShardState, port_open
+from efficientfuser.agents.carla_runner import Runner, ShardState, port_open
 from efficientfuser.atomic import write_bytes
 from efficientfuser.cluster import Shipment, TaskNeeds, connect, node_name, ray_map
 
