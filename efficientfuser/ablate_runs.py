@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import tempfile
 import time
 from collections.abc import Iterator
@@ -128,6 +129,8 @@ SHARED = ("data/expert", HELDOUT)  # what every run of a sweep reads under its o
 def run_variant(sweep: Sweep, variant: str, seed: int, ray: Optional[str] = None) -> dict:
     """Train, calibrate and drive one (variant, seed), unless its record exists; its record.
     ``ray``: the run's drives as tasks of that Ray cluster."""
+    import torch
+
     from efficientfuser.demo import check_suites, choose_calibration, demo_tunes, train_and_tune
     from efficientfuser.deploy.profile import profile_config
     from efficientfuser.machine import machine_name
@@ -170,6 +173,7 @@ def run_variant(sweep: Sweep, variant: str, seed: int, ray: Optional[str] = None
         "checkpoint": str(checkpoint),
         "wall_s": round(time.time() - t0, 1),
         "machine": machine_name(),
+        "train_threads": torch.get_num_threads(),  # a run's weights depend on them (and the CPU)
     }
     write_text(path, json.dumps(record, indent=2))
     return record
@@ -240,6 +244,7 @@ class RunJob:
 
     sweep: Sweep
     ray: str
+    origin: str  # the caller's host and --out: one sweep's runs share a node's folder, no other's
     shipped: str = ""
 
 
@@ -251,9 +256,11 @@ _node: dict = {}  # a cluster worker's sweep, in a folder of the node's own
 
 
 def _init_run_node(job: RunJob) -> None:
-    """This node's copy of the sweep: a folder named by the sweep (its recipe, overrides and
-    shared drives), the shared drives linked in from where they were unpacked."""
-    key = hashlib.sha256(repr((job.sweep.recipe, job.sweep.overrides, job.shipped)).encode()).hexdigest()[:16]
+    """This node's copy of the sweep: a folder named by the sweep (where it came from, its
+    recipe, overrides and shared drives), the shared drives linked in from where they were
+    unpacked. A run sent here again (its worker lost) goes on from the stages it finished."""
+    sweep = job.sweep
+    key = hashlib.sha256(repr((job.origin, sweep.recipe, sweep.overrides, job.shipped)).encode()).hexdigest()[:16]
     out = Path(tempfile.gettempdir()) / "efficientfuser-sweeps" / key
     for part in SHARED:
         if (Path(job.shipped) / part).exists():
@@ -293,7 +300,8 @@ def spread_runs(sweep: Sweep, runs: list[tuple[str, int]], ray: str, cpus: float
     connect(ray)
     shipment = Shipment.of_folder(sweep.out, _shipped_at, only=tuple(p for p in SHARED if (sweep.out / p).exists()))
     print(f"== ablate: {len(todo)} runs as tasks of the Ray cluster at {ray} ({cpus:g} CPUs each)")
-    results = ray_map(_run_on_node, todo, _init_run_node, RunJob(sweep, ray), shipment, False, None, TaskNeeds(cpus))
+    job = RunJob(sweep, ray, f"{socket.gethostname()}:{sweep.out.resolve()}")
+    results = ray_map(_run_on_node, todo, _init_run_node, job, shipment, False, None, TaskNeeds(cpus))
     for record, checkpoint, files in results:
         folder = sweep.run_folder(record["variant"], record["seed"])
         for name, data in files.items():

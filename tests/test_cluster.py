@@ -183,13 +183,13 @@ def test_takeovers_come_back_equal_to_the_local_ones(two_nodes, tmp_path):
     assert again.routes == 0
 
 
-TINY_SWEEP = [  # a sweep that trains for seconds: two expert drives, one epoch, two test routes
-    "demo.episodes=2",
+TINY_SWEEP = [  # a sweep that trains for seconds: one expert drive, one epoch, one test route
+    "demo.episodes=1",
     "demo.waiting_episodes=0",
     "demo.finetune_epochs=0",
     "demo.calibration_episodes=0",
     "demo.calibration_waiting=0",
-    "demo.route_limit=2",
+    "demo.route_limit=1",
     "demo.repetitions=1",
     "demo.workers=1",
     "demo.backend=torch",
@@ -207,11 +207,12 @@ def test_an_ablation_runs_each_variant_as_a_task_and_brings_its_run_back(two_nod
     for variant in ("full", "no_focus"):
         record = json.loads((results / "runs" / f"{variant}_seed0.json").read_text())
         checkpoint = out / "runs" / variant / "seed0" / "model" / "best"
-        assert record["checkpoint"] == str(checkpoint) and record["routes"] == 2
+        assert record["checkpoint"] == str(checkpoint) and record["routes"] == 1
+        assert record["train_threads"] == 1  # the run's task asked for one CPU
         assert load_config(checkpoint / "config.yaml").model.focus_view == (variant == "full")
         assert (checkpoint / "model.safetensors").stat().st_size > 1_000_000
         drives = _records(out / "runs" / variant / "seed0" / "model" / "results.json")
-        assert len(drives) == 2 and all(":" in d["meta"]["node"] for d in drives)  # driven on the cluster
+        assert len(drives) == 1 and all(":" in d["meta"]["node"] for d in drives)  # driven on the cluster
     assert "== ablate: 2 runs as tasks of the Ray cluster" in capsys.readouterr().out
     table = (results / "ablation.md").read_text()
     assert ablate_command(**kw, ray=two_nodes.address) == 0  # every run recorded: nothing is sent

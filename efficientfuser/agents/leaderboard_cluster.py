@@ -11,10 +11,10 @@ local command writes them. The checkpoint travels through Ray's object store; CA
 leaderboard, scenario_runner, the scenarios file and the evaluator's Python must be installed
 at the same paths on every node that offers ``carla``.
 
-A node keeps its shard's folder (``$TMPDIR/efficientfuser-carla/<run>/shard_<k>``) between
-tasks, so a shard sent there again goes on from whichever results are further along: the node's
-or the ones the caller sent. A node lost mid-shard: Ray runs the task again elsewhere, from the
-results the caller had.
+A node keeps its shard's folder (``$TMPDIR/efficientfuser-carla/<run>/shard_<k>``, the run
+named by the caller's host, ``--out`` and plan) between tasks, so a shard sent there again goes
+on from whichever results are further along: the node's or the ones the caller sent. A node
+lost mid-shard: Ray runs the task again elsewhere, from the results the caller had.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import contextlib
 import fcntl
 import hashlib
 import os
+import socket
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
@@ -44,6 +45,7 @@ class ShardJob:
 
     plan: EvalPlan
     options: CarlaEvalOptions
+    origin: str  # the caller's host: with the plan's --out, whose shard folders a node keeps
 
 
 @dataclass(frozen=True)
@@ -103,7 +105,7 @@ def _run_shard(task: ShardTask) -> dict:
     """One shard run to its end on this node: its state and files (results, logs) to send back."""
     job: ShardJob = _node["job"]
     o = job.options
-    key = hashlib.sha256(repr(job.plan.to_json()).encode()).hexdigest()[:16]
+    key = hashlib.sha256(repr((job.origin, str(job.plan.out), job.plan.to_json())).encode()).hexdigest()[:16]
     folder = Path(tempfile.gettempdir()) / "efficientfuser-carla" / key / f"shard_{task.index}"
     shard = job.plan.shards[task.index]
     lines: list[str] = []
@@ -169,7 +171,8 @@ def run_shards_on_ray(plan: EvalPlan, o: CarlaEvalOptions, log=print) -> list[Sh
     shipment = Shipment.of_folder(folder, _with_checkpoint)
     needs = TaskNeeds(o.server_cpus, o.server_gpus, ((CARLA_RESOURCE, 1.0),))
     log(f"{len(tasks)} shards as tasks of the Ray cluster at {o.ray} (each: {needs.options()})")
-    for result in ray_map(_run_shard, tasks, _init_node, ShardJob(plan, o), shipment, False, None, needs):
+    job = ShardJob(plan, o, socket.gethostname())
+    for result in ray_map(_run_shard, tasks, _init_node, job, shipment, False, None, needs):
         st = states[result["index"]]
         for line in result["log"]:
             log(line)
