@@ -38,6 +38,7 @@ COMMANDS: dict[str, str] = {
     "calibrate-mixing": "efficientfuser.eval.calibrate:calibrate_mixing_command",
     "ablate": "efficientfuser.ablate:ablate_command",
     "carla-eval": "efficientfuser.agents.leaderboard_run:carla_eval_command",
+    "b2d-eval": "efficientfuser.agents.b2d_eval:b2d_eval_command",
     "collect": "efficientfuser.sim.commands:collect_command",
     "interventions": "efficientfuser.sim.commands:interventions_command",
     "evaluate": "efficientfuser.sim.commands:evaluate_command",

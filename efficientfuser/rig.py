@@ -70,7 +70,7 @@ class Rig:
 def camera_rig(cfg) -> Rig:
     """The rig of ``cfg`` (a :class:`~efficientfuser.config.Config`)."""
     a = cfg.agent
-    height, width = cfg.data.camera_size
+    height, width = cfg.data.recorded_hw
     mount = dict(x=float(a.camera_x), y=float(a.camera_y), z=float(a.camera_z))
     front = CameraSpec(FRONT_ID, int(width), int(height), float(a.camera_fov), **mount)
     focus = None

@@ -30,7 +30,8 @@ The leaderboard hands the agent one string, ``--agent-config``: a checkpoint fol
 ``model.safetensors``), or a small YAML run file (:class:`RunOptions`) naming the checkpoint and
 the options no checkpoint holds: ``backend`` (``torch`` / ``onnx``, overrides
 ``control.backend``), ``device`` (torch device; default ``cuda`` when available) and
-``run_every`` (default 1).
+``run_every`` (default 1); the Bench2Drive agent (:mod:`.bench2drive`) also reads
+``metric_dir``.
 """
 
 from __future__ import annotations
@@ -217,6 +218,7 @@ class RunOptions:
     backend: Optional[str] = None
     device: Optional[str] = None
     run_every: int = 1
+    metric_dir: Optional[str] = None  # the Bench2Drive agent's metric_info.json files go here
 
     @classmethod
     def from_path(cls, path: str) -> RunOptions:
@@ -226,10 +228,11 @@ class RunOptions:
         from efficientfuser.config.yaml_io import read_yaml
 
         data = read_yaml(p) or {}
-        unknown = sorted(set(data) - {"checkpoint", "backend", "device", "run_every"})
+        unknown = sorted(set(data) - {"checkpoint", "backend", "device", "run_every", "metric_dir"})
         if unknown or "checkpoint" not in data:
             raise ValueError(
-                f"{p}: a run file holds checkpoint (required), backend, device, run_every; got {sorted(data)}"
+                f"{p}: a run file holds checkpoint (required), backend, device, run_every, metric_dir; "
+                f"got {sorted(data)}"
             )
         ckpt = Path(data["checkpoint"])
         data["checkpoint"] = str(ckpt if ckpt.is_absolute() else p.parent / ckpt)
@@ -244,7 +247,7 @@ class _AgentMixin:
 
     def setup(self, path_to_conf_file: str) -> None:
         self.track = _track_sensors()
-        options = RunOptions.from_path(path_to_conf_file)
+        self.options = options = RunOptions.from_path(path_to_conf_file)
         self.checkpoint = Path(options.checkpoint)
         self.policy = DrivingPolicy.from_checkpoint(self.checkpoint, backend=options.backend)
         self.cfg = self.policy.cfg

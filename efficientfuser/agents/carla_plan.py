@@ -125,7 +125,7 @@ class EvalPlan:
     leaderboard_root: Path
     scenario_runner_root: Path
     routes: Path
-    scenarios: Path
+    scenarios: Optional[Path]
     out: Path
     repetitions: int
     python: str
@@ -135,6 +135,37 @@ class EvalPlan:
     server_args: list[str] = field(default_factory=list)
     client_timeout: float = 200.0
     track: str = "SENSORS"
+    evaluator_starts_server: bool = False  # True: the evaluator runs its own CARLA server
+
+    @property
+    def evaluator_cwd(self) -> Path:
+        """Where the evaluator runs."""
+        return self.leaderboard_root
+
+    def stop_own_servers(self, shard: Shard) -> list[str]:
+        """Stop what the shard's evaluator started itself and left running; what was stopped."""
+        return []
+
+    def missing(self) -> list[str]:
+        """What a real run needs and cannot find (:func:`missing_paths`)."""
+        return missing_paths(self)
+
+    def record_failed_route(self, shard: Shard, reason: str, tries: int) -> str:
+        """The shard's next route, the one that failed every try, written to its results file as
+        failed (scored 0, ``Failed - Simulation crashed``, the reason in ``meta.failure``), so
+        that the evaluator resumes after it; its id."""
+        from efficientfuser.eval.records import STATUS_SIMULATION_CRASHED, make_record
+        from efficientfuser.eval.results import read_results, write_results
+
+        done, reps = done_count(shard), self.repetitions
+        records = read_results(shard.results_file)[:done] if shard.results_file.exists() else []
+        route_id = shard.route_ids[done // reps]
+        record = make_record(
+            f"RouteScenario_{route_id}", done, {}, 0.0, 0.0, 0.0, 0.0, status=STATUS_SIMULATION_CRASHED
+        )
+        record["meta"].update(failure=reason, tries=tries, repetition=done % reps)
+        write_results(shard.results_file, [*records, record], total_routes=shard.expected * reps)
+        return route_id
 
     # --------------------------------------------------------------------------------------
     def server_command(self, shard: Shard) -> list[str]:
@@ -219,12 +250,13 @@ def make_plan(
     carla_root: Path,
     leaderboard_root: Path,
     routes: Path,
-    scenarios: Path,
+    scenarios: Optional[Path],
     out: Path,
     options: Optional[CarlaEvalOptions] = None,
 ) -> EvalPlan:
     """Check the inputs, split the routes (writing the shard files, unless a dry run) and lay
-    out ports and files."""
+    out ports and files. ``scenarios``: leaderboard 1.0's scenarios file (None for an evaluator
+    whose routes hold their scenarios, leaderboard 2.0's)."""
     o = options or CarlaEvalOptions()
     checkpoint = Path(checkpoint).resolve()
     if not _checkpoint_ok(checkpoint):
@@ -232,9 +264,11 @@ def make_plan(
             f"{checkpoint}: not a checkpoint (a folder with model.safetensors and "
             f"config.yaml, or the weights file in one)"
         )
-    routes, scenarios, out = Path(routes).resolve(), Path(scenarios).resolve(), Path(out).resolve()
-    if not scenarios.is_file():
-        raise CarlaEvalError(f"{scenarios}: no such scenarios file")
+    routes, out = Path(routes).resolve(), Path(out).resolve()
+    if scenarios is not None:
+        scenarios = Path(scenarios).resolve()
+        if not scenarios.is_file():
+            raise CarlaEvalError(f"{scenarios}: no such scenarios file")
     carla_root, leaderboard_root = Path(carla_root).resolve(), Path(leaderboard_root).resolve()
     runner_root = o.scenario_runner_root
     if runner_root is None:

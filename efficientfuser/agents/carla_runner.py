@@ -165,6 +165,9 @@ class Runner:
     # --------------------------------------------------------------------------------------
     def _start_server(self, st: ShardState) -> None:
         shard = st.shard
+        if self.plan.evaluator_starts_server:  # Bench2Drive's evaluator runs its own
+            self._start_evaluator(st)
+            return
         argv = self.plan.server_command(shard)
         self.log(f"[shard {shard.index}] server on port {shard.port}: {shlex.join(argv)}")
         st.server = self.launcher(argv, self.plan.server_env(shard), shard.server_log, self.plan.carla_root)
@@ -178,9 +181,7 @@ class Runner:
             f"[shard {shard.index}] evaluator ({shard.expected} routes x {self.plan.repetitions}"
             f"{', resuming' if st.resume else ''}): {shlex.join(argv)}"
         )
-        st.evaluator = self.launcher(
-            argv, self.plan.evaluator_env(shard), shard.evaluator_log, self.plan.leaderboard_root
-        )
+        st.evaluator = self.launcher(argv, self.plan.evaluator_env(shard), shard.evaluator_log, self.plan.evaluator_cwd)
         st.evaluator_starts += 1
         st.status = "running"
         st.since = st.last_change = self.clock()
@@ -215,7 +216,7 @@ class Runner:
                 self._failed(
                     st, f"evaluator exited with {code} before the end (progress {read_progress(st.shard.results_file)})"
                 )
-        elif st.server.poll() is not None:
+        elif st.server is not None and st.server.poll() is not None:
             self._failed(st, f"server crashed (exit {st.server.poll()})")
         elif now - st.last_change > self.stall_timeout:
             self._failed(st, f"nothing written to {st.shard.results_file.name} for {self.stall_timeout:.0f} s")
@@ -235,7 +236,7 @@ class Runner:
                     f"row without progress (see {shard.server_log} and {shard.evaluator_log})"
                 )
                 return
-            route = self._record_failed_route(st, reason)
+            route = self.plan.record_failed_route(st.shard, reason, st.failures)
             self.log(f"[shard {shard.index}] {reason}; route {route} recorded as failed after {st.failures} tries")
             st.failures = 0
             if shard_finished(shard, self.plan.repetitions):
@@ -250,24 +251,6 @@ class Runner:
         st.done_at_start = done_count(shard)
         self._start_server(st)
 
-    def _record_failed_route(self, st: ShardState, reason: str) -> str:
-        """The shard's next route, the one that failed every try, written to its results file as
-        failed (scored 0, ``Failed - Simulation crashed``, the reason in ``meta.failure``), so
-        that the evaluator resumes after it; its id."""
-        from efficientfuser.eval.records import STATUS_SIMULATION_CRASHED, make_record
-        from efficientfuser.eval.results import read_results, write_results
-
-        shard, reps = st.shard, self.plan.repetitions
-        done = done_count(shard)
-        records = read_results(shard.results_file)[:done] if shard.results_file.exists() else []
-        route_id = shard.route_ids[done // reps]
-        record = make_record(
-            f"RouteScenario_{route_id}", done, {}, 0.0, 0.0, 0.0, 0.0, status=STATUS_SIMULATION_CRASHED
-        )
-        record["meta"].update(failure=reason, tries=st.failures, repetition=done % reps)
-        write_results(shard.results_file, [*records, record], total_routes=shard.expected * reps)
-        return route_id
-
     def _stop(self, st: ShardState) -> None:
         for name in ("evaluator", "server"):
             process = getattr(st, name)
@@ -277,3 +260,5 @@ class Runner:
                 except Exception as exc:  # pragma: no cover - best effort
                     self.log(f"[shard {st.shard.index}] could not stop the {name}: {exc}")
                 setattr(st, name, None)
+        for stray in self.plan.stop_own_servers(st.shard):
+            self.log(f"[shard {st.shard.index}] stopped the CARLA server its evaluator left: {stray}")

@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional
 
-from efficientfuser.agents.carla_plan import CarlaEvalOptions, EvalPlan, missing_paths, read_progress, shard_finished
+from efficientfuser.agents.carla_plan import CarlaEvalOptions, EvalPlan, read_progress, shard_finished
 from efficientfuser.agents.carla_runner import Runner, ShardState, port_open
 from efficientfuser.atomic import write_bytes
 from efficientfuser.cluster import Shipment, TaskNeeds, connect, node_name, ray_map
@@ -126,7 +126,7 @@ def _run_shard(task: ShardTask) -> dict:
             if _done(sent) >= _done(local.results_file):
                 os.replace(sent, local.results_file)
         plan = replace(job.plan, out=folder, shards=[local])
-        problems = missing_paths(plan)
+        problems = plan.missing()
         if problems:
             return {"index": task.index, "status": "failed", "messages": problems, "log": [], "files": {}}
         runner = Runner(

@@ -46,7 +46,6 @@ from efficientfuser.agents.carla_plan import (
     CarlaEvalOptions,
     EvalPlan,
     make_plan,
-    missing_paths,
     split_routes,
 )
 from efficientfuser.agents.carla_runner import PopenProcess, Runner, ShardState
@@ -113,7 +112,24 @@ def _print_summary(summary: dict) -> None:
         print("warning: the evaluation is incomplete; run the command again to resume")
 
 
-def _check_plan_file(plan: EvalPlan, resume: bool) -> None:
+def run_shards(plan: EvalPlan, o: CarlaEvalOptions) -> list[ShardState]:
+    """Every shard of ``plan`` run to its end: here, or with ``o.ray`` as tasks of a cluster."""
+    if o.ray is not None:
+        from efficientfuser.agents.leaderboard_cluster import run_shards_on_ray
+
+        return run_shards_on_ray(plan, o)
+    runner = Runner(
+        plan,
+        server_wait=o.server_wait,
+        settle=o.settle,
+        poll_interval=o.poll_interval,
+        stall_timeout=o.stall_timeout,
+        max_restarts=o.max_restarts,
+    )
+    return runner.run(o.resume)
+
+
+def check_plan_file(plan: EvalPlan, resume: bool) -> None:
     path = plan.out / "plan.json"
     if resume and path.exists():
         try:
@@ -156,41 +172,30 @@ def carla_eval_command(
     """
     o = options or CarlaEvalOptions()
     plan = make_plan(checkpoint, carla_root, leaderboard_root, routes, scenarios, out, o)
-    problems = missing_paths(plan)
+    problems = plan.missing()
     if o.dry_run:
-        _print_commands(plan, o.resume, problems)
+        print_commands(plan, o.resume, problems)
         return 0
     if problems and o.ray is None:
         raise CarlaEvalError("; ".join(problems))
     for problem in problems:  # on a cluster the installations are the nodes' (checked there)
         print(f"warning: not on this machine: {problem}")
     plan.out.mkdir(parents=True, exist_ok=True)
-    _check_plan_file(plan, o.resume)
-    if o.ray is not None:
-        from efficientfuser.agents.leaderboard_cluster import run_shards_on_ray
-
-        states = run_shards_on_ray(plan, o)
-    else:
-        states = Runner(
-            plan,
-            server_wait=o.server_wait,
-            settle=o.settle,
-            poll_interval=o.poll_interval,
-            stall_timeout=o.stall_timeout,
-            max_restarts=o.max_restarts,
-        ).run(o.resume)
+    check_plan_file(plan, o.resume)
+    states = run_shards(plan, o)
     summary = score_shards(plan, states)
     _print_summary(summary)
     return 0 if summary["complete"] else 1
 
 
-def _print_commands(plan: EvalPlan, resume: bool, problems: list[str]) -> None:
+def print_commands(plan: EvalPlan, resume: bool, problems: list[str]) -> None:
     """A dry run: each shard's server and evaluator command, and what a real run would miss."""
     for shard in plan.shards:
         env = plan.server_env(shard, base={})
         prefix = " ".join(f"{k}={v}" for k, v in env.items())
         print(f"# shard {shard.index}: routes {', '.join(shard.route_ids)}")
-        print(f"{prefix + ' ' if prefix else ''}{shlex.join(plan.server_command(shard))} &")
+        if not plan.evaluator_starts_server:
+            print(f"{prefix + ' ' if prefix else ''}{shlex.join(plan.server_command(shard))} &")
         resume_now = resume and shard.results_file.exists()
         print(
             f"PYTHONPATH={shlex.quote(os.pathsep.join(plan.python_path()))} "

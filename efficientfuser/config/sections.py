@@ -120,6 +120,9 @@ class DataConfig(ConfigSection):
     augments: ClassVar[tuple[str, ...]] = ("none", "jitter", "tcp")
     augment_schedules: ClassVar[tuple[str, ...]] = ("epoch", "run")
     camera_size: tuple[int, int] = (256, 900)  # (H, W) of the recorded front camera (TCP)
+    recorded_size: tuple[int, int] = (0, 0)  # (H, W) the front camera records at when that is
+    # not camera_size (Bench2Drive: 900x1600): each frame is resized to camera_size before the
+    # views are cut, in training and driving alike; (0, 0): camera_size
     focus_crop: float = 0.5  # focus view = centre crop of this fraction of
     # the main crop, resized to model.focus_size
     speed_scale: float = 12.0  # speed input = speed / speed_scale (TCP)
@@ -145,6 +148,11 @@ class DataConfig(ConfigSection):
     weights: dict[str, float] = field(default_factory=dict)
     gps_scale: tuple[float, float] = (111324.60662786, 111319.490945)  # deg -> m (lat, lon)
 
+    @property
+    def recorded_hw(self) -> tuple[int, int]:
+        """(H, W) of the front camera's frames as recorded: recorded_size, or camera_size."""
+        return self.camera_size if tuple(self.recorded_size) == (0, 0) else tuple(self.recorded_size)
+
     def validate(self) -> None:
         s = self._section
         if isinstance(self.augment, bool):  # configs from before the kinds: true was the jitter
@@ -163,6 +171,13 @@ class DataConfig(ConfigSection):
         )
         _check(self.augment_workers >= 1, s, "augment_workers", f"must be >= 1, got {self.augment_workers}")
         self.camera_size = tuple(int(v) for v in self.camera_size)
+        self.recorded_size = tuple(int(v) for v in self.recorded_size)
+        _check(
+            self.recorded_size == (0, 0) or (len(self.recorded_size) == 2 and min(self.recorded_size) >= 32),
+            s,
+            "recorded_size",
+            f"must be [height, width] >= 32, or [0, 0] (camera_size), got {list(self.recorded_size)}",
+        )
         self.gps_scale = tuple(float(v) for v in self.gps_scale)
         _check(
             len(self.camera_size) == 2 and min(self.camera_size) >= 32,
@@ -407,6 +422,8 @@ class AgentConfig(ConfigSection):
     camera_fov: float = 100.0  # degrees, horizontal
     focus_camera: bool = False  # True: a second, narrow camera feeds the focus view
     focus_fov: float = 50.0
+    jpeg_quality: int = 0  # > 0: camera images JPEG-encoded at this quality and decoded before
+    # the policy sees them, as the training images were (Bench2Drive's: 20); 0: as they come
     planner_min_distance: float = 4.0  # route targets are skipped once closer than this (m)
     planner_max_distance: float = 50.0  # ... and the target is at most this far ahead (m)
 
@@ -414,6 +431,7 @@ class AgentConfig(ConfigSection):
         s = self._section
         _check(0 < self.camera_fov < 180, s, "camera_fov", "must be in (0, 180)")
         _check(0 < self.focus_fov < 180, s, "focus_fov", "must be in (0, 180)")
+        _check(0 <= self.jpeg_quality <= 95, s, "jpeg_quality", f"must be 0 (none) to 95, got {self.jpeg_quality}")
         _check(
             0 < self.planner_min_distance < self.planner_max_distance,
             s,

@@ -3,6 +3,8 @@
 A dataset is one root or several (:mod:`.roots`), checked one after the other into one report,
 which also counts the routes and frames of each town: a route's ``episode.json`` town where it
 has one (:func:`.writer.read_episode_meta`), else its CARLA town by its path (:func:`.tcp.town_of`).
+Bench2Drive route folders are checked by :func:`.bench2drive.check_route` (its NaN compasses
+are warnings).
 Validation data (``--val``) is checked into a report of its own, and the two compared: a route
 folder or a town in both, and episodes of a validation or test split among the training data,
 are warnings (:func:`split_warnings`, :func:`val_warnings`)."""
@@ -18,10 +20,11 @@ from typing import Any, Optional
 
 from efficientfuser.config import Config
 
+from .bench2drive import check_route
 from .errors import FRAME_GAP, MISSING_FILE, NO_SAMPLES, DataError
 from .images import read_rgb
 from .roots import DataSpec, data_roots, describe_roots
-from .sources import FolderSource, PackedSource, describe_empty, open_source
+from .sources import Bench2DriveSource, FolderSource, PackedSource, describe_empty, open_source
 from .tcp import (
     FOCUS_DIR,
     NO_TOWN,
@@ -43,7 +46,7 @@ HELD_OUT_SPLITS = ("val", "test")  # splits whose episodes do not belong among t
 @dataclass
 class CheckReport:
     path: str
-    kind: str  # "folders" or "packed" ("folders+packed" for both, "unknown")
+    kind: str  # "folders", "bench2drive" or "packed" ("folders+packed" for both, "unknown")
     routes: int = 0
     frames: int = 0
     samples: int = 0
@@ -149,7 +152,7 @@ def _check_folders(src: FolderSource, cfg: Config, report: CheckReport, decode: 
         for frame in frames:
             _attempt(report, lambda: read_measurement(measurement_path(route, frame)))
             _attempt(report, lambda: read_supervision(supervision_path(route, frame), dim))
-            _attempt(report, lambda: _check_image(image_path(route, frame), cfg.data.camera_size, decode, "rgb"))
+            _attempt(report, lambda: _check_image(image_path(route, frame), cfg.data.recorded_hw, decode, "rgb"))
             focus = focus_image_path(route, frame)
             if focus is not None:
                 _attempt(report, lambda: _check_image(focus, None, decode, FOCUS_DIR))
@@ -168,7 +171,7 @@ def _check_packed(src: PackedSource, cfg: Config, report: CheckReport, decode: b
 
         if not _attempt(report, build) or raw is None:
             continue
-        _attempt(report, lambda: _check_image(raw.image, cfg.data.camera_size, decode, "front_img"))
+        _attempt(report, lambda: _check_image(raw.image, cfg.data.recorded_hw, decode, "front_img"))
         if raw.focus_image is not None:
             _attempt(report, lambda: _check_image(raw.focus_image, None, decode, FOCUS_DIR))
     report.routes += len(routes)  # the image folders above rgb/
@@ -177,6 +180,16 @@ def _check_packed(src: PackedSource, cfg: Config, report: CheckReport, decode: b
         meta = read_episode_meta(folder) if folder.is_dir() else None
         town, split = _meta_town(meta, route, src.path.parent)
         report.add_route(folder, town, count, split)
+
+
+def _check_bench2drive(src: Bench2DriveSource, report: CheckReport, decode: bool) -> None:
+    report.routes += len(src.routes)
+    for route in src.routes:
+        found = check_route(src, route, decode)
+        report.frames += found.frames
+        report.add_route(route, found.town, found.frames, None)
+        report.problems += found.problems
+        report.warnings += found.warnings
 
 
 def _check_root(root: Path, cfg: Config, report: CheckReport, decode: bool) -> str:
@@ -189,10 +202,14 @@ def _check_root(root: Path, cfg: Config, report: CheckReport, decode: bool) -> s
     report.samples += len(src)
     if isinstance(src, PackedSource):
         _check_packed(src, cfg, report, decode)
+    elif isinstance(src, Bench2DriveSource):
+        _check_bench2drive(src, report, decode)
     else:
         _check_folders(src, cfg, report, decode)
     if len(src) == 0:  # nothing to train on is a problem too
         report.problems.append(DataError(root, None, f"no samples ({describe_empty(src, cfg)})", kind=NO_SAMPLES))
+    if isinstance(src, Bench2DriveSource):
+        return "bench2drive"
     return "packed" if isinstance(src, PackedSource) else "folders"
 
 
@@ -204,7 +221,7 @@ def _check_roots(path: DataSpec, cfg: Config, decode_images: bool) -> CheckRepor
         return CheckReport(path=shown, kind="unknown", problems=[exc])
     report = CheckReport(path=shown, kind="", roots=[str(r) for r in roots])
     kinds = [_check_root(root, cfg, report, decode_images) for root in roots]
-    report.kind = "+".join(k for k in ("folders", "packed", "unknown") if k in kinds)
+    report.kind = "+".join(k for k in ("folders", "bench2drive", "packed", "unknown") if k in kinds)
     return report
 
 
@@ -242,7 +259,7 @@ def check_dataset(
     report's ``val``), and the warnings name what the two share. A malformed ``episode.json``
     raises its :class:`DataError`: without it the towns and splits compared are unknown."""
     report = _check_roots(path, cfg, decode_images)
-    report.warnings = split_warnings(report)
+    report.warnings += split_warnings(report)
     if val is not None:
         report.val = _check_roots(val, cfg, decode_images)
         report.warnings += val_warnings(report, report.val)

@@ -47,8 +47,8 @@ def check_command(
     set: Optional[list[str]] = None,
     val: Optional[list[Path]] = None,
 ) -> int:
-    """Scan a dataset (route folders or packed_data.npy; several, or .txt lists of them, as one)
-    and report every problem, and the routes and frames of each town and split.
+    """Scan a dataset (TCP's or Bench2Drive's route folders, or packed_data.npy; several, or .txt
+    lists of them, as one) and report every problem, and the routes and frames of each town and split.
 
     --val V...: validation data, checked too; a route folder or a town in both is a warning, as
     are episodes of a val or test split among the training data (stderr lines "warning: ...",
@@ -62,7 +62,7 @@ def check_command(
         _print_report(report)
         if report.val is not None:
             _print_report(report.val, "--val ")
-        for line in report.warnings:
+        for line in report.warnings + (report.val.warnings if report.val is not None else []):
             print(f"warning: {line}", file=sys.stderr)
     return 0 if report.ok else 1
 

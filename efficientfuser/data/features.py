@@ -33,7 +33,8 @@ def _check_rgb(rgb: np.ndarray, field: str, expected_hw: Optional[tuple[int, int
         raise ValueError(f"{field}: must be (H, W, 3) RGB, got shape {tuple(rgb.shape)}")
     if expected_hw is not None and tuple(rgb.shape[:2]) != tuple(expected_hw):
         raise ValueError(
-            f"{field}: must be {expected_hw[0]}x{expected_hw[1]} (data.camera_size), got {rgb.shape[0]}x{rgb.shape[1]}"
+            f"{field}: must be {expected_hw[0]}x{expected_hw[1]} (data.recorded_size, else data.camera_size), "
+            f"got {rgb.shape[0]}x{rgb.shape[1]}"
         )
 
 
@@ -64,8 +65,8 @@ def views_from_images(
     The focus view comes from ``focus_rgb`` (a second camera, resized to model.focus_size)
     when given, else from the centre of the main view.
     """
-    _check_rgb(front_rgb, "front_rgb", cfg.data.camera_size)
-    main = main_crop(front_rgb, cfg)  # (Hm, Wm, 3) uint8
+    _check_rgb(front_rgb, "front_rgb", cfg.data.recorded_hw)
+    main = main_crop(resize(front_rgb, cfg.data.camera_size), cfg)  # (Hm, Wm, 3) uint8
     if focus_rgb is None:
         focus = focus_from_main(main, cfg)  # (Hf, Wf, 3) uint8
     else:

@@ -37,7 +37,8 @@ def read_rgb(path: str | Path, expected_hw: Optional[tuple[int, int]] = None, fi
                 raise DataError(
                     path,
                     field,
-                    f"image is {height}x{width} (HxW), expected {expected_hw[0]}x{expected_hw[1]} (data.camera_size)",
+                    f"image is {height}x{width} (HxW), expected {expected_hw[0]}x{expected_hw[1]} "
+                    "(data.recorded_size, else data.camera_size)",
                     kind=IMAGE_SIZE,
                 )
             if img.mode not in EIGHT_BIT_MODES or _is_16_bit(img):

@@ -86,7 +86,7 @@ def _future_arrays(sups: list[Supervision], feature_dim: int) -> dict[str, np.nd
 def sample_arrays(raw: RawSample, cfg: Config, augment: Optional[Augmentation] = None) -> dict[str, np.ndarray]:
     """Read the images of ``raw`` and build every entry of :data:`SAMPLE_KEYS` as numpy; with
     ``augment`` (:mod:`.augment`), the views augmented."""
-    front = read_rgb(raw.image, cfg.data.camera_size, field="rgb")
+    front = read_rgb(raw.image, cfg.data.recorded_hw, field="rgb")
     focus = None  # without a focus camera the focus view is cut from the front image
     if cfg.agent.focus_camera:  # as the driving policy reads it: the same switch for both
         if raw.focus_image is None:

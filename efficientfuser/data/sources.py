@@ -1,4 +1,5 @@
-"""Where samples come from: route folders, or TCP's packed per-town index.
+"""Where samples come from: route folders, or TCP's packed per-town index, or Bench2Drive's
+route folders (:mod:`.bench2drive`).
 
 Both produce :class:`RawSample` (global frame, paths to images); :mod:`.sample` turns one
 into tensors. Samples of route folders are ordered by route path, then frame number; a frame
@@ -22,6 +23,7 @@ import numpy as np
 
 from efficientfuser.config import Config
 
+from .bench2drive import Bench2DriveRoutes, route_layouts
 from .errors import BAD_VALUE, MISSING_FILE, MISSING_KEY, NON_FINITE, DataError
 from .roots import describe_roots
 from .safe_pickle import load_npy
@@ -141,6 +143,16 @@ class FolderSource:
             supervision=sup,
             future_supervision=fut_sup,
         )
+
+
+class Bench2DriveSource(Bench2DriveRoutes):
+    """Samples of Bench2Drive route folders under ``root`` (:mod:`.bench2drive`)."""
+
+    def __init__(self, root: str | Path, cfg: Config) -> None:
+        super().__init__(root, cfg, needed_future(cfg))
+
+    def raw(self, i: int) -> RawSample:
+        return RawSample(**self.raw_fields(i))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -341,7 +353,7 @@ class MultiSource:
     globs read the same as for one root. A route folder under two of the roots is refused (it
     would be read twice)."""
 
-    def __init__(self, sources: Sequence[FolderSource | PackedSource]) -> None:
+    def __init__(self, sources: Sequence[FolderSource | PackedSource | Bench2DriveSource]) -> None:
         self.sources = list(sources)
         self.starts = [0]
         for source in self.sources:
@@ -382,7 +394,7 @@ def _refuse_shared_routes(sources: Sequence[FolderSource | PackedSource]) -> Non
     """One real route folder under two roots (``data`` and ``data/town01``, or links) is refused."""
     first: dict[str, tuple[Path, Path]] = {}
     for source in sources:
-        if not isinstance(source, FolderSource):
+        if not isinstance(source, (FolderSource, Bench2DriveSource)):
             continue
         for route in source.routes:
             real = os.path.realpath(route)
@@ -397,7 +409,7 @@ def _refuse_shared_routes(sources: Sequence[FolderSource | PackedSource]) -> Non
             first.setdefault(real, (route, source.root))
 
 
-Source = Union[FolderSource, PackedSource, MultiSource]
+Source = Union[FolderSource, PackedSource, Bench2DriveSource, MultiSource]
 
 
 STATIONARY_SPEED = 0.5  # m/s: below this the ego stands
@@ -451,7 +463,7 @@ def sample_weights(source: Source, indices: Sequence[int], weights: dict[str, fl
 def _where(source: Source) -> Path:
     if isinstance(source, MultiSource):
         return Path(describe_roots(source.roots))
-    return source.root if isinstance(source, FolderSource) else source.path
+    return source.root if isinstance(source, (FolderSource, Bench2DriveSource)) else source.path
 
 
 def describe_empty(source: Source, cfg: Config) -> str:
@@ -470,16 +482,26 @@ def describe_empty(source: Source, cfg: Config) -> str:
     )
 
 
-def open_source(path: str | Path, cfg: Config) -> FolderSource | PackedSource:
-    """A ``.npy`` file is a packed index; a folder is searched for route folders."""
+def open_source(path: str | Path, cfg: Config) -> FolderSource | PackedSource | Bench2DriveSource:
+    """A ``.npy`` file is a packed index; a folder is searched for route folders: Bench2Drive's
+    (holding ``anno/``) or else TCP's; a folder holding both kinds is refused."""
     path = Path(path)
     if path.is_file() and path.suffix == ".npy":
         return PackedSource(path, cfg)
     if path.is_dir():
-        return FolderSource(path, cfg)
+        b2d, tcp = route_layouts(path)
+        if b2d and tcp:
+            raise DataError(
+                path,
+                None,
+                f"holds both TCP route folders ({MEAS_DIR}/, e.g. {tcp[0]}) and Bench2Drive route folders "
+                f"(anno/, e.g. {b2d[0]}): give each layout as a data root of its own",
+                kind=BAD_VALUE,
+            )
+        return Bench2DriveSource(path, cfg) if b2d else FolderSource(path, cfg)
     raise DataError(path, None, "no such packed_data.npy or dataset folder", kind=MISSING_FILE)
 
 
-def combine(sources: Sequence[FolderSource | PackedSource]) -> Source:
+def combine(sources: Sequence[FolderSource | PackedSource | Bench2DriveSource]) -> Source:
     """One source: the only one, or a :class:`MultiSource` of several."""
     return sources[0] if len(sources) == 1 else MultiSource(sources)

@@ -281,7 +281,7 @@ def _frame_inputs(
     from efficientfuser.data.features import model_inputs
     from efficientfuser.data.images import read_rgb
 
-    front = read_rgb(frame, cfg.data.camera_size, field="--frame")
+    front = read_rgb(frame, cfg.data.recorded_hw, field="--frame")
     focus = None if focus_frame is None else read_rgb(focus_frame, None, field="--focus-frame")
     try:
         return model_inputs(front, speed, np.array([target_x, target_y]), command, cfg, focus_rgb=focus)
