@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from efficientfuser.cli import main
+from efficientfuser.eval import b2d_results as R
 from efficientfuser.eval import bench2drive_scores as B
 from efficientfuser.eval import smoothness as S
 from efficientfuser.eval.records import ResultsError
@@ -18,7 +19,7 @@ from efficientfuser.eval.records import ResultsError
 def record(route: int, status: str = "Completed", composed: float = 100.0, score_route: float = 100.0, **infractions):
     """A leaderboard-2.0 record of RouteScenario_<route>_rep0 (every infraction list empty
     unless given)."""
-    lists = {key: [] for key in B.INFRACTION_KEYS}
+    lists = {key: [] for key in R.INFRACTION_KEYS}
     lists.update(infractions)
     return {
         "index": route,
@@ -50,7 +51,7 @@ def test_two_shards_merge_sorted_with_a_duplicate_kept_and_warned(tmp_path):
     write_shard(tmp_path / "eval_0.json", [record(10, composed=50.0, score_route=100.0), record(2)])
     write_shard(tmp_path / "eval_1.json", [record(3, "Failed - Agent got blocked", 20.0, 40.0), record(2)])
     (tmp_path / "merged.json").write_text("not read")
-    results = B.read_folder(tmp_path)
+    results = R.read_folder(tmp_path)
     assert [p.name for p in results.files] == ["eval_0.json", "eval_1.json"]
     # sorted by the route_id string, descending, as Bench2Drive's merged.json lists them
     assert [r["route_id"] for r in results.records] == [
@@ -73,7 +74,7 @@ def test_two_shards_merge_sorted_with_a_duplicate_kept_and_warned(tmp_path):
     assert merged["eval num"] == 4 and merged["success rate"] == pytest.approx(3 / 220)
     assert merged["driving score"] == pytest.approx(270.0 / 220)
     assert all("index" not in r for r in merged["_checkpoint"]["records"])
-    assert len(B.read_folder(tmp_path).records) == 4  # the merged file is never read as a shard
+    assert len(R.read_folder(tmp_path).records) == 4  # the merged file is never read as a shard
 
 
 def test_success_needs_completed_and_no_infraction_but_min_speed():
@@ -202,7 +203,7 @@ ABILITY_RECORDS = [
 
 
 def test_abilities_skip_missing_routes_and_credit_a_junction_passed(tmp_path):
-    routes = B.read_routes(routes_file(tmp_path))
+    routes = R.read_routes(routes_file(tmp_path))
     assert [r.scenario_type for r in routes] == list(TYPES.values())
     plain = B.ability_scores(routes, ABILITY_RECORDS)
     expected = {"Overtaking": 100.0, "Merging": 0.0, "Emergency_Brake": 50.0, "Give_Way": 100.0}
@@ -317,4 +318,4 @@ def test_bad_inputs_are_one_line_and_exit_2(tmp_path, capsys):
     refused(capsys, ["score", "--bench2drive", str(folder), str(folder)], "--bench2drive: give one folder")
     refused(capsys, ["score", str(folder / "eval_0.json"), "--routes", "r.xml"], "--routes: only with --bench2drive")
     with pytest.raises(ResultsError, match="route_id: must read RouteScenario_<id>_rep<n>"):
-        B.check_record({**record(1), "route_id": "Route1"}, "x.json: record 0")
+        R.check_record({**record(1), "route_id": "Route1"}, "x.json: record 0")

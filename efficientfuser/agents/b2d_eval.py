@@ -141,7 +141,7 @@ class Bench2DrivePlan(EvalPlan):
         status Bench2Drive's resume does not run again (it reruns ``Failed - Simulation
         crashed``) and the entry not marked crashed (which reruns the last route)."""
         from efficientfuser.atomic import write_text
-        from efficientfuser.eval.bench2drive_scores import INFRACTION_KEYS
+        from efficientfuser.eval.b2d_results import INFRACTION_KEYS
 
         data = safe_json.read_json(shard.results_file) if shard.results_file.exists() else {}
         checkpoint = data.setdefault("_checkpoint", {})
@@ -285,7 +285,8 @@ def score_run(plan: Bench2DrivePlan, states: list) -> dict:
     """The merged shards scored as Bench2Drive scores them, with each shard's state;
     ``OUT/summary.json``."""
     from efficientfuser.atomic import write_text
-    from efficientfuser.eval.bench2drive_scores import bench2drive_summary, carla_junction_completion, read_folder
+    from efficientfuser.eval.b2d_results import read_folder
+    from efficientfuser.eval.bench2drive_scores import bench2drive_summary, carla_junction_completion
 
     expected = sum(s.expected for s in plan.shards) * plan.repetitions
     if not any(st.shard.results_file.exists() for st in states):

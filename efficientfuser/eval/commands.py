@@ -78,13 +78,14 @@ def _score_bench2drive(
     paths: list[Path], json: bool, plot: Optional[Path], metric_dir: Optional[Path], routes: Optional[Path]
 ) -> int:
     """``score --bench2drive FOLDER``: the warnings on stderr, the scores as a table or JSON."""
+    from efficientfuser.eval import b2d_results
     from efficientfuser.eval import bench2drive_scores as b2d
 
     if len(paths) != 1:
         raise CommandError(f"--bench2drive: give one folder of result shards, got {len(paths)} paths")
     if plot is not None:
         raise CommandError("--plot: leaderboard 1.0 results only, not with --bench2drive")
-    results = b2d.read_folder(paths[0])
+    results = b2d_results.read_folder(paths[0])
     junction = b2d.carla_junction_completion() if routes is not None else None
     summary = b2d.bench2drive_summary(results, metric_dir=metric_dir, routes=routes, junction=junction)
     summary["merged_file"] = str(b2d.write_merged(results))
