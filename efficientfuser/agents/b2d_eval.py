@@ -261,20 +261,12 @@ def b2d_eval_command(
     OUT/results/shard_k.json, OUT/metrics/ (metric_info.json a route) and OUT/summary.json
     (driving_score, success_rate, efficiency, comfort, ability). --dry-run prints the commands.
     Exit status 0 when every route was run."""
-    from efficientfuser.agents.leaderboard_run import check_plan_file, print_commands, run_shards
+    from efficientfuser.agents.leaderboard_run import ready_to_run, run_shards
 
     o = options or Bench2DriveEvalOptions()
     plan = _results_in_own_folder(make_b2d_plan(checkpoint, bench2drive_root, carla_root, routes, out, o))
-    problems = plan.missing()
-    if o.dry_run:
-        print_commands(plan, o.resume, problems)
+    if not ready_to_run(plan, o.resume, o.dry_run, o.ray):
         return 0
-    if problems and o.ray is None:
-        raise CarlaEvalError("; ".join(problems))
-    for problem in problems:  # on a cluster the installations are the nodes' (checked there)
-        print(f"warning: not on this machine: {problem}")
-    (plan.out / RESULTS).mkdir(parents=True, exist_ok=True)
-    check_plan_file(plan, o.resume)
     states = run_shards(plan, o.carla_options())
     summary = score_run(plan, states)
     print(format_summary(summary))

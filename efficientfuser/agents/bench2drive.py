@@ -56,7 +56,7 @@ except ImportError:  # pragma: no cover - depends on how the leaderboard was sta
 
 from efficientfuser.agents.carla_leaderboard import (
     _AgentMixin,
-    _leaderboard_module,
+    build_agent_class,
     sensor_specs,
 )
 from efficientfuser.atomic import write_text
@@ -290,20 +290,10 @@ class StandaloneAgent2:
         self._global_plan_world_coord = list(global_plan_world_coord)
 
 
-_CLASSES: dict[type, type] = {}
-
-
 def agent_class() -> type:
-    """The agent class, subclassing the leaderboard's ``AutonomousAgent`` when it is importable
-    (built once per base class)."""
-    module = _leaderboard_module()
-    base = module.AutonomousAgent if module is not None else StandaloneAgent2
-    cls = _CLASSES.get(base)
-    if cls is None:
-        doc = "EfficientFuser on Bench2Drive (leaderboard 2.0, SENSORS track)."
-        cls = type(ENTRY_POINT, (_Bench2DriveMixin, base), {"__doc__": doc, "__module__": __name__})
-        _CLASSES[base] = cls
-    return cls
+    """The agent class (:func:`~.carla_leaderboard.build_agent_class`)."""
+    doc = "EfficientFuser on Bench2Drive (leaderboard 2.0, SENSORS track)."
+    return build_agent_class(_Bench2DriveMixin, StandaloneAgent2, ENTRY_POINT, doc, __name__)
 
 
 def __getattr__(name: str) -> Any:

@@ -454,26 +454,24 @@ def _track_sensors() -> Any:
     return module.Track.SENSORS if module is not None else "SENSORS"
 
 
-_CLASSES: dict[type, type] = {}
+_CLASSES: dict[tuple[type, type], type] = {}
+
+
+def build_agent_class(mixin: type, standalone: type, name: str, doc: str, module: str) -> type:
+    """``mixin`` over the leaderboard's ``AutonomousAgent`` when it is importable, else over
+    ``standalone`` (built once per pair)."""
+    leaderboard = _leaderboard_module()
+    base = leaderboard.AutonomousAgent if leaderboard is not None else standalone
+    cls = _CLASSES.get((mixin, base))
+    if cls is None:
+        cls = _CLASSES[(mixin, base)] = type(name, (mixin, base), {"__doc__": doc, "__module__": module})
+    return cls
 
 
 def agent_class() -> type:
-    """The agent class, subclassing the leaderboard's ``AutonomousAgent`` when it is importable
-    (built once per base class)."""
-    module = _leaderboard_module()
-    base = module.AutonomousAgent if module is not None else StandaloneAgent
-    cls = _CLASSES.get(base)
-    if cls is None:
-        cls = type(
-            ENTRY_POINT,
-            (_AgentMixin, base),
-            {
-                "__doc__": "EfficientFuser on the CARLA leaderboard 1.0 (SENSORS track).",
-                "__module__": __name__,
-            },
-        )
-        _CLASSES[base] = cls
-    return cls
+    """The agent class (:func:`build_agent_class`)."""
+    doc = "EfficientFuser on the CARLA leaderboard 1.0 (SENSORS track)."
+    return build_agent_class(_AgentMixin, StandaloneAgent, ENTRY_POINT, doc, __name__)
 
 
 def __getattr__(name: str) -> Any:

@@ -16,7 +16,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Protocol
 
-from efficientfuser.agents.carla_plan import EvalPlan, Shard, done_count, mtime, read_progress, shard_finished
+from efficientfuser.agents.carla_plan import (
+    CarlaEvalOptions,
+    EvalPlan,
+    Shard,
+    done_count,
+    mtime,
+    read_progress,
+    shard_finished,
+)
 
 # ----------------------------------------------------------------------------------------------
 # processes (injectable, so that tests run without CARLA)
@@ -141,6 +149,19 @@ class Runner:
         self.server_wait, self.settle, self.poll_interval = server_wait, settle, poll_interval
         self.stall_timeout, self.max_restarts = stall_timeout, max_restarts
         self.log = log
+
+    @classmethod
+    def from_options(cls, plan: EvalPlan, o: CarlaEvalOptions, log: Callable[[str], None] = print) -> Runner:
+        """A runner with the waits, limits and restarts of ``o``."""
+        return cls(
+            plan,
+            server_wait=o.server_wait,
+            settle=o.settle,
+            poll_interval=o.poll_interval,
+            stall_timeout=o.stall_timeout,
+            max_restarts=o.max_restarts,
+            log=log,
+        )
 
     def run(self, resume: bool) -> list[ShardState]:
         states = [ShardState(s) for s in self.plan.shards]

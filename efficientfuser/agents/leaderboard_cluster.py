@@ -129,15 +129,7 @@ def _run_shard(task: ShardTask) -> dict:
         problems = plan.missing()
         if problems:
             return {"index": task.index, "status": "failed", "messages": problems, "log": [], "files": {}}
-        runner = Runner(
-            plan,
-            server_wait=o.server_wait,
-            settle=o.settle,
-            poll_interval=o.poll_interval,
-            stall_timeout=o.stall_timeout,
-            max_restarts=o.max_restarts,
-            log=lambda line: lines.append(f"[{node_name()}] {line}"),
-        )
+        runner = Runner.from_options(plan, o, log=lambda line: lines.append(f"[{node_name()}] {line}"))
         state = runner.run(resume=local.results_file.exists())[0]
     sent = {"results": local.results_file, "server_log": local.server_log, "evaluator_log": local.evaluator_log}
     return {

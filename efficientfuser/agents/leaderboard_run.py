@@ -112,21 +112,31 @@ def _print_summary(summary: dict) -> None:
         print("warning: the evaluation is incomplete; run the command again to resume")
 
 
+def ready_to_run(plan: EvalPlan, resume: bool, dry_run: bool, ray: Optional[str]) -> bool:
+    """Whether to run ``plan``: False once a dry run has printed its commands. Refuses a plan
+    whose installations are missing (on a cluster they are the nodes', checked there: a
+    warning here); keeps the shard split in ``OUT/plan.json``."""
+    problems = plan.missing()
+    if dry_run:
+        print_commands(plan, resume, problems)
+        return False
+    if problems and ray is None:
+        raise CarlaEvalError("; ".join(problems))
+    for problem in problems:
+        print(f"warning: not on this machine: {problem}")
+    for shard in plan.shards:
+        shard.results_file.parent.mkdir(parents=True, exist_ok=True)
+    check_plan_file(plan, resume)
+    return True
+
+
 def run_shards(plan: EvalPlan, o: CarlaEvalOptions) -> list[ShardState]:
     """Every shard of ``plan`` run to its end: here, or with ``o.ray`` as tasks of a cluster."""
     if o.ray is not None:
         from efficientfuser.agents.leaderboard_cluster import run_shards_on_ray
 
         return run_shards_on_ray(plan, o)
-    runner = Runner(
-        plan,
-        server_wait=o.server_wait,
-        settle=o.settle,
-        poll_interval=o.poll_interval,
-        stall_timeout=o.stall_timeout,
-        max_restarts=o.max_restarts,
-    )
-    return runner.run(o.resume)
+    return Runner.from_options(plan, o).run(o.resume)
 
 
 def check_plan_file(plan: EvalPlan, resume: bool) -> None:
@@ -172,16 +182,8 @@ def carla_eval_command(
     """
     o = options or CarlaEvalOptions()
     plan = make_plan(checkpoint, carla_root, leaderboard_root, routes, scenarios, out, o)
-    problems = plan.missing()
-    if o.dry_run:
-        print_commands(plan, o.resume, problems)
+    if not ready_to_run(plan, o.resume, o.dry_run, o.ray):
         return 0
-    if problems and o.ray is None:
-        raise CarlaEvalError("; ".join(problems))
-    for problem in problems:  # on a cluster the installations are the nodes' (checked there)
-        print(f"warning: not on this machine: {problem}")
-    plan.out.mkdir(parents=True, exist_ok=True)
-    check_plan_file(plan, o.resume)
     states = run_shards(plan, o)
     summary = score_shards(plan, states)
     _print_summary(summary)
