@@ -112,15 +112,18 @@ def drive_record(summary: dict) -> dict:
 
 def link_shared(link: Path, target: Path) -> None:
     """``link`` -> ``target`` (the shared expert drives inside a run's data folder); a real folder
-    there (a run of ``efficientfuser demo`` adopted as a sweep's run) is left as it is."""
+    there (a run of ``efficientfuser demo`` adopted as a sweep's run) is left as it is. The link
+    is made under a name of this process's and renamed into place, so that two workers of one
+    machine setting it up at once both succeed."""
     link.parent.mkdir(parents=True, exist_ok=True)
     if link.exists() and not link.is_symlink():
         return
     if link.is_symlink() and Path(os.readlink(link)) == target.resolve():
         return
-    if link.is_symlink():
-        link.unlink()
-    link.symlink_to(target.resolve(), target_is_directory=True)
+    fresh = link.with_name(f".{link.name}.{os.getpid()}.link")
+    fresh.unlink(missing_ok=True)
+    fresh.symlink_to(target.resolve(), target_is_directory=True)
+    os.replace(fresh, link)
 
 
 SHARED = ("data/expert", HELDOUT)  # what every run of a sweep reads under its out

@@ -313,3 +313,24 @@ def test_a_resumed_sweep_refuses_a_record_that_is_not_its_own(fakes, tmp_path):
     with pytest.raises(ConfigError, match=re.escape("full_seed0.json: seed 1 is not the 0")):
         sweep(tmp_path)
     assert fakes["train"] == []
+
+
+def test_the_shared_drives_link_is_renamed_into_place(tmp_path, monkeypatch):
+    from efficientfuser import ablate_runs
+
+    target, other = tmp_path / "expert", tmp_path / "other"
+    target.mkdir()
+    other.mkdir()
+    link = tmp_path / "run" / "data" / "expert"
+    ablate_runs.link_shared(link, target)
+    assert link.is_symlink() and link.resolve() == target.resolve()
+    # a link that is there already is replaced by a rename, never removed first: a worker of the
+    # same machine setting it up at the same moment neither misses it nor finds it in its way
+    link.unlink()
+    link.symlink_to(other, target_is_directory=True)
+    ablate_runs.link_shared(link, target)
+    assert link.resolve() == target.resolve() and sorted(p.name for p in link.parent.iterdir()) == ["expert"]
+    real = tmp_path / "adopted" / "data" / "expert"
+    real.mkdir(parents=True)
+    ablate_runs.link_shared(real, target)  # a real folder (a demo run adopted) stays
+    assert real.is_dir() and not real.is_symlink()

@@ -69,6 +69,10 @@ server.kill()
 
 @pytest.fixture
 def checkout(tmp_path):
+    return fake_checkout(tmp_path)
+
+
+def fake_checkout(tmp_path):
     """A Bench2Drive checkout (leaderboard, scenario_runner, the route sets), CARLA 0.9.15 and a
     checkpoint, faked."""
     from efficientfuser.checkpoint import save_checkpoint

@@ -320,3 +320,18 @@ def test_carla_shards_run_as_tasks_restart_crashes_and_record_a_route_that_alway
     # run again: every shard finished, nothing is sent
     assert lr.carla_eval_command(**paths, options=options) == 0
     assert "already finished" in capsys.readouterr().out
+
+
+def test_bench2drive_shards_run_as_tasks_and_send_their_metric_files_back(two_nodes, tmp_path):
+    from efficientfuser.agents import b2d_eval
+    from tests.test_b2d_eval import OPTIONS, fake_checkout
+
+    paths = fake_checkout(tmp_path)
+    options = b2d_eval.Bench2DriveEvalOptions(**OPTIONS, ray=two_nodes.address, server_cpus=1, server_gpus=0)
+    assert b2d_eval.b2d_eval_command(**paths, routes="dev10", options=options) == 0
+    metrics = sorted(p.parent.name for p in (paths["out"] / "metrics").rglob("metric_info.json"))
+    assert metrics == [f"RouteScenario_{i}_rep0_Town12_x" for i in (1, 2, 3)]
+    summary = json.loads((paths["out"] / "summary.json").read_text())
+    assert summary["complete"] and summary["comfort"] == pytest.approx(75.0)
+    failed = json.loads((paths["out"] / "results" / "shard_0.json").read_text())["_checkpoint"]["records"][1]
+    assert failed["status"] == b2d_eval.STATUS_GIVEN_UP

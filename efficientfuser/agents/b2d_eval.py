@@ -91,6 +91,10 @@ class Bench2DrivePlan(EvalPlan):
     def evaluator_cwd(self) -> Path:
         return self.bench2drive_root
 
+    @property
+    def shard_folders(self) -> tuple[str, ...]:
+        return (METRICS,)
+
     def evaluator_command(self, shard: Shard, resume: bool) -> list[str]:
         argv = [
             self.python,

@@ -146,6 +146,12 @@ class EvalPlan:
         """Stop what the shard's evaluator started itself and left running; what was stopped."""
         return []
 
+    @property
+    def shard_folders(self) -> tuple[str, ...]:
+        """Folders under ``out`` a shard's evaluator writes besides its results file (a cluster
+        task sends them back)."""
+        return ()
+
     def missing(self) -> list[str]:
         """What a real run needs and cannot find (:func:`missing_paths`)."""
         return missing_paths(self)

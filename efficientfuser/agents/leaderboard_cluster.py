@@ -1,4 +1,4 @@
-"""``carla-eval --ray``: each shard of the routes a task of a Ray cluster.
+"""``carla-eval --ray`` and ``b2d-eval --ray``: each shard of the routes a task of a Ray cluster.
 
 A shard's task asks its node for ``server_cpus`` CPUs, ``server_gpus`` GPUs (Ray picks the
 device; 0.5 lets two servers share one) and one ``carla`` resource, which a node offers once per
@@ -6,8 +6,9 @@ CARLA server it can run (``ray start --resources '{"carla": 2}'``). On the node 
 port slot (a lock file per slot, held while the task runs: two shards on one node never share
 a port), starts its server and evaluator with the same :class:`~.carla_runner.Runner` as the
 local command (restarts, resumes, a route that fails every try recorded as failed with the
-reason), and sends back the shard's results file and logs, which the caller writes where the
-local command writes them. The checkpoint travels through Ray's object store; CARLA, the
+reason), and sends back the shard's results file, logs and the folders its evaluator writes
+besides (``EvalPlan.shard_folders``: Bench2Drive's metric files), which the caller writes where
+the local command writes them. The checkpoint travels through Ray's object store; CARLA, the
 leaderboard, scenario_runner, the scenarios file and the evaluator's Python must be installed
 at the same paths on every node that offers ``carla``.
 
@@ -132,6 +133,8 @@ def _run_shard(task: ShardTask) -> dict:
         runner = Runner.from_options(plan, o, log=lambda line: lines.append(f"[{node_name()}] {line}"))
         state = runner.run(resume=local.results_file.exists())[0]
     sent = {"results": local.results_file, "server_log": local.server_log, "evaluator_log": local.evaluator_log}
+    for name in plan.shard_folders:  # the files the evaluator wrote there (Bench2Drive's metrics)
+        sent.update({f"out/{p.relative_to(folder).as_posix()}": p for p in (folder / name).rglob("*") if p.is_file()})
     return {
         "index": task.index,
         "status": state.status,
@@ -171,7 +174,7 @@ def run_shards_on_ray(plan: EvalPlan, o: CarlaEvalOptions, log=print) -> list[Sh
         targets = {"results": st.shard.results_file, "server_log": st.shard.server_log}
         targets["evaluator_log"] = st.shard.evaluator_log
         for name, data in result["files"].items():
-            write_bytes(targets[name], data)
+            write_bytes(targets.get(name) or plan.out / name.removeprefix("out/"), data)
         st.status, st.messages = result["status"], result["messages"]
         st.server_starts = result.get("server_starts", 0)
         log(f"[shard {st.shard.index}] {st.status} on the cluster")
