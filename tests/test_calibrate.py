@@ -15,6 +15,7 @@ from efficientfuser.data.dataset import DrivingDataset
 from efficientfuser.data.synthetic import make_synthetic_dataset
 from efficientfuser.eval.calibrate import (
     CALIBRATION_FILE,
+    K_LIMITS,
     BranchFrames,
     action_error,
     branch_frames,
@@ -84,6 +85,35 @@ def test_equal_branches_keep_k_at_one(objective):
     same = BranchFrames(f.ctrl, f.ctrl.copy(), f.expert, f.loss_control, f.loss_waypoint, f.route_starts)
     result = calibrate(same, load_config("sim_demo"), objective=objective)
     assert (result.k_c, result.k_w) == (1.0, 1.0)
+
+
+def _frames_with_losses(l_c, l_w, ctrl_closer) -> BranchFrames:
+    n = len(l_c)
+    expert = np.zeros((n, 3))
+    wrong = expert + np.array([0.0, 0.3, 0.0])
+    ctrl = np.where(ctrl_closer[:, None], expert, wrong)
+    traj = np.where(ctrl_closer[:, None], wrong, expert)
+    return BranchFrames(ctrl, traj, expert, np.asarray(l_c, float), np.asarray(l_w, float), np.arange(n) % 50 == 0)
+
+
+def test_an_optimum_past_the_grids_edge_is_found_by_widening_it():
+    # the waypoint loss tells the branches apart (the control branch closer 9 times in 10 where it
+    # is 1.0, once in 10 where it is 0.2), the control loss is a large constant: Prefer 0.9 and 0.1
+    # want k_w - 1000 k_c = 2.2 and 0.2 k_w - 1000 k_c = -2.2, so k_w = 5.5 and k_c = 0.0033,
+    # below the first grid's 0.01
+    rng = np.random.default_rng(1)
+    n = 400
+    ctrl_closer = rng.uniform(size=n) < np.where(np.arange(n) % 2 == 0, 0.9, 0.1)
+    frames = _frames_with_losses(np.full(n, 1000.0), np.where(np.arange(n) % 2 == 0, 1.0, 0.2), ctrl_closer)
+    result = calibrate(frames, load_config("sim_demo"), objective="branch_choice")
+    assert 0.002 < result.k_c < 0.005 and 4.0 < result.k_w < 7.0
+    assert result.edge == {"k_c": None, "k_w": None}
+    # a control loss that is larger where the control branch is the closer: k_c wants to be
+    # below 0, and stays at the widened grid's limit, which the record says
+    ctrl_closer = np.arange(n) % 2 == 0
+    frames = _frames_with_losses(np.where(ctrl_closer, 2.0, 1.0), np.ones(n), ctrl_closer)
+    result = calibrate(frames, load_config("sim_demo"), objective="branch_choice")
+    assert result.k_c == K_LIMITS[0] and result.edge["k_c"] == "low"
 
 
 def test_empty_held_out_data_is_refused():

@@ -11,7 +11,10 @@ the two "based on experience"; this module picks them by measurement:
    along each route (its PID windows filled as in a drive) and tidied as before mixing;
 3. score a command by TCP's validation metric on actions, ``|d throttle| + 5 |d steer| +
    |d brake|`` against the expert's, averaged over the frames;
-4. score each (k_c, k_w) of a log-spaced grid and keep the best (ties: the pair nearest 1, 1),
+4. score each (k_c, k_w) of a log-spaced grid and keep the best (ties: the pair nearest 1, 1);
+   a best pair on the grid's edge widens the grid a decade that way, and again, until the best
+   is inside it or at :data:`K_LIMITS` (the record's ``edge`` says which k stayed at a limit:
+   0.01 was a common edge, where the predicted control loss wants less weight still),
    by one of two objectives (``--objective``): ``branch_choice`` (the default), how well Prefer
    predicts which branch's command is the closer to the expert's (the mean log-likelihood of
    that label over the frames where one is, Prefer read as the probability that it is the
@@ -30,8 +33,8 @@ from __future__ import annotations
 
 import json as jsonlib
 import math
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Optional
@@ -54,6 +57,8 @@ from efficientfuser.control.mixing import (
 
 ACTION_WEIGHTS = np.array([1.0, 5.0, 1.0])  # TCP's validation metric: throttle, 5 x steer, brake
 K_GRID = tuple(float(k) for k in np.round(np.logspace(-2, 3, 21), 4))  # 0.01 .. 1000, 4 a decade
+K_LIMITS = (1e-6, 1e6)  # how far the grid widens, a decade at a time, from an edge optimum
+STEPS_A_DECADE = 4
 CALIBRATION_FILE = "calibration.json"
 
 
@@ -84,6 +89,9 @@ class Calibration:
     errors: dict[str, float]  # mode -> mean action error
     prefer_mean: float  # the calibrated Prefer, averaged over the frames
     branch_choice: float  # how often the calibrated Prefer >= 0.5 names the closer branch
+    edge: dict[str, Optional[str]] = field(default_factory=dict)  # k -> "low" / "high": still at
+    # K_LIMITS after widening (the objective wants it further: k_c "low" means the predicted
+    # control loss is best ignored); None: the optimum is inside the grid
 
 
 def action_error(controls: np.ndarray, expert: np.ndarray) -> np.ndarray:
@@ -177,10 +185,7 @@ def calibrate(
     def score(kc: float, kw: float) -> float:
         return dynamic_error(frames, kc, kw, top) if objective == "mix_error" else choice_loss(frames, kc, kw)
 
-    def distance(k: tuple[float, float]) -> float:
-        return abs(math.log(k[0])) + abs(math.log(k[1]))
-
-    _, _, k_c, k_w = min((score(kc, kw), distance((kc, kw)), kc, kw) for kc in grid for kw in grid)
+    k_c, k_w, edge = search_k(score, grid)
     prefer = prefer_batch(frames.loss_control, frames.loss_waypoint, k_c, k_w)
     errors = {
         "control": float(action_error(finalize_batch(frames.ctrl, top), frames.expert).mean()),
@@ -197,7 +202,53 @@ def calibrate(
         errors,
         float(prefer.mean()),
         float(((prefer >= 0.5) == control_closer(frames)).mean()),
+        edge,
     )
+
+
+def _widened(axis: list[float], low: bool) -> list[float]:
+    """``axis`` with a decade more points below its first (``low``) or above its last, within
+    :data:`K_LIMITS`."""
+    end = axis[0] if low else axis[-1]
+    steps = [10 ** ((-1 if low else 1) * i / STEPS_A_DECADE) for i in range(1, STEPS_A_DECADE + 1)]
+    new = [float(f"{end * s:.4g}") for s in steps]
+    new = [k for k in new if K_LIMITS[0] <= k <= K_LIMITS[1]]
+    return sorted(new) + axis if low else axis + new
+
+
+def search_k(
+    score: Callable[[float, float], float], grid: Sequence[float] = K_GRID
+) -> tuple[float, float, dict[str, Optional[str]]]:
+    """The (k_c, k_w) of ``grid`` x ``grid`` with the least ``score`` (ties: the pair nearest
+    1, 1), each axis widened a decade at a time past an edge the best pair sits on, until the
+    best is inside or at :data:`K_LIMITS`; with, per k, the limit it stayed at (None: inside)."""
+    axes = {"k_c": sorted(grid), "k_w": sorted(grid)}
+    scores: dict[tuple[float, float], float] = {}
+
+    def best() -> tuple[float, float]:
+        for kc in axes["k_c"]:
+            for kw in axes["k_w"]:
+                if (kc, kw) not in scores:
+                    scores[(kc, kw)] = score(kc, kw)
+        ranked = min((scores[(kc, kw)], abs(math.log(kc)) + abs(math.log(kw)), kc, kw) for kc, kw in scores)
+        return ranked[2], ranked[3]
+
+    while True:
+        chosen = dict(zip(axes, best()))
+        grown = False
+        for name, k in chosen.items():
+            axis = axes[name]
+            for low, end in ((True, axis[0]), (False, axis[-1])):
+                if k == end and len(axis) > 1:
+                    wider = _widened(axis, low)
+                    grown |= len(wider) > len(axis)
+                    axes[name] = axis = wider
+        if not grown:
+            break
+    edge = {
+        name: ("low" if k == axes[name][0] else "high" if k == axes[name][-1] else None) for name, k in chosen.items()
+    }
+    return chosen["k_c"], chosen["k_w"], edge
 
 
 def write_calibration(checkpoint: Path, result: Calibration) -> Path:
