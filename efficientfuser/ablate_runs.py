@@ -134,7 +134,7 @@ def run_variant(sweep: Sweep, variant: str, seed: int, ray: Optional[str] = None
     ``ray``: the run's drives as tasks of that Ray cluster."""
     import torch
 
-    from efficientfuser.demo import check_suites, choose_calibration, demo_tunes, train_and_tune
+    from efficientfuser.demo import check_suites, choose_calibration, demo_tunes, timed, train_and_tune
     from efficientfuser.deploy.profile import profile_config
     from efficientfuser.machine import machine_name
     from efficientfuser.sim.evaluation import evaluate
@@ -148,22 +148,26 @@ def run_variant(sweep: Sweep, variant: str, seed: int, ray: Optional[str] = None
     check_suites(cfg)
     link_shared(folder / "data" / "expert", sweep.out / "data" / "expert")
     t0 = time.time()
-    checkpoint = train_and_tune(cfg, demo_tunes(cfg), folder, ray=ray)
+    stages: dict[str, float] = {}  # where the run's time went, in seconds
+    checkpoint = train_and_tune(cfg, demo_tunes(cfg), folder, ray=ray, stages=stages)
     d = cfg.demo
-    calibration, _, _ = choose_calibration(
-        cfg, checkpoint, sweep.out / HELDOUT, folder / "val", drive_val=False, ray=ray
-    )
-    summary = evaluate(
-        "model",
-        d.suite,
-        folder / "model" / "results.json",
-        checkpoint,
-        d.workers,
-        sweep.repetitions,
-        backend=d.backend,
-        limit=d.route_limit,
-        ray=ray,
-    )
+    with timed(stages, "calibration"):
+        calibration, _, _ = choose_calibration(
+            cfg, checkpoint, sweep.out / HELDOUT, folder / "val", drive_val=False, ray=ray
+        )
+    results = folder / "model" / "results.json"
+    with timed(stages, "test_drives"):
+        summary = evaluate(
+            "model",
+            d.suite,
+            results,
+            checkpoint,
+            d.workers,
+            sweep.repetitions,
+            backend=d.backend,
+            limit=d.route_limit,
+            ray=ray,
+        )
     size = profile_config(cfg)
     record = {
         "variant": variant,
@@ -177,9 +181,27 @@ def run_variant(sweep: Sweep, variant: str, seed: int, ray: Optional[str] = None
         "wall_s": round(time.time() - t0, 1),
         "machine": machine_name(),
         "train_threads": torch.get_num_threads(),  # a run's weights depend on them (and the CPU)
+        "stage_s": stages,
+        "drives": drive_list(results),
     }
     write_text(path, json.dumps(record, indent=2))
     return record
+
+
+def drive_list(results: Path) -> list[dict]:
+    """Each drive of a results file as a paired comparison keys it (``eval.paired``): its route,
+    repetition and traffic seed, and its ``score_composed``."""
+    from efficientfuser.eval.results import read_results
+
+    return [
+        {
+            "route_id": r["route_id"],
+            "repetition": r["meta"].get("repetition"),
+            "traffic_seed": r["meta"].get("traffic_seed"),
+            "score_composed": r["scores"]["score_composed"],
+        }
+        for r in read_results(results)
+    ]
 
 
 def mixing_checkpoint(checkpoint: Path, folder: Path, changes: dict[str, object]) -> Path:

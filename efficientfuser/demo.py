@@ -15,8 +15,10 @@ adds ``data/interventions_r`` and ``model_tuned_r``; with the onnx backend each 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Optional
@@ -271,11 +273,29 @@ def demo_tunes(cfg: Config) -> list[Config]:
     return round_configs(cfg, rounds, d.finetune_epochs, d.last_finetune_epochs, weights, d.finetune_freeze)
 
 
-def train_and_tune(cfg: Config, tunes: list[Config], out: Path, ray: Optional[str] = None) -> Path:
+@contextlib.contextmanager
+def timed(stages: Optional[dict[str, float]], name: str) -> Iterator[None]:
+    """Add the block's wall time, in seconds, to ``stages[name]`` (nothing without ``stages``)."""
+    t0 = time.time()
+    try:
+        yield
+    finally:
+        if stages is not None:
+            stages[name] = round(stages.get(name, 0.0) + time.time() - t0, 1)
+
+
+def train_and_tune(
+    cfg: Config,
+    tunes: list[Config],
+    out: Path,
+    ray: Optional[str] = None,
+    stages: Optional[dict[str, float]] = None,
+) -> Path:
     """Train ``cfg`` on ``out/data/expert``, then one intervention round per entry of ``tunes``,
     all driving the same training routes (round r the r-th block: ``demo.rotate_routes``),
     each fine-tuning with its config on all of ``out/data``; the checkpoint to drive. ``ray``:
-    the takeover drives as tasks of that Ray cluster."""
+    the takeover drives as tasks of that Ray cluster. ``stages``: the seconds spent training,
+    exporting, driving the takeovers and fine-tuning are added to it (:func:`timed`)."""
     from efficientfuser.sim.collect import describe
     from efficientfuser.sim.collect_routes import intervention_block
     from efficientfuser.train.run import fit
@@ -284,9 +304,11 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path, ray: Optional[st
     data, run = out / "data", out / "model"
     if not (run / "best" / "model.safetensors").exists():
         # overwrite: a run cut short before its first best/ is trained again from the start
-        fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True, overwrite=True)
+        with timed(stages, "train"):
+            fit(cfg, str(data / "expert"), None, run, accelerator="cpu", progress=True, overwrite=True)
     checkpoint = run / "best"
-    prepare_checkpoint(checkpoint, d.backend)
+    with timed(stages, "export"):
+        prepare_checkpoint(checkpoint, d.backend)
     rounds = len(tunes)
     for r, tune in enumerate(tunes, start=1):
         suffix = "" if r == 1 else f"_{r}"
@@ -297,20 +319,23 @@ def train_and_tune(cfg: Config, tunes: list[Config], out: Path, ray: Optional[st
                 f"over where needed; fine-tuning on all the data ({tune.train.epochs} epochs, "
                 f"weights {tune.data.weights})"
             )
-            stats = intervention_block(
-                checkpoint=checkpoint,
-                out=data / f"interventions{suffix}",
-                episodes=d.intervention_episodes,
-                waiting_episodes=d.intervention_waiting,
-                block=r - 1 if d.rotate_routes else 0,
-                workers=d.workers,
-                backend=d.backend,
-                ray=ray,
-            )
+            with timed(stages, "takeovers"):
+                stats = intervention_block(
+                    checkpoint=checkpoint,
+                    out=data / f"interventions{suffix}",
+                    episodes=d.intervention_episodes,
+                    waiting_episodes=d.intervention_waiting,
+                    block=r - 1 if d.rotate_routes else 0,
+                    workers=d.workers,
+                    backend=d.backend,
+                    ray=ray,
+                )
             print(f"  {describe(stats)}; in {data / f'interventions{suffix}'}")
-            fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint, overwrite=True)
+            with timed(stages, "finetune"):
+                fit(tune, str(data), None, tuned, accelerator="cpu", progress=True, init=checkpoint, overwrite=True)
         checkpoint = tuned / "best"
-        prepare_checkpoint(checkpoint, d.backend)
+        with timed(stages, "export"):
+            prepare_checkpoint(checkpoint, d.backend)
     return checkpoint
 
 

@@ -24,6 +24,8 @@ from efficientfuser.ablate import (
     variant_rows,
 )
 from efficientfuser.config import ConfigError, load_config
+from efficientfuser.eval.records import make_record
+from efficientfuser.eval.results import write_results
 from efficientfuser.machine import machine_name
 
 
@@ -43,7 +45,7 @@ def fake_summary(ds: float) -> dict:
 def fakes(monkeypatch, tmp_path):
     calls = {"train": [], "evaluate": [], "collect": 0, "calibrate": []}
 
-    def train_and_tune(cfg, tunes, folder, ray=None):
+    def train_and_tune(cfg, tunes, folder, ray=None, stages=None):
         calls["train"].append((folder.parent.name, cfg.train.seed, cfg.model.focus_view, len(tunes)))
         best = folder / "model_tuned_3" / "best"
         best.mkdir(parents=True, exist_ok=True)
@@ -54,7 +56,12 @@ def fakes(monkeypatch, tmp_path):
     def evaluate(driver, suite, out, checkpoint, workers, repetitions, backend=None, **_):
         cfg = load_config(Path(checkpoint) / "config.yaml")
         calls["evaluate"].append((Path(checkpoint), cfg.control.mixing, repetitions))
-        return fake_summary(80.0 + cfg.train.seed + (5.0 if cfg.control.mixing == "dynamic" else 0.0))
+        ds = 80.0 + cfg.train.seed + (5.0 if cfg.control.mixing == "dynamic" else 0.0)
+        records = [make_record(f"RouteScenario_{i}", i, {}, ds, 100.0, 10.0, 1.0) for i in range(2)]
+        for i, record in enumerate(records):
+            record["meta"].update(repetition=i, traffic_seed=4000 + i)
+        write_results(out, records)
+        return fake_summary(ds)
 
     def collect(*args, **kwargs):
         calls["collect"] += 1
@@ -95,6 +102,12 @@ def test_a_sweep_runs_seeds_outermost_and_writes_every_record(fakes, tmp_path):
     assert record["calibration"] == {"k_c": 2.0, "k_w": 1.0, "objective": "branch_choice"}
     assert record["collisions_vehicle_per_km"] == 0.5 and record["params_m"] == 7.2
     assert record["machine"] == machine_name()
+    # the drives for a paired comparison, and where the run's time went
+    assert record["drives"] == [
+        {"route_id": f"RouteScenario_{i}", "repetition": i, "traffic_seed": 4000 + i, "score_composed": 86.0}
+        for i in range(2)
+    ]
+    assert set(record["stage_s"]) == {"calibration", "test_drives"}  # the fake training adds no stages
     modes = {
         json.loads(p.read_text())["mode"]: json.loads(p.read_text())["driving_score"]
         for p in (tmp_path / "res" / "mixing").iterdir()

@@ -209,6 +209,8 @@ def test_an_ablation_runs_each_variant_as_a_task_and_brings_its_run_back(two_nod
         checkpoint = out / "runs" / variant / "seed0" / "model" / "best"
         assert record["checkpoint"] == str(checkpoint) and record["routes"] == 1
         assert record["train_threads"] == 1  # the run's task asked for one CPU
+        assert set(record["stage_s"]) == {"train", "export", "calibration", "test_drives"}
+        assert [d["route_id"] for d in record["drives"]] == ["test-short_00"]
         assert load_config(checkpoint / "config.yaml").model.focus_view == (variant == "full")
         assert (checkpoint / "model.safetensors").stat().st_size > 1_000_000
         drives = _records(out / "runs" / variant / "seed0" / "model" / "results.json")
