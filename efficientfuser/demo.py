@@ -94,18 +94,7 @@ def run_demo(cfg: Config, out: Path) -> int:
     checkpoint = train_and_tune(cfg, demo_tunes(cfg), out)
     print(f"[4/4] calibrating eq. 4 in the validation town and driving {d.val_suite}, then {d.suite}")
     calibration, val_model, objective_ds = choose_calibration(cfg, checkpoint, out / HELDOUT, out / "val")
-    validation = {"model": val_model}
-    for driver in ("expert", "baseline"):
-        validation[driver] = evaluate(
-            driver,
-            d.val_suite,
-            out / "val" / driver / "results.json",
-            None,
-            d.workers,
-            d.val_repetitions,
-            cfg=cfg,
-            limit=d.route_limit,
-        )
+    validation = {"model": val_model, **reference_drives(cfg, out / "val")}
     summaries = {}
     for driver in ("model", "expert", "baseline"):
         summaries[driver] = evaluate(
@@ -140,6 +129,26 @@ def run_demo(cfg: Config, out: Path) -> int:
         f"{out / 'summary.json'} and {out / 'report.md'} written in {summary['wall_s']:.0f} s"
     )
     return 0
+
+
+def reference_drives(cfg: Config, out: Path) -> dict[str, dict]:
+    """The expert's and the blind baseline's summaries on ``demo.val_suite``, under ``out``."""
+    from efficientfuser.sim.evaluation import evaluate
+
+    d = cfg.demo
+    return {
+        driver: evaluate(
+            driver,
+            d.val_suite,
+            out / driver / "results.json",
+            None,
+            d.workers,
+            d.val_repetitions,
+            cfg=cfg,
+            limit=d.route_limit,
+        )
+        for driver in ("expert", "baseline")
+    }
 
 
 SUMMARY_KEYS = ("driving_score", "driving_score_stderr", "route_completion", "infraction_penalty", "routes")

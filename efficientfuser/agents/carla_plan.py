@@ -251,6 +251,27 @@ def _checkpoint_ok(path: Path) -> bool:
     return weights.is_file() and (weights.parent / "config.yaml").is_file()
 
 
+def plan_shards(routes: Path, out: Path, o: CarlaEvalOptions) -> list[Shard]:
+    """The shards of ``routes`` (:func:`split_routes`; their files written unless a dry run),
+    each with its ports, files and GPU."""
+    shards = []
+    for k, (ids, path) in enumerate(split_routes(routes, o.servers, out / "shards", not o.dry_run)):
+        shards.append(
+            Shard(
+                index=k,
+                route_ids=ids,
+                routes_file=path,
+                results_file=out / f"shard_{k}.json",
+                port=o.base_port + o.port_step * k,
+                tm_port=o.base_tm_port + o.port_step * k,
+                server_log=out / "logs" / f"server_{k}.log",
+                evaluator_log=out / "logs" / f"evaluator_{k}.log",
+                gpu=o.gpus[k % len(o.gpus)] if o.gpus else None,
+            )
+        )
+    return shards
+
+
 def make_plan(
     checkpoint: Path,
     carla_root: Path,
@@ -282,21 +303,7 @@ def make_plan(
         runner_root = Path(env_root) if env_root else leaderboard_root.parent / "scenario_runner"
     egg = Path(o.carla_egg).resolve() if o.carla_egg is not None else find_carla_egg(carla_root)
 
-    shards = []
-    for k, (ids, path) in enumerate(split_routes(routes, o.servers, out / "shards", not o.dry_run)):
-        shards.append(
-            Shard(
-                index=k,
-                route_ids=ids,
-                routes_file=path,
-                results_file=out / f"shard_{k}.json",
-                port=o.base_port + o.port_step * k,
-                tm_port=o.base_tm_port + o.port_step * k,
-                server_log=out / "logs" / f"server_{k}.log",
-                evaluator_log=out / "logs" / f"evaluator_{k}.log",
-                gpu=o.gpus[k % len(o.gpus)] if o.gpus else None,
-            )
-        )
+    shards = plan_shards(routes, out, o)
     return EvalPlan(
         checkpoint=checkpoint,
         carla_root=carla_root,

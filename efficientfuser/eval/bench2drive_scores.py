@@ -247,6 +247,22 @@ def ability_scores(
 # the summary
 
 
+def run_comfort(results: Results, metric_dir: Path, warnings: list[str]) -> float:
+    """:func:`comfort` over every record of ``results``, from ``metric_dir``; a record never
+    driven (no save name: given up after crashes) counts 0, with a warning added."""
+    records = results.records
+    cache: dict[str, dict] = {}
+    driven = [(r, s) for r, s in zip(records, results.sources) if r.get("save_name")]
+    for r, s in driven:
+        if r["save_name"] not in cache:
+            cache[r["save_name"]] = read_metric_info(metric_dir, r, s)
+    undriven = len(records) - len(driven)
+    if undriven:  # a route recorded without being driven (given up after crashes) was not smooth
+        warnings.append(f"comfort: {undriven} records have no save_name (never driven); each counts 0")
+    smooth = comfort(cache[r["save_name"]] for r, _ in driven) if driven else 0.0
+    return smooth * len(driven) / len(records)
+
+
 def bench2drive_summary(
     results: Results,
     metric_dir: Optional[Path] = None,
@@ -280,18 +296,7 @@ def bench2drive_summary(
         )
     if eff is None:
         warnings.append("efficiency: no record has a min-speed message; efficiency is null")
-    comfort_value = None
-    if metric_dir is not None:
-        cache: dict[str, dict] = {}
-        driven = [(r, s) for r, s in zip(records, results.sources) if r.get("save_name")]
-        for r, s in driven:
-            if r["save_name"] not in cache:
-                cache[r["save_name"]] = read_metric_info(metric_dir, r, s)
-        undriven = len(records) - len(driven)
-        if undriven:  # a route recorded without being driven (given up after crashes) was not smooth
-            warnings.append(f"comfort: {undriven} records have no save_name (never driven); each counts 0")
-        smooth = comfort(cache[r["save_name"]] for r, _ in driven) if driven else 0.0
-        comfort_value = smooth * len(driven) / len(records)
+    comfort_value = run_comfort(results, metric_dir, warnings) if metric_dir is not None else None
     ability = None
     if routes is not None:
         ability = ability_scores(read_routes(routes), records, junction)
